@@ -1,0 +1,296 @@
+"""Run configuration: one pydantic tree for the whole run, loadable from YAML.
+
+Every field has the paper's value (or the usual legged-locomotion convention where the
+paper is silent) as its default, so ``RunConfig()`` is the paper's setup. A YAML file
+only needs the fields it changes; unknown or invalid fields raise a ``ConfigError`` that
+names the field path (e.g. ``env.sim.dt``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+# Terrain / task ids. The six training tasks come first (ids 0-5, one critic head each);
+# the evaluation-only terrains follow (ids 6-8) and never reach a critic.
+TRAIN_TASKS: tuple[str, ...] = ("flat", "ascend", "descend", "gap", "climb_up", "climb_down")
+EVAL_TERRAINS: tuple[str, ...] = ("rough", "slope_up", "slope_down")
+TERRAINS: tuple[str, ...] = TRAIN_TASKS + EVAL_TERRAINS
+POINT_TRACKING_TASKS: tuple[str, ...] = ("gap", "climb_up", "climb_down")
+NUM_LEVELS = 6
+TEACHER, STUDENT = 0, 1
+
+# The paper's Table "MTRL Reward Weights by Terrain Task", every entry as printed.
+# None stands for the table's "--" (the term does not apply to that task).
+#                           flat     ascend   descend  gap      climb_up climb_down
+PAPER_REWARD_WEIGHTS: dict[str, tuple[float | None, ...]] = {
+    # shared task components
+    "lin_vel_xy":          (2.0,     1.5,     1.5,     None,    None,    None),
+    "ang_vel_z":           (1.0,     0.75,    0.75,    None,    None,    None),
+    "waypoint":            (None,    None,    None,    1.0,     1.0,     1.0),
+    # shared regularisation
+    "lin_vel_z":           (-1.5,    -0.25,   -1.5,    -1.0,    -0.25,   -1.5),
+    "ang_vel_xy":          (-0.05,   -0.05,   -0.05,   -0.05,   -0.05,   -0.05),
+    "joint_limits":        (-2.0,    -2.0,    -2.0,    -2.0,    -2.0,    -2.0),
+    "joint_acc":           (-2.5e-7, -2.5e-7, -2.5e-7, -2.5e-7, -2.5e-7, -2.5e-7),
+    "torques":             (-1.0e-4, -1.0e-4, -1.0e-4, -1.0e-4, -1.0e-4, -1.0e-4),
+    "power":               (-2e-5,   -2e-5,   -2e-5,   -2e-5,   -2e-5,   -2e-5),
+    "action_rate":         (-0.01,   -0.01,   -0.01,   -0.01,   -0.01,   -0.01),
+    "action_smoothness":   (-0.01,   -0.01,   -0.01,   -0.01,   -0.01,   -0.01),
+    # task-specific stylistic terms
+    "collision":           (-0.5,    -1.0,    -1.0,    -1.0,    -1.0,    -1.0),
+    "hip_pos":             (-0.05,   -0.05,   -0.05,   -0.05,   -0.05,   -0.05),
+    "feet_stumble":        (-0.05,   -0.2,    -0.1,    -0.05,   -0.2,    -0.1),
+    "orientation":         (-1.0,    None,    None,    None,    None,    None),
+    "base_height":         (-10.0,   -10.0,   -10.0,   -10.0,   -10.0,   -10.0),
+    "termination":         (-5.0,    -5.0,    -5.0,    -20.0,   -20.0,   -20.0),
+}  # fmt: skip
+
+
+class ConfigError(ValueError):
+    """A configuration value is invalid; the message names the field path."""
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+
+
+Range = tuple[float, float]
+
+
+def _check_range(v: Range) -> Range:
+    if v[0] > v[1]:
+        raise ValueError(f"range lower bound {v[0]} exceeds upper bound {v[1]}")
+    return v
+
+
+class SimConfig(_Model):
+    dt: float = Field(0.005, gt=0, le=0.05, description="physics step, s")
+    decimation: int = Field(4, ge=1, le=50, description="physics steps per policy step")
+    episode_length_s: float = Field(20.0, gt=0, description="timeout, s")
+    solver_iterations: int = Field(10, ge=1, description="MuJoCo constraint solver iterations")
+    solver_ls_iterations: int = Field(20, ge=1, description="MuJoCo line-search iterations")
+
+    @property
+    def policy_dt(self) -> float:
+        return self.dt * self.decimation
+
+
+class RobotConfig(_Model):
+    kp: float = Field(28.0, gt=0, description="PD stiffness, N*m/rad")
+    kd: float = Field(0.65, ge=0, description="PD damping, N*m*s/rad")
+    action_scale: float = Field(0.25, gt=0, description="rad per unit action")
+    default_pose: tuple[float, ...] = Field(
+        (-0.1, 0.8, -1.5, 0.1, 0.8, -1.5, -0.1, 1.0, -1.5, 0.1, 1.0, -1.5),
+        description="joint targets for action 0, rad, SDK order FR FL RR RL x (hip, thigh, calf)",
+    )
+    spawn_height: float = Field(0.32, gt=0, description="base height above terrain at reset, m")
+    latency_steps: int = Field(
+        0, ge=0, le=20, description="explicit delayed-PD model: action latency, physics steps"
+    )
+
+    @field_validator("default_pose")
+    @classmethod
+    def _twelve(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        if len(v) != 12:
+            raise ValueError(f"default_pose needs 12 joint angles, got {len(v)}")
+        return v
+
+
+class TerrainConfig(_Model):
+    tile_size: float = Field(8.0, gt=2, description="sub-terrain side, m")
+    platform_size: float = Field(2.0, gt=0, description="start platform side, m")
+    horizontal_scale: float = Field(0.02, gt=0, le=0.1, description="height-grid cell, m")
+    floor_depth: float = Field(1.0, gt=0, description="depth of gap pits below the surface, m")
+    step_height: Range = (0.02, 0.22)
+    step_width: float = Field(0.30, gt=0, description="stair tread, m")
+    gap_width: Range = (0.05, 0.50)
+    obstacle_height: Range = (0.05, 0.50)
+    obstacle_spacing: float = Field(2.0, gt=0.5, description="course distance between obstacles, m")
+    rough_frequency: Range = Field(
+        (18.0, 40.0), description="noise frequency, cycles per 100 m (paper: 18-40)"
+    )
+    rough_height: Range = Field((0.12, 0.58), description="peak-to-peak height, m")
+    rough_cell: float = Field(0.1, gt=0, description="collision height-field cell for rough, m")
+    slope_deg: Range = (0.0, 30.0)
+
+    _ranges = field_validator(
+        "step_height", "gap_width", "obstacle_height", "rough_frequency", "rough_height", "slope_deg"
+    )(_check_range)
+
+    @model_validator(mode="after")
+    def _fits(self) -> TerrainConfig:
+        if self.platform_size >= self.tile_size:
+            raise ValueError("platform_size must be smaller than tile_size")
+        return self
+
+
+class CommandConfig(_Model):
+    velocity_vx: Range = (-1.0, 1.0)
+    velocity_vy: Range = (-0.5, 0.5)
+    velocity_wz: Range = (-0.8, 0.8)
+    point_vx: Range = (0.0, 1.0)
+    resample_interval_s: float = Field(10.0, gt=0, description="command resampling interval, s")
+    waypoint_radius: float = Field(0.2, gt=0, description="waypoint counts as reached within, m")
+
+    _ranges = field_validator("velocity_vx", "velocity_vy", "velocity_wz", "point_vx")(_check_range)
+
+
+class ObsNoiseConfig(_Model):
+    """Uniform noise U(-s, s) added to each observation component (units of the raw value)."""
+
+    enabled: bool = False
+    ang_vel: float = Field(0.2, ge=0)
+    gravity: float = Field(0.05, ge=0)
+    dof_pos: float = Field(0.01, ge=0)
+    dof_vel: float = Field(1.5, ge=0)
+    heightmap: float = Field(0.1, ge=0)
+    depth: float = Field(0.0, ge=0, description="Gaussian depth noise std, m")
+    depth_dropout: float = Field(0.0, ge=0, le=1, description="probability a pixel reads far")
+
+
+class DepthConfig(_Model):
+    width: int = Field(64, ge=1)
+    height: int = Field(48, ge=1)
+    hfov_deg: float = Field(87.0, gt=0, lt=180)
+    pitch_deg: float = Field(30.0, ge=0, lt=90, description="downward tilt")
+    position: tuple[float, float, float] = Field(
+        (0.27, 0.0, 0.03), description="camera position in the base frame, m"
+    )
+    near: float = Field(0.05, ge=0)
+    far: float = Field(2.0, gt=0)
+    update_interval: int = Field(5, ge=1, description="policy steps between depth updates")
+    march_step: float = Field(0.05, gt=0, description="coarse ray-march step, m")
+    refine_iterations: int = Field(4, ge=0, description="bisection steps after the coarse march")
+
+    @model_validator(mode="after")
+    def _clip(self) -> DepthConfig:
+        if self.near >= self.far:
+            raise ValueError("depth near must be smaller than far")
+        return self
+
+
+class ObservationConfig(_Model):
+    history_length: int = Field(10, ge=1, description="H, proprioceptive steps in the history")
+    ang_vel_scale: float = 0.25
+    dof_pos_scale: float = 1.0
+    dof_vel_scale: float = 0.05
+    heightmap_offset: float = Field(0.5, description="m subtracted from base height")
+    heightmap_scale: float = 5.0
+    heightmap_clip: float = Field(1.0, gt=0)
+    depth: DepthConfig = DepthConfig()
+    noise_teacher: ObsNoiseConfig = ObsNoiseConfig()
+    noise_student: ObsNoiseConfig = ObsNoiseConfig()
+
+
+class RewardConfig(_Model):
+    weights: dict[str, tuple[float | None, ...]] = Field(
+        default_factory=lambda: dict(PAPER_REWARD_WEIGHTS),
+        description="term -> weight per training task (TRAIN_TASKS order); None = unused",
+    )
+    shared_reward: bool = Field(False, description="every task uses the Flat column (ablation)")
+    scale_by_dt: bool = Field(True, description="multiply weights by the policy dt")
+    tracking_sigma: float = Field(0.25, gt=0)
+    base_height_target: float = Field(0.30, gt=0, description="m above terrain")
+    soft_joint_limit: float = Field(0.9, gt=0, le=1)
+    contact_force_threshold: float = Field(0.1, ge=0, description="collision term, N")
+
+    @field_validator("weights")
+    @classmethod
+    def _table(cls, v: dict[str, tuple[float | None, ...]]) -> dict[str, tuple[float | None, ...]]:
+        unknown = set(v) - set(PAPER_REWARD_WEIGHTS)
+        if unknown:
+            raise ValueError(f"unknown reward terms {sorted(unknown)}")
+        for name, row in v.items():
+            if len(row) != len(TRAIN_TASKS):
+                raise ValueError(f"term {name!r} needs {len(TRAIN_TASKS)} weights, got {len(row)}")
+        return v
+
+
+class TerminationConfig(_Model):
+    contact_force: float = Field(1.0, ge=0, description="base/thigh contact that ends, N")
+    max_tilt_deg: float = Field(60.0, gt=0, le=180)
+    fall_depth: float = Field(0.5, gt=0, description="base this far below spawn surface ends, m")
+
+
+class DomainRandConfig(_Model):
+    """Off by default; the paper switches it on for the second training phase."""
+
+    enabled: bool = False
+    friction: Range = (0.5, 1.25)
+    added_mass: Range = Field((-1.0, 3.0), description="kg on the trunk")
+    com_offset: Range = Field((-0.03, 0.03), description="m, each axis")
+    kp_scale: Range = (0.9, 1.1)
+    kd_scale: Range = (0.9, 1.1)
+    motor_strength: Range = (0.9, 1.1)
+    latency_steps: tuple[int, int] = Field((0, 4), description="physics steps")
+    push_interval_s: float = Field(8.0, gt=0)
+    push_velocity: float = Field(0.5, ge=0, description="max added base xy velocity, m/s")
+
+    _ranges = field_validator(
+        "friction", "added_mass", "com_offset", "kp_scale", "kd_scale", "motor_strength"
+    )(_check_range)
+
+
+class EnvConfig(_Model):
+    num_envs: int = Field(64, ge=1, le=4096)
+    sim: SimConfig = SimConfig()
+    robot: RobotConfig = RobotConfig()
+    terrain: TerrainConfig = TerrainConfig()
+    commands: CommandConfig = CommandConfig()
+    observations: ObservationConfig = ObservationConfig()
+    rewards: RewardConfig = RewardConfig()
+    termination: TerminationConfig = TerminationConfig()
+    domain_rand: DomainRandConfig = DomainRandConfig()
+
+
+class RunConfig(_Model):
+    name: str = Field("cts-moe", pattern=r"^[A-Za-z0-9_\-]+$")
+    seed: int = 0
+    student_fraction: float = Field(0.15, ge=0, le=1, description="share of student-group envs")
+    env: EnvConfig = EnvConfig()
+
+
+def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict) and key != "weights":
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _format_errors(err: ValidationError) -> str:
+    lines = []
+    for e in err.errors():
+        path = ".".join(str(p) for p in e["loc"]) or "<root>"
+        lines.append(f"{path}: {e['msg']} (got {e.get('input')!r})")
+    return "invalid configuration:\n  " + "\n  ".join(lines)
+
+
+def make_config(overrides: dict[str, Any] | None = None) -> RunConfig:
+    """Build a ``RunConfig`` from the defaults plus nested ``overrides``."""
+    data = _deep_merge(RunConfig().model_dump(), overrides or {})
+    try:
+        return RunConfig.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format_errors(err)) from None
+
+
+def load_config(path: str | Path) -> RunConfig:
+    """Load a YAML file of overrides on top of the defaults; errors name the field."""
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML: {err}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: top level must be a mapping, got {type(data).__name__}")
+    try:
+        return make_config(data)
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from None

@@ -1,0 +1,66 @@
+"""Task-dependent velocity commands and waypoints for the point-tracking tasks.
+
+Velocity tasks sample (v_x, v_y, w_z) uniformly over the broad ranges; point-tracking tasks
+(gap, climb up, climb down) sample forward v_x only, the others 0 (paper appendix,
+"Task-Dependent Commands"). Evaluation terrains are driven with forward commands too.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.config import POINT_TRACKING_TASKS, TERRAINS, TRAIN_TASKS, CommandConfig
+
+_POINT_IDS = np.array([TERRAINS.index(t) for t in POINT_TRACKING_TASKS])
+_VELOCITY_IDS = np.arange(3)  # flat, ascend, descend
+
+
+def is_point_task(task_ids: np.ndarray) -> np.ndarray:
+    """True where the task is a point-tracking task (or an evaluation terrain)."""
+    return np.isin(task_ids, _POINT_IDS) | (task_ids >= len(TRAIN_TASKS))
+
+
+def sample_commands(task_ids: np.ndarray, cfg: CommandConfig, rng: np.random.Generator) -> np.ndarray:
+    """Commands [N, 3] = (v_x m/s, v_y m/s, w_z rad/s) for envs of the given tasks."""
+    n = task_ids.shape[0]
+    cmd = np.empty((n, 3), np.float32)
+    cmd[:, 0] = rng.uniform(*cfg.velocity_vx, n)
+    cmd[:, 1] = rng.uniform(*cfg.velocity_vy, n)
+    cmd[:, 2] = rng.uniform(*cfg.velocity_wz, n)
+    point = is_point_task(task_ids)
+    cmd[point, 0] = rng.uniform(*cfg.point_vx, int(point.sum()))
+    cmd[point, 1:] = 0.0
+    return cmd
+
+
+class WaypointTracker:
+    """Per-env list of course waypoints [N, K, 3] (padded) and the index of the current one."""
+
+    def __init__(self, num_envs: int, max_waypoints: int, radius: float) -> None:
+        self.points = np.zeros((num_envs, max_waypoints, 3), np.float32)
+        self.count = np.ones(num_envs, np.int64)
+        self.current = np.zeros(num_envs, np.int64)
+        self.goal_reached = np.zeros(num_envs, bool)
+        self.radius = radius
+        self._rows = np.arange(num_envs)
+
+    def reset(self, ids: np.ndarray, waypoints: list[np.ndarray]) -> None:
+        for i, wp in zip(ids.tolist(), waypoints, strict=True):
+            k = min(len(wp), self.points.shape[1])
+            self.points[i, :k] = wp[:k]
+            self.points[i, k:] = wp[k - 1]
+            self.count[i] = k
+        self.current[ids] = 0
+        self.goal_reached[ids] = False
+
+    def target(self) -> np.ndarray:
+        """World position [N, 3] of each env's current waypoint."""
+        return self.points[self._rows, self.current]
+
+    def update(self, base_xy: np.ndarray) -> None:
+        """Advance envs whose base [N, 2] is within ``radius`` of their current waypoint."""
+        dist = np.linalg.norm(self.target()[:, :2] - base_xy, axis=1)
+        reached = dist < self.radius
+        final = reached & (self.current == self.count - 1)
+        self.goal_reached |= final
+        self.current[reached & ~final] += 1
