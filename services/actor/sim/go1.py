@@ -96,7 +96,11 @@ def scene_xml(
     ls_iterations: int = 20,
     extra_assets: str = "",
 ) -> str:
-    """Full MJCF: terrain geoms (already XML, contype 0 / conaffinity 1) plus robots."""
+    """Full MJCF: terrain geoms (already XML, contype 0 / conaffinity 1) plus robots.
+
+    The sparse Jacobian is forced (MuJoCo picks dense below 60 dofs): with it, constraint
+    islands keep robots independent, so a non-finite state stays in its own robot.
+    """
     robots = "".join(robot_xml(f"r{i}_", (0.0, 2.0 * i, 0.32)) for i in range(num_robots))
     actuators = "".join(
         f'<motor name="r{i}_{j}" joint="r{i}_{j}" ctrlrange="{-lim} {lim}" ctrllimited="true"/>'
@@ -106,7 +110,7 @@ def scene_xml(
     return f"""<mujoco model="go1_scene">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{dt}" iterations="{iterations}" ls_iterations="{ls_iterations}"
-          integrator="implicitfast" cone="pyramidal">
+          integrator="implicitfast" cone="pyramidal" jacobian="sparse">
     <flag warmstart="enable"/>
   </option>
   <size memory="{max(64, 4 * num_robots)}M"/>

@@ -1,0 +1,119 @@
+# The paper's default run (every value is also the code default).
+name: cts-moe
+seed: 0
+student_fraction: 0.15
+env:
+  num_envs: 64
+  sim:
+    dt: 0.005
+    decimation: 4
+    episode_length_s: 20.0
+    solver_iterations: 10
+    solver_ls_iterations: 20
+  robot:
+    kp: 28.0
+    kd: 0.65
+    action_scale: 0.25
+    default_pose: [-0.1, 0.8, -1.5, 0.1, 0.8, -1.5, -0.1, 1.0, -1.5, 0.1, 1.0, -1.5]
+    spawn_height: 0.32
+    latency_steps: 0
+  terrain:
+    tile_size: 8.0
+    platform_size: 2.0
+    horizontal_scale: 0.02
+    floor_depth: 1.0
+    step_height: [0.02, 0.22]
+    step_width: 0.3
+    gap_width: [0.05, 0.5]
+    obstacle_height: [0.05, 0.5]
+    obstacle_spacing: 2.0
+    rough_frequency: [18.0, 40.0]
+    rough_height: [0.12, 0.58]
+    rough_cell: 0.1
+    slope_deg: [0.0, 30.0]
+  commands:
+    velocity_vx: [-1.0, 1.0]
+    velocity_vy: [-0.5, 0.5]
+    velocity_wz: [-0.8, 0.8]
+    point_vx: [0.0, 1.0]
+    resample_interval_s: 10.0
+    waypoint_radius: 0.2
+  observations:
+    history_length: 10
+    ang_vel_scale: 0.25
+    dof_pos_scale: 1.0
+    dof_vel_scale: 0.05
+    heightmap_offset: 0.5
+    heightmap_scale: 5.0
+    heightmap_clip: 1.0
+    depth:
+      width: 64
+      height: 48
+      hfov_deg: 87.0
+      pitch_deg: 30.0
+      position: [0.27, 0.0, 0.03]
+      near: 0.05
+      far: 2.0
+      update_interval: 5
+      march_step: 0.05
+      refine_iterations: 4
+    noise_teacher:
+      enabled: false
+      ang_vel: 0.2
+      gravity: 0.05
+      dof_pos: 0.01
+      dof_vel: 1.5
+      heightmap: 0.1
+      depth: 0.0
+      depth_dropout: 0.0
+    noise_student:
+      enabled: false
+      ang_vel: 0.2
+      gravity: 0.05
+      dof_pos: 0.01
+      dof_vel: 1.5
+      heightmap: 0.1
+      depth: 0.0
+      depth_dropout: 0.0
+  rewards:
+    # Paper Table 'MTRL Reward Weights by Terrain Task'; null is the table's '--'.
+    #                   [    flat,   ascend,  descend,      gap, climb_up, climb_down]
+    weights:
+      lin_vel_xy:        [     2.0,      1.5,      1.5,     null,     null,     null]
+      ang_vel_z:         [     1.0,     0.75,     0.75,     null,     null,     null]
+      waypoint:          [    null,     null,     null,      1.0,      1.0,      1.0]
+      lin_vel_z:         [    -1.5,    -0.25,     -1.5,     -1.0,    -0.25,     -1.5]
+      ang_vel_xy:        [   -0.05,    -0.05,    -0.05,    -0.05,    -0.05,    -0.05]
+      joint_limits:      [    -2.0,     -2.0,     -2.0,     -2.0,     -2.0,     -2.0]
+      joint_acc:         [ -2.5e-7,  -2.5e-7,  -2.5e-7,  -2.5e-7,  -2.5e-7,  -2.5e-7]
+      torques:           [ -1.0e-4,  -1.0e-4,  -1.0e-4,  -1.0e-4,  -1.0e-4,  -1.0e-4]
+      power:             [ -2.0e-5,  -2.0e-5,  -2.0e-5,  -2.0e-5,  -2.0e-5,  -2.0e-5]
+      action_rate:       [   -0.01,    -0.01,    -0.01,    -0.01,    -0.01,    -0.01]
+      action_smoothness: [   -0.01,    -0.01,    -0.01,    -0.01,    -0.01,    -0.01]
+      collision:         [    -0.5,     -1.0,     -1.0,     -1.0,     -1.0,     -1.0]
+      hip_pos:           [   -0.05,    -0.05,    -0.05,    -0.05,    -0.05,    -0.05]
+      feet_stumble:      [   -0.05,     -0.2,     -0.1,    -0.05,     -0.2,     -0.1]
+      orientation:       [    -1.0,     null,     null,     null,     null,     null]
+      base_height:       [   -10.0,    -10.0,    -10.0,    -10.0,    -10.0,    -10.0]
+      termination:       [    -5.0,     -5.0,     -5.0,    -20.0,    -20.0,    -20.0]
+    shared_reward: false
+    scale_by_dt: true
+    tracking_sigma: 0.25
+    base_height_target: 0.3
+    soft_joint_limit: 0.9
+    contact_force_threshold: 0.1
+  termination:
+    contact_force: 1.0
+    max_tilt_deg: 60.0
+    fall_depth: 0.5
+  domain_rand:
+    enabled: false
+    friction: [0.5, 1.25]
+    added_mass: [-1.0, 3.0]
+    com_offset: [-0.03, 0.03]
+    kp_scale: [0.9, 1.1]
+    kd_scale: [0.9, 1.1]
+    motor_strength: [0.9, 1.1]
+    latency_steps: [0, 4]
+    push_interval_s: 8.0
+    push_velocity: 0.5

@@ -1,0 +1,75 @@
+"""Simulation demo: steps a batch of Go1 envs across all training terrains.
+
+``python -m services.actor.sim.demo [--envs 64] [--steps 250] [--out out]`` prints
+env-steps/s, episode outcomes per terrain, and writes the terrain map and a depth image
+(see ``pictures``). Actions are a small open-loop trot around the default pose, so the
+robots move without a trained policy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from common.config import NUM_LEVELS, STUDENT, TEACHER, TRAIN_TASKS, RunConfig, load_config
+from services.actor.sim.env import Go1VecEnv
+from services.actor.sim.pictures import write_pictures
+
+
+def spread_assignments(
+    num_envs: int, student_fraction: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Tasks cycling over the training tasks, random levels, the first share as students."""
+    task = np.arange(num_envs) % len(TRAIN_TASKS)
+    level = rng.integers(0, NUM_LEVELS, num_envs)
+    group = np.full(num_envs, TEACHER, np.int8)
+    group[: int(round(student_fraction * num_envs))] = STUDENT
+    return task, level, group
+
+
+def trot_actions(step: int, num_envs: int, policy_dt: float) -> np.ndarray:
+    """Open-loop diagonal-pair trot [N, 12] (action units), 2 Hz."""
+    phase = 2 * np.pi * 2.0 * step * policy_dt
+    swing = np.array([np.sin(phase), np.sin(phase + np.pi)] * 2)[[0, 1, 1, 0]]  # FR FL RR RL
+    a = np.zeros((num_envs, 12), np.float32)
+    a[:, 1::3] = 0.6 * swing  # thigh
+    a[:, 2::3] = -0.6 * np.maximum(swing, 0)  # calf lifts the swing leg
+    return a
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", type=Path, help="YAML run config (overrides the defaults)")
+    parser.add_argument("--envs", type=int, default=64)
+    parser.add_argument("--steps", type=int, default=250, help="policy steps (50 Hz)")
+    parser.add_argument("--out", type=Path, default=Path("out"))
+    args = parser.parse_args()
+    cfg = load_config(args.config) if args.config else RunConfig()
+    rng = np.random.default_rng(cfg.seed)
+    env = Go1VecEnv(cfg.env, seed=cfg.seed, num_envs=args.envs)
+    env.assign(np.arange(args.envs), *spread_assignments(args.envs, cfg.student_fraction, rng))
+    env.reset()
+    ends: Counter[tuple[str, str]] = Counter()
+    t0 = time.perf_counter()
+    for step in range(args.steps):
+        res = env.step(trot_actions(step, args.envs, env.policy_dt))
+        for o in res.outcomes:
+            kind = "success" if o.success else "failure" if o.failure else "neither"
+            ends[(TRAIN_TASKS[o.task], kind)] += 1
+    elapsed = time.perf_counter() - t0
+    print(f"{args.envs} envs x {args.steps} steps in {elapsed:.2f} s: "
+          f"{args.envs * args.steps / elapsed:,.0f} env-steps/s "
+          f"({args.envs * args.steps * env.policy_dt / elapsed:,.1f}x real time)")  # fmt: skip
+    for (task, kind), count in sorted(ends.items()):
+        print(f"  episodes ended on {task:<11} {kind:<8} {count}")
+    print(f"  physics blow-ups: {env.physics_blowups}")
+    for path in write_pictures(args.out, cfg):
+        print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,457 @@
+"""Batched Go1 environment: N robots in one MuJoCo model, stepped together.
+
+Each env slot runs the assignment (task, level, group) it was given from outside; the env
+never chooses assignments (the curriculum does). Robots collide with the terrain only, so
+one ``mj_step`` advances N independent robots; NaN or runaway state in one robot ends that
+env's episode as a failure and leaves the others untouched.
+
+Step order: actions -> PD at every physics step (decimation) -> state -> rewards and
+terminations -> episode outcomes -> reset of finished envs -> observations.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from common.config import NUM_LEVELS, STUDENT, TERRAINS, EnvConfig
+from services.actor.sim import go1
+from services.actor.sim import observations as obs_terms
+from services.actor.sim.actuator import DelayedPDActuator
+from services.actor.sim.commands import WaypointTracker, is_point_task, sample_commands
+from services.actor.sim.depth_camera import DepthCamera
+from services.actor.sim.math_utils import quat_to_rot, to_body, yaw_of, yaw_quat
+from services.actor.sim.rewards import RewardManager, RewardState
+from services.actor.sim.terrain import build_terrain_map
+
+ACTION_CLIP = 100.0
+RUNAWAY_SPEED = 1e3  # |qvel| above this counts as a physics blow-up
+GAP_ID = TERRAINS.index("gap")
+
+
+@dataclass
+class EpisodeOutcome:
+    """What one finished episode of one env slot achieved."""
+
+    slot: int
+    task: int
+    level: int
+    group: int
+    success: bool  # goal reached or more than half the tile traversed
+    failure: bool  # travelled less than half the commanded distance (and not a success)
+    terminated: bool  # ended by a failure condition (not by timeout)
+    timed_out: bool
+    blew_up: bool  # physics became non-finite or ran away
+    distance: float  # m, xy distance from the spawn point
+    commanded_distance: float  # m, integral of |commanded v_xy|
+    length: int  # policy steps
+    returns: dict[str, float] = field(default_factory=dict)  # weighted return per reward term
+
+
+def classify_episode(
+    distance: np.ndarray,
+    commanded_distance: np.ndarray,
+    goal_reached: np.ndarray,
+    blew_up: np.ndarray,
+    tile_size: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's curriculum rule, per episode [K]: success if the goal was reached or more
+    than half the tile traversed; failure if it travelled less than half the commanded
+    distance (and is no success). A physics blow-up is always a failure. Distances in m."""
+    success = (goal_reached | (distance > tile_size / 2)) & ~blew_up
+    failure = (~success & (distance < 0.5 * commanded_distance)) | blew_up
+    return success, failure
+
+
+@dataclass
+class StepResult:
+    obs: obs_terms.Observations  # post-reset for envs that finished
+    reward: np.ndarray  # [N] float32, the env's task reward
+    terminated: np.ndarray  # [N] bool, failure ends (no bootstrap)
+    timed_out: np.ndarray  # [N] bool, time limit (bootstrap from the value)
+    outcomes: list[EpisodeOutcome]
+    reward_terms: dict[str, np.ndarray]  # weighted contribution per term [N]
+
+
+class Go1VecEnv:
+    """Steps ``num_envs`` Go1 robots with actions [N, 12] at the policy rate."""
+
+    def __init__(self, cfg: EnvConfig, seed: int = 0, num_envs: int | None = None) -> None:
+        self.cfg = cfg
+        self.num_envs = n = num_envs or cfg.num_envs
+        self.rng = np.random.default_rng(seed)
+        self.terrain = build_terrain_map(cfg.terrain, seed)
+        xml = go1.scene_xml(
+            self.terrain.geoms_xml,
+            n,
+            dt=cfg.sim.dt,
+            iterations=cfg.sim.solver_iterations,
+            ls_iterations=cfg.sim.solver_ls_iterations,
+            extra_assets=self.terrain.assets_xml,
+        )
+        self.model = mujoco.MjModel.from_xml_string(xml)
+        self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
+        self.data = mujoco.MjData(self.model)
+        self._index_model()
+        self.policy_dt = cfg.sim.policy_dt
+        self.max_episode_steps = int(round(cfg.sim.episode_length_s / self.policy_dt))
+        self._resample_steps = max(1, int(round(cfg.commands.resample_interval_s / self.policy_dt)))
+        self._push_steps = max(1, int(round(cfg.domain_rand.push_interval_s / self.policy_dt)))
+        self.default_pose = np.array(cfg.robot.default_pose, np.float32)
+
+        max_latency = max(cfg.robot.latency_steps, cfg.domain_rand.latency_steps[1])
+        self.actuator = DelayedPDActuator(n, go1.TORQUE_LIMIT, max_latency)
+        self.rewards = RewardManager(cfg.rewards, self.policy_dt)
+        self.camera = DepthCamera(cfg.observations.depth)
+        self.waypoints = WaypointTracker(n, 8, cfg.commands.waypoint_radius)
+        self.on_episode_end: Callable[[list[EpisodeOutcome]], None] | None = None
+        self._floor_ref = self._fall_reference()
+        o = cfg.observations
+        self._noise = np.stack(
+            [obs_terms.proprio_noise_scale(o.noise_teacher, o),
+             obs_terms.proprio_noise_scale(o.noise_student, o)]
+        )  # fmt: skip
+        self._height_noise = np.array(
+            [o.noise_teacher.heightmap * o.noise_teacher.enabled,
+             o.noise_student.heightmap * o.noise_student.enabled], np.float32
+        )  # fmt: skip
+        self._depth_noise = (o.noise_teacher, o.noise_student)
+
+        self.task = np.zeros(n, np.int64)
+        self.level = np.zeros(n, np.int64)
+        self.group = np.zeros(n, np.int8)
+        self._alloc_buffers()
+        self.physics_blowups = 0  # count of episodes ended by non-finite / runaway physics
+
+    # ------------------------------------------------------------------ setup
+    def _index_model(self) -> None:
+        m, n = self.model, self.num_envs
+
+        def bid(name: str) -> int:
+            return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+
+        root = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"r{i}_root") for i in range(n)]
+        qadr = m.jnt_qposadr[root]
+        vadr = m.jnt_dofadr[root]
+        if not (np.all(np.diff(qadr) == go1.NQ) and np.all(np.diff(vadr) == go1.NV)):
+            raise RuntimeError("robot state is not laid out contiguously in the model")
+        self._q0, self._v0 = int(qadr[0]), int(vadr[0])
+        self.trunk_ids = np.array([bid(f"r{i}_trunk") for i in range(n)])
+        self.thigh_ids = np.array([[bid(f"r{i}_{leg}_thigh") for leg in go1.LEGS] for i in range(n)])
+        self.calf_ids = np.array([[bid(f"r{i}_{leg}_calf") for leg in go1.LEGS] for i in range(n)])
+        self.foot_ids = np.array([[bid(f"r{i}_{leg}_foot") for leg in go1.LEGS] for i in range(n)])
+        self.body_contact_ids = np.concatenate(
+            [self.trunk_ids[:, None], self.thigh_ids, self.calf_ids], axis=1
+        )  # [N, 9]: trunk, thighs, calves
+        robot_bodies = [np.arange(self.trunk_ids[i], self.trunk_ids[i] + 17) for i in range(n)]
+        self.robot_geoms = [np.flatnonzero(np.isin(m.geom_bodyid, b)) for b in robot_bodies]
+        self._base_friction = m.geom_friction[:, 0].copy()
+        self._base_mass = m.body_mass[self.trunk_ids].copy()
+        self._base_ipos = m.body_ipos[self.trunk_ids].copy()
+        self.robot_mass = np.full(n, go1.TOTAL_MASS, np.float32)
+
+    def _fall_reference(self) -> np.ndarray:
+        """Lowest walkable surface per (terrain, level) [9, 6], m (gap pits excluded)."""
+        ref = np.zeros((len(TERRAINS), NUM_LEVELS), np.float32)
+        g, ts = self.terrain.grid, self.terrain.tile_size
+        for t in range(len(TERRAINS)):
+            for lv in range(NUM_LEVELS):
+                x0, y0 = self.terrain.tile_origin(t, lv)
+                xs = np.linspace(x0 + 0.01, x0 + ts - 0.01, 200)
+                ys = np.linspace(y0 + 0.01, y0 + ts - 0.01, 200)
+                h = g.sample(*np.meshgrid(xs, ys, indexing="ij"))
+                low = float(h.min())
+                ref[t, lv] = low + self.cfg.terrain.floor_depth if t == GAP_ID else low
+        return ref
+
+    def _alloc_buffers(self) -> None:
+        n, H = self.num_envs, self.cfg.observations.history_length
+        d = self.cfg.observations.depth
+        z12 = lambda: np.zeros((n, 12), np.float32)  # noqa: E731
+        self.actions, self.last_actions, self.last_last_actions = z12(), z12(), z12()
+        self.torques, self.dof_acc, self._last_dof_vel = z12(), z12(), z12()
+        self.commands = np.zeros((n, 3), np.float32)
+        self.episode_step = np.zeros(n, np.int64)
+        self.spawn_xy = np.zeros((n, 2), np.float32)
+        self.commanded_distance = np.zeros(n, np.float32)
+        self.episode_returns = np.zeros((n, len(self.rewards.term_names)), np.float64)
+        self.foot_force = np.zeros((n, 4, 3), np.float32)
+        self.body_force = np.zeros((n, 9), np.float32)
+        self.history = np.zeros((n, H, obs_terms.PROPRIO_DIM), np.float32)
+        self.depth = np.zeros((n, d.height, d.width), np.float32)
+        self._blown = np.zeros(n, bool)
+
+    # ------------------------------------------------------------------ views
+    @property
+    def qpos(self) -> np.ndarray:
+        """[N, 19] view: base pos (3), base quat (4), joint pos (12)."""
+        return self.data.qpos[self._q0 : self._q0 + go1.NQ * self.num_envs].reshape(-1, go1.NQ)
+
+    @property
+    def qvel(self) -> np.ndarray:
+        """[N, 18] view: base lin vel world (3), base ang vel body (3), joint vel (12)."""
+        return self._dof_rows(self.data.qvel)
+
+    def _dof_rows(self, arr: np.ndarray) -> np.ndarray:
+        """[N, 18] view of a per-dof MjData array."""
+        return arr[self._v0 : self._v0 + go1.NV * self.num_envs].reshape(-1, go1.NV)
+
+    # ------------------------------------------------------------------ assignments
+    def assign(
+        self,
+        ids: np.ndarray,
+        task: np.ndarray,
+        level: np.ndarray,
+        group: np.ndarray,
+    ) -> None:
+        """Set what env slots ``ids`` run from their next reset on. Raises on bad values."""
+        ids, task, level, group = (np.atleast_1d(np.asarray(a)) for a in (ids, task, level, group))
+        if ids.size and (ids.min() < 0 or ids.max() >= self.num_envs):
+            raise ValueError(f"env ids must lie in 0..{self.num_envs - 1}, got {ids.tolist()}")
+        bad_task = task[(task < 0) | (task >= len(TERRAINS))]
+        if bad_task.size:
+            raise ValueError(f"unknown task id(s) {bad_task.tolist()}; known 0..{len(TERRAINS) - 1}")
+        bad_level = level[(level < 0) | (level >= NUM_LEVELS)]
+        if bad_level.size:
+            raise ValueError(f"level(s) {bad_level.tolist()} outside 0..{NUM_LEVELS - 1}")
+        bad_group = group[(group != 0) & (group != 1)]
+        if bad_group.size:
+            raise ValueError(f"group must be 0 (teacher) or 1 (student), got {bad_group.tolist()}")
+        self.task[ids], self.level[ids], self.group[ids] = task, level, group
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, ids: np.ndarray | None = None) -> obs_terms.Observations:
+        """Reset env slots (all by default) to their assignment; returns all observations."""
+        ids = np.arange(self.num_envs) if ids is None else np.asarray(ids, np.int64)
+        self._reset_ids(ids)
+        return self._observe(ids)
+
+    def _reset_ids(self, ids: np.ndarray) -> None:
+        if ids.size == 0:
+            return
+        k, rng, cfg = ids.size, self.rng, self.cfg
+        spawn = np.stack([self.terrain.spawn_point(t, lv) for t, lv in zip(self.task[ids], self.level[ids], strict=True)])
+        point = is_point_task(self.task[ids])
+        jitter = rng.uniform(-1, 1, (k, 2)) * np.where(point, 0.3, 0.5)[:, None]
+        yaw = np.where(point, rng.uniform(-0.1, 0.1, k), rng.uniform(-np.pi, np.pi, k))
+        q, v = self.qpos, self.qvel
+        q[ids, 0:2] = spawn[:, :2] + jitter
+        q[ids, 2] = spawn[:, 2] + cfg.robot.spawn_height
+        q[ids, 3:7] = yaw_quat(yaw)
+        q[ids, 7:] = self.default_pose
+        v[ids] = 0.0
+        self._dof_rows(self.data.qacc_warmstart)[ids] = 0.0  # NaN must not survive a reset
+        self._dof_rows(self.data.qacc)[ids] = 0.0
+        self.spawn_xy[ids] = q[ids, 0:2]
+        self._randomize(ids)
+        self.actuator.reset(ids, np.broadcast_to(self.default_pose, (k, 12)))
+        self.waypoints.reset(ids, [self.terrain.waypoints(t, lv) for t, lv in zip(self.task[ids], self.level[ids], strict=True)])
+        self.commands[ids] = sample_commands(self.task[ids], cfg.commands, rng)
+        for buf in (self.actions, self.last_actions, self.last_last_actions, self.torques,
+                    self.dof_acc, self._last_dof_vel, self.body_force):  # fmt: skip
+            buf[ids] = 0.0
+        self.foot_force[ids] = 0.0
+        self.episode_step[ids] = 0
+        self.commanded_distance[ids] = 0.0
+        self.episode_returns[ids] = 0.0
+        self._blown[ids] = False
+        self.history[ids] = 0.0
+
+    def _randomize(self, ids: np.ndarray) -> None:
+        """Per-env physical parameters: nominal, or sampled when domain randomisation is on."""
+        dr, rob, m, rng, k = self.cfg.domain_rand, self.cfg.robot, self.model, self.rng, ids.size
+        if not dr.enabled:
+            self.actuator.kp[ids] = rob.kp
+            self.actuator.kd[ids] = rob.kd
+            self.actuator.strength[ids] = 1.0
+            self.actuator.latency[ids] = rob.latency_steps
+            return
+        for i, f in zip(ids.tolist(), rng.uniform(*dr.friction, k), strict=True):
+            m.geom_friction[self.robot_geoms[i], 0] = f
+        added = rng.uniform(*dr.added_mass, k)
+        m.body_mass[self.trunk_ids[ids]] = self._base_mass[ids] + added
+        self.robot_mass[ids] = go1.TOTAL_MASS + added
+        m.body_ipos[self.trunk_ids[ids]] = self._base_ipos[ids] + rng.uniform(*dr.com_offset, (k, 3))
+        self.actuator.kp[ids] = rob.kp * rng.uniform(*dr.kp_scale, (k, 12))
+        self.actuator.kd[ids] = rob.kd * rng.uniform(*dr.kd_scale, (k, 12))
+        self.actuator.strength[ids] = rng.uniform(*dr.motor_strength, (k, 12))
+        self.actuator.latency[ids] = rng.integers(dr.latency_steps[0], dr.latency_steps[1] + 1, k)
+
+    # ------------------------------------------------------------------ step
+    def step(self, actions: np.ndarray) -> StepResult:
+        """Advance every env by one policy step with actions [N, 12] (offsets / action_scale)."""
+        actions = self._check_actions(actions)
+        n, cfg = self.num_envs, self.cfg
+        self.last_last_actions[:] = self.last_actions
+        self.last_actions[:] = self.actions
+        self.actions[:] = np.clip(actions, -ACTION_CLIP, ACTION_CLIP)
+        self.actuator.set_target(self.default_pose + self.actions * cfg.robot.action_scale)
+        self._simulate()
+
+        q, v = self.qpos, self.qvel
+        blown = ~(np.isfinite(q).all(1) & np.isfinite(v).all(1)) | (np.abs(v).max(1) > RUNAWAY_SPEED)
+        if blown.any():
+            self._blown |= blown
+            q[blown], v[blown] = 0.0, 0.0  # keep garbage out of the arithmetic below
+        rot = quat_to_rot(q[:, 3:7])
+        gravity = -rot[:, 2, :].astype(np.float32)
+        lin_vel = to_body(rot, v[:, 0:3]).astype(np.float32)
+        ang_vel = v[:, 3:6].astype(np.float32)
+        dof_vel = v[:, 6:].astype(np.float32)
+        self.dof_acc[:] = (dof_vel - self._last_dof_vel) / self.policy_dt
+        self._last_dof_vel[:] = dof_vel
+        self._read_contacts()
+        sx, sy = obs_terms.scan_points_world(q[:, 0:3], yaw_of(rot))
+        base_height = q[:, 2] - self.terrain.grid.sample(sx, sy).mean(1)
+        self.waypoints.update(q[:, 0:2])
+
+        terminated = self._terminations(q, gravity) | self._blown
+        self.episode_step += 1
+        timed_out = (self.episode_step >= self.max_episode_steps) & ~terminated
+        state = RewardState(
+            commands=self.commands, lin_vel=lin_vel, ang_vel=ang_vel,
+            lin_vel_world=v[:, 0:3].astype(np.float32), base_pos=q[:, 0:3].astype(np.float32),
+            waypoint=self.waypoints.target(), projected_gravity=gravity,
+            dof_pos=q[:, 7:].astype(np.float32), dof_vel=dof_vel, dof_acc=self.dof_acc,
+            torques=self.torques, actions=self.actions, last_actions=self.last_actions,
+            last_last_actions=self.last_last_actions, episode_step=self.episode_step - 1,
+            base_height=base_height.astype(np.float32), body_contact_force=self.body_force,
+            foot_force=self.foot_force, terminated=terminated, default_pose=self.default_pose,
+            joint_lower=go1.JOINT_LOWER, joint_upper=go1.JOINT_UPPER, hip_ids=go1.HIP_JOINT_IDS,
+        )  # fmt: skip
+        reward, terms = self.rewards.compute(state, self.task)
+        reward = np.where(self._blown, 0.0, reward).astype(np.float32)
+        for j, name in enumerate(self.rewards.term_names):
+            self.episode_returns[:, j] += terms[name]
+        self.commanded_distance += np.linalg.norm(self.commands[:, :2], axis=1) * self.policy_dt
+
+        done = np.flatnonzero(terminated | timed_out)
+        outcomes = self._outcomes(done, terminated, timed_out)
+        if outcomes and self.on_episode_end is not None:
+            self.on_episode_end(outcomes)
+        self._reset_ids(done)
+        self._resample_commands(done)
+        if cfg.domain_rand.enabled:
+            self._push(done)
+        obs = self._observe(done)
+        return StepResult(obs, reward, terminated, timed_out, outcomes, terms)
+
+    def _check_actions(self, actions: np.ndarray) -> np.ndarray:
+        a = np.asarray(actions, dtype=np.float32)
+        if a.shape != (self.num_envs, 12):
+            raise ValueError(f"actions must have shape ({self.num_envs}, 12), got {a.shape}")
+        bad = ~np.isfinite(a).all(1)
+        if bad.any():
+            raise ValueError(f"actions contain NaN or inf for env(s) {np.flatnonzero(bad).tolist()}")
+        return a
+
+    def _simulate(self) -> None:
+        m, d = self.model, self.data
+        q, v = self.qpos, self.qvel
+        ctrl = d.ctrl.reshape(self.num_envs, 12)
+        for _ in range(self.cfg.sim.decimation):
+            self.torques[:] = self.actuator.torques(q[:, 7:], v[:, 6:])
+            ctrl[:] = self.torques
+            mujoco.mj_step(m, d)
+        mujoco.mj_rnePostConstraint(m, d)  # fills cfrc_ext (contact wrenches per body)
+
+    def _read_contacts(self) -> None:
+        f = self.data.cfrc_ext
+        self.foot_force[:] = f[self.foot_ids, 3:6]
+        self.body_force[:] = np.linalg.norm(f[self.body_contact_ids, 3:6], axis=2)
+        bad = ~np.isfinite(self.foot_force).all((1, 2)) | ~np.isfinite(self.body_force).all(1)
+        self.foot_force[bad], self.body_force[bad] = 0.0, 0.0
+
+    def _terminations(self, q: np.ndarray, gravity: np.ndarray) -> np.ndarray:
+        t = self.cfg.termination
+        contact = (self.body_force[:, :5] > t.contact_force).any(1)  # trunk or a thigh
+        tilt = gravity[:, 2] > -np.cos(np.deg2rad(t.max_tilt_deg))
+        fall = q[:, 2] < self._floor_ref[self.task, self.level] - t.fall_depth
+        return contact | tilt | fall
+
+    def _outcomes(self, done: np.ndarray, terminated: np.ndarray, timed_out: np.ndarray) -> list[EpisodeOutcome]:
+        if done.size == 0:
+            return []
+        q = self.qpos
+        dist = np.linalg.norm(q[done, 0:2] - self.spawn_xy[done], axis=1)
+        dist = np.where(self._blown[done], 0.0, dist)
+        goal = self.waypoints.goal_reached[done] & is_point_task(self.task[done])
+        success, failure = classify_episode(
+            dist, self.commanded_distance[done], goal, self._blown[done], self.terrain.tile_size
+        )
+        self.physics_blowups += int(self._blown[done].sum())
+        names = self.rewards.term_names
+        out = []
+        for j, i in enumerate(done.tolist()):
+            out.append(EpisodeOutcome(
+                slot=i, task=int(self.task[i]), level=int(self.level[i]), group=int(self.group[i]),
+                success=bool(success[j]), failure=bool(failure[j]),
+                terminated=bool(terminated[i]), timed_out=bool(timed_out[i]),
+                blew_up=bool(self._blown[i]), distance=float(dist[j]),
+                commanded_distance=float(self.commanded_distance[i]),
+                length=int(self.episode_step[i]),
+                returns={name: float(self.episode_returns[i, k]) for k, name in enumerate(names)},
+            ))  # fmt: skip
+        return out
+
+    def _resample_commands(self, done: np.ndarray) -> None:
+        due = np.flatnonzero((self.episode_step % self._resample_steps == 0) & (self.episode_step > 0))
+        if due.size:
+            self.commands[due] = sample_commands(self.task[due], self.cfg.commands, self.rng)
+
+    def _push(self, done: np.ndarray) -> None:
+        due = np.flatnonzero((self.episode_step % self._push_steps == 0) & (self.episode_step > 0))
+        if due.size:
+            pv = self.cfg.domain_rand.push_velocity
+            self.qvel[due, 0:2] += self.rng.uniform(-pv, pv, (due.size, 2))
+
+    # ------------------------------------------------------------------ observations
+    def _observe(self, reset_ids: np.ndarray) -> obs_terms.Observations:
+        cfg, o = self.cfg, self.cfg.observations
+        q, v = self.qpos, self.qvel
+        rot = quat_to_rot(q[:, 3:7])
+        gravity = -rot[:, 2, :]
+        p = obs_terms.proprio(
+            self.commands, v[:, 3:6], gravity, q[:, 7:] - self.default_pose, v[:, 6:],
+            self.actions, o,
+        )  # fmt: skip
+        grp = self.group.astype(np.int64)
+        if self._noise.any():
+            p += self.rng.uniform(-1, 1, p.shape).astype(np.float32) * self._noise[grp]
+        self.history[:, :-1] = self.history[:, 1:]
+        self.history[:, -1] = p
+        if reset_ids.size:
+            self.history[reset_ids] = p[reset_ids, None, :]
+        sx, sy = obs_terms.scan_points_world(q[:, 0:3], yaw_of(rot))
+        hm = obs_terms.heightmap(q[:, 2], self.terrain.grid.sample(sx, sy), o)
+        if self._height_noise.any():
+            hm += (self.rng.uniform(-1, 1, hm.shape) * self._height_noise[grp][:, None]
+                   * o.heightmap_scale).astype(np.float32)  # fmt: skip
+        self._update_depth(q, rot, reset_ids)
+        lin_vel = to_body(rot, v[:, 0:3])
+        e = obs_terms.privileged(
+            lin_vel, self.foot_force, self.torques, self.dof_acc, self.robot_mass,
+            self.actuator.kp, self.actuator.kd,
+        )  # fmt: skip
+        return obs_terms.Observations(
+            proprio=p, proprio_history=self.history.copy(), depth=self.depth.copy(),
+            heightmap=hm, task_id=self.task.copy(), privileged=e, group=self.group.copy(),
+        )  # fmt: skip
+
+    def _update_depth(self, q: np.ndarray, rot: np.ndarray, reset_ids: np.ndarray) -> None:
+        interval = self.cfg.observations.depth.update_interval
+        due = (self.group == STUDENT) & (self.episode_step % interval == 0)
+        due[reset_ids] = self.group[reset_ids] == STUDENT
+        ids = np.flatnonzero(due)
+        self.depth[reset_ids] = 0.0
+        if ids.size == 0:
+            return
+        origin, crot = self.camera.pose(q[ids, 0:3], rot[ids])
+        depth = self.camera.render(self.terrain.grid, origin, crot)
+        noise = self._depth_noise[STUDENT]
+        if noise.enabled:
+            depth = self.camera.add_noise(depth, noise, self.rng)
+        self.depth[ids] = self.camera.normalize(depth)

@@ -1,0 +1,62 @@
+"""PD actuator with latency, command sampling and waypoint tracking."""
+
+import numpy as np
+
+from common.config import TERRAINS, CommandConfig
+from services.actor.sim.actuator import DelayedPDActuator
+from services.actor.sim.commands import WaypointTracker, sample_commands
+
+LIMIT = np.array([23.7, 23.7, 35.55] * 4, np.float32)
+
+
+def make_pd(latency: list[int]) -> DelayedPDActuator:
+    pd = DelayedPDActuator(len(latency), LIMIT, max_latency=max(latency))
+    pd.kp[:], pd.kd[:], pd.latency[:] = 28.0, 0.65, latency
+    return pd
+
+
+def test_pd_law_and_clipping() -> None:
+    pd = make_pd([0])
+    q, qd = np.zeros((1, 12), np.float32), np.full((1, 12), 2.0, np.float32)
+    pd.set_target(np.full((1, 12), 0.1, np.float32))
+    np.testing.assert_allclose(pd.torques(q, qd), 28.0 * 0.1 - 0.65 * 2.0, rtol=1e-6)
+    pd.set_target(np.full((1, 12), 5.0, np.float32))
+    np.testing.assert_allclose(pd.torques(q, qd)[0], LIMIT)  # 140 N*m clipped to the motor limit
+    pd.strength[:] = 0.5
+    pd.set_target(np.full((1, 12), 0.1, np.float32))
+    np.testing.assert_allclose(pd.torques(q, qd), 0.5 * (2.8 - 1.3), rtol=1e-6)
+
+
+def test_latency_delays_targets_by_k_physics_steps() -> None:
+    pd = make_pd([0, 3])
+    q = qd = np.zeros((2, 12), np.float32)
+    pd.reset(np.array([0, 1]), np.zeros((2, 12), np.float32))
+    pd.set_target(np.full((2, 12), 0.5, np.float32))
+    seen = [pd.torques(q, qd)[:, 0].copy() for _ in range(5)]
+    np.testing.assert_allclose([s[0] for s in seen], [14.0] * 5)
+    np.testing.assert_allclose([s[1] for s in seen], [0, 0, 0, 14.0, 14.0])
+
+
+def test_commands_per_task() -> None:
+    cfg, rng = CommandConfig(), np.random.default_rng(0)
+    ids = np.array([TERRAINS.index(t) for t in ["flat", "gap", "climb_up", "ascend"] * 500])
+    cmd = sample_commands(ids, cfg, rng)
+    point = np.isin(ids, [TERRAINS.index(t) for t in ("gap", "climb_up")])
+    assert np.all(cmd[point, 1:] == 0) and np.all((cmd[point, 0] >= 0) & (cmd[point, 0] <= 1))
+    vel = cmd[~point]
+    assert vel[:, 0].min() < -0.9 and vel[:, 0].max() > 0.9
+    assert np.abs(vel[:, 1]).max() <= 0.5 and np.abs(vel[:, 1]).max() > 0.45
+    assert np.abs(vel[:, 2]).max() <= 0.8 and np.abs(vel[:, 2]).max() > 0.75
+
+
+def test_waypoints_advance_and_goal() -> None:
+    wp = WaypointTracker(2, 4, radius=0.2)
+    wp.reset(np.array([0, 1]), [np.array([[1.0, 0, 0], [2.0, 0, 0]]), np.array([[5.0, 0, 0]])])
+    wp.update(np.array([[0.0, 0.0], [0.0, 0.0]]))
+    np.testing.assert_array_equal(wp.target()[:, 0], [1.0, 5.0])
+    wp.update(np.array([[0.9, 0.05], [0.0, 0.0]]))
+    np.testing.assert_array_equal(wp.target()[:, 0], [2.0, 5.0])
+    assert not wp.goal_reached.any()
+    wp.update(np.array([[1.95, 0.0], [4.9, 0.0]]))
+    np.testing.assert_array_equal(wp.goal_reached, [True, True])
+    np.testing.assert_array_equal(wp.target()[:, 0], [2.0, 5.0])  # stays on the final goal

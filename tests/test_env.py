@@ -1,0 +1,254 @@
+"""Batched Go1 env: standing, episodes, assignments, observations, bad input, seeds."""
+
+import numpy as np
+import pytest
+
+from common.config import STUDENT, TEACHER, TERRAINS, make_config
+from services.actor.sim.env import Go1VecEnv, classify_episode
+from services.actor.sim.observations import HEIGHT_SCAN_POINTS
+
+FLAT, ASCEND, GAP = TERRAINS.index("flat"), TERRAINS.index("ascend"), TERRAINS.index("gap")
+
+
+def make_env(n: int = 4, seed: int = 0, **env_overrides) -> Go1VecEnv:
+    cfg = make_config({"env": env_overrides})
+    return Go1VecEnv(cfg.env, seed=seed, num_envs=n)
+
+
+def assign_all(env: Go1VecEnv, task: int, level: int = 0, group: int = TEACHER) -> None:
+    n = env.num_envs
+    env.assign(np.arange(n), np.full(n, task), np.full(n, level), np.full(n, group))
+
+
+def zeros(env: Go1VecEnv) -> np.ndarray:
+    return np.zeros((env.num_envs, 12), np.float32)
+
+
+@pytest.fixture(scope="module")
+def flat_env() -> Go1VecEnv:
+    return make_env(4)
+
+
+def test_stands_two_seconds_under_pd(flat_env: Go1VecEnv) -> None:
+    assign_all(flat_env, FLAT)
+    flat_env.reset()
+    for _ in range(100):  # 100 policy steps = 2 s
+        res = flat_env.step(zeros(flat_env))
+        assert not res.terminated.any() and not res.timed_out.any()
+    q = flat_env.qpos
+    assert np.all(q[:, 2] > 0.22), q[:, 2]
+    assert np.all(res.obs.proprio[:, 8] < -0.98)  # projected gravity z: upright
+    assert np.all(np.linalg.norm(flat_env.qvel[:, 0:3], axis=1) < 0.05)
+
+
+def test_observation_shapes_and_groups() -> None:
+    env = make_env(4)
+    env.assign(np.arange(4), np.array([FLAT, ASCEND, GAP, FLAT]), np.array([0, 2, 3, 5]),
+               np.array([TEACHER, STUDENT, TEACHER, STUDENT]))  # fmt: skip
+    obs = env.reset()
+    assert obs.proprio.shape == (4, 45) and obs.proprio.dtype == np.float32
+    assert obs.proprio_history.shape == (4, 10, 45) and obs.proprio_history.dtype == np.float32
+    assert obs.depth.shape == (4, 48, 64) and obs.depth.dtype == np.float32
+    assert obs.heightmap.shape == (4, 187) and obs.heightmap.dtype == np.float32
+    assert obs.privileged.shape == (4, 56) and obs.privileged.dtype == np.float32
+    np.testing.assert_array_equal(obs.task_id, [FLAT, ASCEND, GAP, FLAT])
+    np.testing.assert_array_equal(obs.group, [TEACHER, STUDENT, TEACHER, STUDENT])
+    assert not obs.depth[[0, 2]].any(), "teacher envs get no depth"
+    assert obs.depth[1].std() > 0 and obs.depth[3].std() > 0
+    np.testing.assert_array_equal(obs.proprio_history[:, -1], obs.proprio)
+    res = env.step(zeros(env))
+    np.testing.assert_array_equal(res.obs.proprio_history[:, -2], obs.proprio)
+    # privileged: robot mass column and nominal gains
+    e = res.obs.privileged
+    np.testing.assert_allclose(e[:, 31], 12.74, rtol=0.01)
+    np.testing.assert_allclose(e[:, 32:44], 28.0)
+    np.testing.assert_allclose(e[:, 44:56], 0.65)
+    np.testing.assert_allclose(e[:, 19:31], env.dof_acc)
+
+
+def test_reset_to_given_assignment() -> None:
+    env = make_env(2)
+    env.assign(np.arange(2), np.array([GAP, ASCEND]), np.array([4, 1]), np.array([STUDENT, TEACHER]))
+    env.reset()
+    for i, (task, level) in enumerate([(GAP, 4), (ASCEND, 1)]):
+        spawn = env.terrain.spawn_point(task, level)
+        assert np.linalg.norm(env.qpos[i, 0:2] - spawn[:2]) < 0.75
+        assert env.qpos[i, 2] == pytest.approx(spawn[2] + env.cfg.robot.spawn_height)
+        assert env.commands[i, 0] >= -1.0
+    assert env.commands[0, 1] == 0 and env.commands[0, 2] == 0 and env.commands[0, 0] >= 0
+    np.testing.assert_array_equal(env.waypoints.target()[0], env.terrain.waypoints(GAP, 4)[0])
+
+
+def test_timeout_is_not_a_termination() -> None:
+    env = make_env(2, sim={"episode_length_s": 0.2})  # 10 policy steps
+    assign_all(env, FLAT)
+    env.reset()
+    for step in range(10):
+        res = env.step(zeros(env))
+    assert res.timed_out.all() and not res.terminated.any()
+    assert len(res.outcomes) == 2 and all(o.timed_out and not o.terminated for o in res.outcomes)
+    assert all(o.length == 10 for o in res.outcomes)
+    assert env.episode_step.max() == 0, "finished envs were reset"
+
+
+def test_upside_down_robot_terminates() -> None:
+    env = make_env(2)
+    assign_all(env, FLAT)
+    env.reset()
+    env.qpos[0, 3:7] = (0.0, 1.0, 0.0, 0.0)  # rolled over by 180 degrees
+    res = env.step(zeros(env))
+    assert res.terminated[0] and not res.timed_out[0]
+    assert not res.terminated[1]
+    (out,) = res.outcomes
+    assert out.slot == 0 and out.terminated and not out.timed_out and not out.success
+    assert "termination" in out.returns and out.returns["termination"] < 0
+
+
+def test_success_failure_rule() -> None:
+    d = np.array([5.0, 3.0, 1.0, 1.0, 0.5, 6.0])
+    cmd = np.array([20.0, 4.0, 4.0, 1.0, 0.0, 20.0])
+    goal = np.array([False, False, False, False, True, False])
+    blown = np.array([False, False, False, False, False, True])
+    success, failure = classify_episode(d, cmd, goal, blown, tile_size=8.0)
+    np.testing.assert_array_equal(success, [True, False, False, False, True, False])
+    np.testing.assert_array_equal(failure, [False, False, True, False, False, True])
+
+
+def test_outcome_of_a_walked_episode() -> None:
+    env = make_env(1, sim={"episode_length_s": 0.1})
+    assign_all(env, FLAT)
+    env.reset()
+    env.commands[:] = (1.0, 0.0, 0.0)
+    for _ in range(4):
+        env.step(zeros(env))
+    env.spawn_xy[0] = env.qpos[0, 0:2] - (4.5, 0.0)  # pretend it travelled 4.5 m
+    (out,) = env.step(zeros(env)).outcomes
+    assert out.success and not out.failure and out.distance == pytest.approx(4.5, abs=0.05)
+    assert out.commanded_distance == pytest.approx(0.1, abs=1e-3)
+    assert out.task == FLAT and out.level == 0 and out.slot == 0
+
+
+def test_physics_blowup_ends_only_that_env() -> None:
+    env = make_env(3)
+    assign_all(env, FLAT)
+    env.reset()
+    env.step(zeros(env))
+    env.qvel[1, 2] = np.nan
+    res = env.step(zeros(env))
+    assert res.terminated[1] and not res.terminated[[0, 2]].any()
+    (out,) = res.outcomes
+    assert out.slot == 1 and out.blew_up and out.failure and not out.success
+    assert env.physics_blowups == 1
+    assert np.isfinite(res.reward).all()
+    for value in res.obs.as_dict().values():
+        assert np.isfinite(value).all()
+    for _ in range(20):  # the reset robot and its neighbours keep running
+        res = env.step(zeros(env))
+        assert not res.terminated.any()
+
+
+@pytest.mark.parametrize(
+    ("actions", "message"),
+    [
+        (np.zeros((3, 12)), "shape"),
+        (np.zeros((4, 11)), "shape"),
+        (np.full((4, 12), np.nan), "NaN or inf"),
+        (np.full((4, 12), np.inf), "NaN or inf"),
+    ],
+)
+def test_bad_actions_raise(flat_env: Go1VecEnv, actions: np.ndarray, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        flat_env.step(actions)
+
+
+@pytest.mark.parametrize(
+    ("task", "level", "group", "message"),
+    [(9, 0, 0, "unknown task"), (-1, 0, 0, "unknown task"), (0, 6, 0, "outside 0..5"),
+     (0, -1, 0, "outside 0..5"), (0, 0, 2, "group")],
+)  # fmt: skip
+def test_bad_assignments_raise(flat_env: Go1VecEnv, task: int, level: int, group: int, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        flat_env.assign(np.array([0]), np.array([task]), np.array([level]), np.array([group]))
+
+
+def test_seeds_reproduce() -> None:
+    def run(seed: int) -> np.ndarray:
+        env = make_env(3, seed=seed, domain_rand={"enabled": True})
+        env.assign(np.arange(3), np.array([FLAT, ASCEND, GAP]), np.array([1, 3, 2]),
+                   np.array([TEACHER, STUDENT, TEACHER]))  # fmt: skip
+        env.reset()
+        rng = np.random.default_rng(7)
+        for _ in range(15):
+            obs = env.step(rng.normal(0, 0.3, (3, 12)).astype(np.float32)).obs
+        return np.concatenate([obs.proprio.ravel(), obs.privileged.ravel(), obs.depth.ravel()])
+
+    a, b, c = run(1), run(1), run(2)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+def test_domain_randomization_switch() -> None:
+    off = make_env(8)
+    assign_all(off, FLAT)
+    off.reset()
+    assert np.all(off.actuator.kp == 28.0) and np.all(off.robot_mass == off.robot_mass[0])
+    on = make_env(8, domain_rand={"enabled": True})
+    assign_all(on, FLAT)
+    on.reset()
+    assert on.actuator.kp.std() > 0 and on.robot_mass.std() > 0
+    assert on.actuator.latency.max() <= 4
+    obs = on.step(zeros(on)).obs
+    np.testing.assert_allclose(obs.privileged[:, 31], on.robot_mass, rtol=1e-6)
+    np.testing.assert_allclose(obs.privileged[:, 32:44], on.actuator.kp, rtol=1e-6)
+
+
+def test_physics_dt_and_decimation_configurable() -> None:
+    env = make_env(1, sim={"dt": 0.004, "decimation": 5})
+    assert env.model.opt.timestep == pytest.approx(0.004)
+    assert env.policy_dt == pytest.approx(0.02)
+    assign_all(env, FLAT)
+    env.reset()
+    t0 = env.data.time
+    env.step(zeros(env))
+    assert env.data.time - t0 == pytest.approx(0.02)
+
+
+def test_heightmap_scan_on_a_known_step() -> None:
+    env = make_env(1)
+    assign_all(env, ASCEND, level=5)
+    env.reset()
+    grid = env.terrain.grid
+    x0, y = env.terrain.spawn_point(ASCEND, 5)[:2]
+    xs = x0 + (np.arange(0, 150) + 0.5) * grid.cell  # 3 m profile along +x at the centre line
+    profile = grid.sample(xs, np.full_like(xs, y))
+    first = np.flatnonzero(profile > profile[0] + 0.01)[0]
+    riser = xs[first] - grid.cell / 2
+    assert profile[first] - profile[0] == pytest.approx(env.terrain.parameter(ASCEND, 5), abs=1e-4)
+    base_x = riser - 0.35  # the riser lies midway between scan rows at 0.3 and 0.4 m
+    for yaw in (0.0, np.pi / 2):
+        env.qpos[0, 0:3] = (base_x, y, profile[0] + 0.6)
+        env.qpos[0, 3:7] = (np.cos(yaw / 2), 0, 0, np.sin(yaw / 2))
+        obs = env._observe(np.array([], np.int64))
+        px, py = HEIGHT_SCAN_POINTS[:, 0], HEIGHT_SCAN_POINTS[:, 1]
+        dx = np.cos(yaw) * px - np.sin(yaw) * py  # world x offset of each scan point
+        h = np.interp(base_x + dx, xs, profile)  # profile is constant away from risers
+        expect = np.clip(env.qpos[0, 2] - 0.5 - h, -1, 1) * 5.0
+        np.testing.assert_allclose(obs.heightmap[0], expect, atol=1e-4)
+        sees_step = obs.heightmap[0] < obs.heightmap[0].max() - 0.1
+        if yaw == 0.0:
+            np.testing.assert_array_equal(sees_step, px > 0.35)
+        else:  # facing +y, the step is on the robot's right (negative scan y)
+            np.testing.assert_array_equal(sees_step, py < -0.35)
+
+
+def test_depth_held_between_updates() -> None:
+    env = make_env(1, observations={"depth": {"update_interval": 5}})
+    assign_all(env, ASCEND, level=5, group=STUDENT)
+    env.reset()
+    images = []
+    for _ in range(10):
+        env.qpos[0, 0] += 0.05  # move the robot so the view changes every step
+        images.append(env.step(zeros(env)).obs.depth[0].copy())
+    changed = [not np.array_equal(images[i], images[i - 1]) for i in range(1, 10)]
+    # episode_step after step k is k+1; updates happen when it is a multiple of 5
+    assert changed == [False, False, False, True, False, False, False, False, True]
