@@ -118,7 +118,12 @@ class TerrainConfig(_Model):
     slope_deg: Range = (0.0, 30.0)
 
     _ranges = field_validator(
-        "step_height", "gap_width", "obstacle_height", "rough_frequency", "rough_height", "slope_deg"
+        "step_height",
+        "gap_width",
+        "obstacle_height",
+        "rough_frequency",
+        "rough_height",
+        "slope_deg",
     )(_check_range)
 
     @model_validator(mode="after")

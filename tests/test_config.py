@@ -41,7 +41,10 @@ def test_yaml_overrides_only_what_it_names(tmp_path: Path) -> None:
         ("env:\n  sim:\n    dtt: 0.1\n", "env.sim.dtt"),
         ("env:\n  terrain:\n    gap_width: [0.5, 0.1]\n", "env.terrain.gap_width"),
         ("env:\n  robot:\n    default_pose: [0, 1]\n", "env.robot.default_pose"),
-        ("env:\n  rewards:\n    weights:\n      bogus: [1, 1, 1, 1, 1, 1]\n", "env.rewards.weights"),
+        (
+            "env:\n  rewards:\n    weights:\n      bogus: [1, 1, 1, 1, 1, 1]\n",
+            "env.rewards.weights",
+        ),
         ("env:\n  observations:\n    depth:\n      near: 3.0\n", "env.observations.depth"),
         ("student_fraction: 1.5\n", "student_fraction"),
     ],

@@ -68,7 +68,9 @@ def test_observation_shapes_and_groups() -> None:
 
 def test_reset_to_given_assignment() -> None:
     env = make_env(2)
-    env.assign(np.arange(2), np.array([GAP, ASCEND]), np.array([4, 1]), np.array([STUDENT, TEACHER]))
+    env.assign(
+        np.arange(2), np.array([GAP, ASCEND]), np.array([4, 1]), np.array([STUDENT, TEACHER])
+    )
     env.reset()
     for i, (task, level) in enumerate([(GAP, 4), (ASCEND, 1)]):
         spawn = env.terrain.spawn_point(task, level)
@@ -83,7 +85,7 @@ def test_timeout_is_not_a_termination() -> None:
     env = make_env(2, sim={"episode_length_s": 0.2})  # 10 policy steps
     assign_all(env, FLAT)
     env.reset()
-    for step in range(10):
+    for _ in range(10):
         res = env.step(zeros(env))
     assert res.timed_out.all() and not res.terminated.any()
     assert len(res.outcomes) == 2 and all(o.timed_out and not o.terminated for o in res.outcomes)
@@ -166,7 +168,9 @@ def test_bad_actions_raise(flat_env: Go1VecEnv, actions: np.ndarray, message: st
     [(9, 0, 0, "unknown task"), (-1, 0, 0, "unknown task"), (0, 6, 0, "outside 0..5"),
      (0, -1, 0, "outside 0..5"), (0, 0, 2, "group")],
 )  # fmt: skip
-def test_bad_assignments_raise(flat_env: Go1VecEnv, task: int, level: int, group: int, message: str) -> None:
+def test_bad_assignments_raise(
+    flat_env: Go1VecEnv, task: int, level: int, group: int, message: str
+) -> None:
     with pytest.raises(ValueError, match=message):
         flat_env.assign(np.array([0]), np.array([task]), np.array([level]), np.array([group]))
 

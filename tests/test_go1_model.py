@@ -24,7 +24,8 @@ def test_total_mass_within_one_percent(model: mujoco.MjModel) -> None:
 
 
 @pytest.mark.parametrize(
-    ("suffix", "mass"), [("trunk", 5.204), ("FR_hip", 0.68), ("RL_thigh", 1.009), ("FL_calf", 0.195862)]
+    ("suffix", "mass"),
+    [("trunk", 5.204), ("FR_hip", 0.68), ("RL_thigh", 1.009), ("FL_calf", 0.195862)],
 )
 def test_body_masses(model: mujoco.MjModel, suffix: str, mass: float) -> None:
     assert model.body_mass[_body(model, f"r0_{suffix}")] == pytest.approx(mass)

@@ -6,6 +6,6 @@ services:
     build:
       context: ../..
       dockerfile: deploy/compose/Dockerfile
-    command: ["python", "-m", "services.actor.sim.demo", "--envs", "64", "--steps", "250", "--out", "/out"]
+    command: ["python", "-m", "services.actor.sim.demo", "--envs", "64", "--steps", "1100", "--out", "/out"]
     volumes:
       - ./out:/out

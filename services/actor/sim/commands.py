@@ -20,7 +20,9 @@ def is_point_task(task_ids: np.ndarray) -> np.ndarray:
     return np.isin(task_ids, _POINT_IDS) | (task_ids >= len(TRAIN_TASKS))
 
 
-def sample_commands(task_ids: np.ndarray, cfg: CommandConfig, rng: np.random.Generator) -> np.ndarray:
+def sample_commands(
+    task_ids: np.ndarray, cfg: CommandConfig, rng: np.random.Generator
+) -> np.ndarray:
     """Commands [N, 3] = (v_x m/s, v_y m/s, w_z rad/s) for envs of the given tasks."""
     n = task_ids.shape[0]
     cmd = np.empty((n, 3), np.float32)

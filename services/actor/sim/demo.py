@@ -27,7 +27,7 @@ def spread_assignments(
     task = np.arange(num_envs) % len(TRAIN_TASKS)
     level = rng.integers(0, NUM_LEVELS, num_envs)
     group = np.full(num_envs, TEACHER, np.int8)
-    group[: int(round(student_fraction * num_envs))] = STUDENT
+    group[: round(student_fraction * num_envs)] = STUDENT
     return task, level, group
 
 
@@ -45,7 +45,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, help="YAML run config (overrides the defaults)")
     parser.add_argument("--envs", type=int, default=64)
-    parser.add_argument("--steps", type=int, default=250, help="policy steps (50 Hz)")
+    parser.add_argument("--steps", type=int, default=1100, help="policy steps (50 Hz)")
     parser.add_argument("--out", type=Path, default=Path("out"))
     args = parser.parse_args()
     cfg = load_config(args.config) if args.config else RunConfig()

@@ -97,9 +97,9 @@ class Go1VecEnv:
         self.data = mujoco.MjData(self.model)
         self._index_model()
         self.policy_dt = cfg.sim.policy_dt
-        self.max_episode_steps = int(round(cfg.sim.episode_length_s / self.policy_dt))
-        self._resample_steps = max(1, int(round(cfg.commands.resample_interval_s / self.policy_dt)))
-        self._push_steps = max(1, int(round(cfg.domain_rand.push_interval_s / self.policy_dt)))
+        self.max_episode_steps = round(cfg.sim.episode_length_s / self.policy_dt)
+        self._resample_steps = max(1, round(cfg.commands.resample_interval_s / self.policy_dt))
+        self._push_steps = max(1, round(cfg.domain_rand.push_interval_s / self.policy_dt))
         self.default_pose = np.array(cfg.robot.default_pose, np.float32)
 
         max_latency = max(cfg.robot.latency_steps, cfg.domain_rand.latency_steps[1])
@@ -140,7 +140,9 @@ class Go1VecEnv:
             raise RuntimeError("robot state is not laid out contiguously in the model")
         self._q0, self._v0 = int(qadr[0]), int(vadr[0])
         self.trunk_ids = np.array([bid(f"r{i}_trunk") for i in range(n)])
-        self.thigh_ids = np.array([[bid(f"r{i}_{leg}_thigh") for leg in go1.LEGS] for i in range(n)])
+        self.thigh_ids = np.array(
+            [[bid(f"r{i}_{leg}_thigh") for leg in go1.LEGS] for i in range(n)]
+        )
         self.calf_ids = np.array([[bid(f"r{i}_{leg}_calf") for leg in go1.LEGS] for i in range(n)])
         self.foot_ids = np.array([[bid(f"r{i}_{leg}_foot") for leg in go1.LEGS] for i in range(n)])
         self.body_contact_ids = np.concatenate(
@@ -213,7 +215,9 @@ class Go1VecEnv:
             raise ValueError(f"env ids must lie in 0..{self.num_envs - 1}, got {ids.tolist()}")
         bad_task = task[(task < 0) | (task >= len(TERRAINS))]
         if bad_task.size:
-            raise ValueError(f"unknown task id(s) {bad_task.tolist()}; known 0..{len(TERRAINS) - 1}")
+            raise ValueError(
+                f"unknown task id(s) {bad_task.tolist()}; known 0..{len(TERRAINS) - 1}"
+            )
         bad_level = level[(level < 0) | (level >= NUM_LEVELS)]
         if bad_level.size:
             raise ValueError(f"level(s) {bad_level.tolist()} outside 0..{NUM_LEVELS - 1}")
@@ -233,7 +237,12 @@ class Go1VecEnv:
         if ids.size == 0:
             return
         k, rng, cfg = ids.size, self.rng, self.cfg
-        spawn = np.stack([self.terrain.spawn_point(t, lv) for t, lv in zip(self.task[ids], self.level[ids], strict=True)])
+        spawn = np.stack(
+            [
+                self.terrain.spawn_point(t, lv)
+                for t, lv in zip(self.task[ids], self.level[ids], strict=True)
+            ]
+        )
         point = is_point_task(self.task[ids])
         jitter = rng.uniform(-1, 1, (k, 2)) * np.where(point, 0.3, 0.5)[:, None]
         yaw = np.where(point, rng.uniform(-0.1, 0.1, k), rng.uniform(-np.pi, np.pi, k))
@@ -248,7 +257,13 @@ class Go1VecEnv:
         self.spawn_xy[ids] = q[ids, 0:2]
         self._randomize(ids)
         self.actuator.reset(ids, np.broadcast_to(self.default_pose, (k, 12)))
-        self.waypoints.reset(ids, [self.terrain.waypoints(t, lv) for t, lv in zip(self.task[ids], self.level[ids], strict=True)])
+        self.waypoints.reset(
+            ids,
+            [
+                self.terrain.waypoints(t, lv)
+                for t, lv in zip(self.task[ids], self.level[ids], strict=True)
+            ],
+        )
         self.commands[ids] = sample_commands(self.task[ids], cfg.commands, rng)
         for buf in (self.actions, self.last_actions, self.last_last_actions, self.torques,
                     self.dof_acc, self._last_dof_vel, self.body_force):  # fmt: skip
@@ -274,7 +289,9 @@ class Go1VecEnv:
         added = rng.uniform(*dr.added_mass, k)
         m.body_mass[self.trunk_ids[ids]] = self._base_mass[ids] + added
         self.robot_mass[ids] = go1.TOTAL_MASS + added
-        m.body_ipos[self.trunk_ids[ids]] = self._base_ipos[ids] + rng.uniform(*dr.com_offset, (k, 3))
+        m.body_ipos[self.trunk_ids[ids]] = self._base_ipos[ids] + rng.uniform(
+            *dr.com_offset, (k, 3)
+        )
         self.actuator.kp[ids] = rob.kp * rng.uniform(*dr.kp_scale, (k, 12))
         self.actuator.kd[ids] = rob.kd * rng.uniform(*dr.kd_scale, (k, 12))
         self.actuator.strength[ids] = rng.uniform(*dr.motor_strength, (k, 12))
@@ -284,7 +301,7 @@ class Go1VecEnv:
     def step(self, actions: np.ndarray) -> StepResult:
         """Advance every env by one policy step with actions [N, 12] (offsets / action_scale)."""
         actions = self._check_actions(actions)
-        n, cfg = self.num_envs, self.cfg
+        cfg = self.cfg
         self.last_last_actions[:] = self.last_actions
         self.last_actions[:] = self.actions
         self.actions[:] = np.clip(actions, -ACTION_CLIP, ACTION_CLIP)
@@ -292,7 +309,9 @@ class Go1VecEnv:
         self._simulate()
 
         q, v = self.qpos, self.qvel
-        blown = ~(np.isfinite(q).all(1) & np.isfinite(v).all(1)) | (np.abs(v).max(1) > RUNAWAY_SPEED)
+        blown = ~(np.isfinite(q).all(1) & np.isfinite(v).all(1)) | (
+            np.abs(v).max(1) > RUNAWAY_SPEED
+        )
         if blown.any():
             self._blown |= blown
             q[blown], v[blown] = 0.0, 0.0  # keep garbage out of the arithmetic below
@@ -345,7 +364,9 @@ class Go1VecEnv:
             raise ValueError(f"actions must have shape ({self.num_envs}, 12), got {a.shape}")
         bad = ~np.isfinite(a).all(1)
         if bad.any():
-            raise ValueError(f"actions contain NaN or inf for env(s) {np.flatnonzero(bad).tolist()}")
+            raise ValueError(
+                f"actions contain NaN or inf for env(s) {np.flatnonzero(bad).tolist()}"
+            )
         return a
 
     def _simulate(self) -> None:
@@ -372,7 +393,9 @@ class Go1VecEnv:
         fall = q[:, 2] < self._floor_ref[self.task, self.level] - t.fall_depth
         return contact | tilt | fall
 
-    def _outcomes(self, done: np.ndarray, terminated: np.ndarray, timed_out: np.ndarray) -> list[EpisodeOutcome]:
+    def _outcomes(
+        self, done: np.ndarray, terminated: np.ndarray, timed_out: np.ndarray
+    ) -> list[EpisodeOutcome]:
         if done.size == 0:
             return []
         q = self.qpos
@@ -398,7 +421,9 @@ class Go1VecEnv:
         return out
 
     def _resample_commands(self, done: np.ndarray) -> None:
-        due = np.flatnonzero((self.episode_step % self._resample_steps == 0) & (self.episode_step > 0))
+        due = np.flatnonzero(
+            (self.episode_step % self._resample_steps == 0) & (self.episode_step > 0)
+        )
         if due.size:
             self.commands[due] = sample_commands(self.task[due], self.cfg.commands, self.rng)
 
@@ -410,7 +435,7 @@ class Go1VecEnv:
 
     # ------------------------------------------------------------------ observations
     def _observe(self, reset_ids: np.ndarray) -> obs_terms.Observations:
-        cfg, o = self.cfg, self.cfg.observations
+        o = self.cfg.observations
         q, v = self.qpos, self.qvel
         rot = quat_to_rot(q[:, 3:7])
         gravity = -rot[:, 2, :]

@@ -24,8 +24,12 @@ HIP_JOINT_IDS = np.array([0, 3, 6, 9])
 
 _HIP_POS = {"FR": (0.1881, -0.04675), "FL": (0.1881, 0.04675),
             "RR": (-0.1881, -0.04675), "RL": (-0.1881, 0.04675)}  # fmt: skip
-_HIP_QUAT = {"FR": "0.507341 0.514169 0.495027 0.482891", "FL": "0.482891 0.495027 0.514169 0.507341",
-             "RR": "0.495027 0.482891 0.507341 0.514169", "RL": "0.514169 0.507341 0.482891 0.495027"}  # fmt: skip
+_HIP_QUAT = {
+    "FR": "0.507341 0.514169 0.495027 0.482891",
+    "FL": "0.482891 0.495027 0.514169 0.507341",
+    "RR": "0.495027 0.482891 0.507341 0.514169",
+    "RL": "0.514169 0.507341 0.482891 0.495027",
+}
 _THIGH_QUAT_R = "0.65243 -0.0272313 0.0775126 0.753383"
 _THIGH_QUAT_L = "0.753383 0.0775126 -0.0272313 0.65243"
 
@@ -63,7 +67,8 @@ def _leg_xml(p: str, leg: str) -> str:
             <geom class="col" type="capsule" size="0.01" fromto="0 0 0 0.02 0 -0.13"/>
             <geom class="col" type="capsule" size="0.01" fromto="0.02 0 -0.13 0 0 -0.2"/>
             <body name="{p}{leg}_foot" pos="0 0 -{CALF_LENGTH}">
-              <geom name="{p}{leg}_foot" class="col" type="sphere" size="{FOOT_RADIUS}" friction="0.8 0.02 0.01"/>
+              <geom name="{p}{leg}_foot" class="col" type="sphere" size="{FOOT_RADIUS}"
+                    friction="0.8 0.02 0.01"/>
             </body>
           </body>
         </body>

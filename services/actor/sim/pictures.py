@@ -46,7 +46,7 @@ def terrain_image(grid: HeightGrid, downsample: int = 4) -> Image.Image:
 def label_rows(img: Image.Image, grid: HeightGrid, tile_size: float, downsample: int) -> None:
     """Write each terrain's name at the left of its row."""
     draw = ImageDraw.Draw(img)
-    x0, _, y0, y1 = grid.extent
+    _, _, y0, _ = grid.extent
     px_per_m = 1.0 / (grid.cell * downsample)
     for row, name in enumerate(TERRAINS):
         y_world = (row + 0.5) * tile_size
@@ -57,7 +57,9 @@ def label_rows(img: Image.Image, grid: HeightGrid, tile_size: float, downsample:
 def depth_image(depth: np.ndarray, scale: int = 6) -> Image.Image:
     """Normalised depth [H, W] in [-0.5, 0.5] as an RGB image, near = bright."""
     rgb = colorize(-depth, -0.5, 0.5)
-    return Image.fromarray(rgb).resize((depth.shape[1] * scale, depth.shape[0] * scale), Image.NEAREST)
+    return Image.fromarray(rgb).resize(
+        (depth.shape[1] * scale, depth.shape[0] * scale), Image.NEAREST
+    )
 
 
 def write_pictures(out: Path, cfg: RunConfig | None = None) -> list[Path]:
@@ -72,7 +74,9 @@ def write_pictures(out: Path, cfg: RunConfig | None = None) -> list[Path]:
     label_rows(img, env.terrain.grid, env.terrain.tile_size, ds)
     terrain_path = out / "terrain_map.png"
     img.save(terrain_path)
-    env.assign(np.array([0]), np.array([TERRAINS.index("ascend")]), np.array([3]), np.array([STUDENT]))
+    env.assign(
+        np.array([0]), np.array([TERRAINS.index("ascend")]), np.array([3]), np.array([STUDENT])
+    )
     env.reset()
     # face the stairs: the first riser is 1 m ahead along +x of the platform centre
     env.qpos[0, 3:7] = (1.0, 0.0, 0.0, 0.0)

@@ -1,0 +1,288 @@
+"""Terrain map: curriculum parameters measured from the height grid, and agreement of the
+grid with the MuJoCo collision geometry (vertical rays)."""
+
+from __future__ import annotations
+
+import math
+from itertools import pairwise
+
+import mujoco
+import numpy as np
+import pytest
+
+from common.config import NUM_LEVELS, TERRAINS, TerrainConfig
+from services.actor.sim.go1 import scene_xml
+from services.actor.sim.terrain import TerrainMap, build_terrain_map
+
+CFG = TerrainConfig()
+CELL = CFG.horizontal_scale
+TID = {name: i for i, name in enumerate(TERRAINS)}
+LEVELS = range(NUM_LEVELS)
+OBSTACLES_X = (3.0, 5.0, 7.0)  # platform 2 m + 1 m, then every 2 m while < 7.5 m
+PAPER = {
+    "ascend": (0.02, 0.22),
+    "descend": (0.02, 0.22),
+    "gap": (0.05, 0.50),
+    "climb_up": (0.05, 0.50),
+    "climb_down": (0.05, 0.50),
+    "rough": (0.12, 0.58),
+    "slope_up": (0.0, 30.0),
+    "slope_down": (0.0, 30.0),
+}
+
+
+@pytest.fixture(scope="module")
+def tm() -> TerrainMap:
+    return build_terrain_map(CFG, seed=0)
+
+
+@pytest.fixture(scope="module")
+def model(tm: TerrainMap) -> mujoco.MjModel:
+    return mujoco.MjModel.from_xml_string(scene_xml(tm.geoms_xml, 0, extra_assets=tm.assets_xml))
+
+
+def tile(tm: TerrainMap, name: str, level: int) -> np.ndarray:
+    """Grid heights of one tile [n, n] (x, y)."""
+    ox, oy = tm.tile_origin(TID[name], level)
+    x0, _, y0, _ = tm.grid.extent
+    i, j = round((ox - x0) / CELL), round((oy - y0) / CELL)
+    n = round(tm.tile_size / CELL)
+    return tm.grid.heights[i : i + n, j : j + n]
+
+
+def runs(profile: np.ndarray, tol: float = 1e-6) -> list[tuple[int, int, float]]:
+    """Constant stretches of a 1-D profile: (start, stop, height)."""
+    cuts = np.flatnonzero(np.abs(np.diff(profile)) > tol) + 1
+    edges = np.concatenate(([0], cuts, [len(profile)]))
+    return [(int(a), int(b), float(profile[a])) for a, b in pairwise(edges)]
+
+
+def centreline(tm: TerrainMap, name: str, level: int) -> np.ndarray:
+    """Heights along +x through the middle of the tile [n]."""
+    t = tile(tm, name, level)
+    return t[:, t.shape[1] // 2]
+
+
+def test_parameters_are_linear_over_the_paper_ranges(tm: TerrainMap) -> None:
+    for name, (lo, hi) in PAPER.items():
+        for lv in LEVELS:
+            want = lo + (hi - lo) * lv / (NUM_LEVELS - 1)
+            tol = CELL / 2 + 1e-9 if name == "gap" else 1e-9
+            assert abs(tm.parameter(TID[name], lv) - want) <= tol, (name, lv)
+    assert all(tm.parameter(TID["flat"], lv) == 0.0 for lv in LEVELS)
+    assert tm.parameter(TID["gap"], 5) == pytest.approx(0.50)
+
+
+def test_grid_covers_map_and_flat_border(tm: TerrainMap) -> None:
+    x0, x1, y0, y1 = tm.grid.extent
+    w, d = NUM_LEVELS * tm.tile_size, len(TERRAINS) * tm.tile_size
+    assert (x0, y0) == pytest.approx((-3.0, -3.0))
+    assert (x1, y1) == pytest.approx((w + 3.0, d + 3.0))
+    assert tm.grid.heights.dtype == np.float32
+    b = round(3.0 / CELL)
+    h = tm.grid.heights
+    for strip in (h[:b], h[-b:], h[:, :b], h[:, -b:]):
+        assert np.all(strip == 0.0)
+    assert np.all(tile(tm, "flat", 3) == 0.0)
+
+
+@pytest.mark.parametrize("name", ["ascend", "descend"])
+def test_stairs_step_height_and_tread(tm: TerrainMap, name: str) -> None:
+    sign = 1.0 if name == "ascend" else -1.0
+    for lv in LEVELS:
+        step = tm.parameter(TID[name], lv)
+        t = tile(tm, name, lv)
+        n = t.shape[0]
+        for profile in (t[n // 2 :, n // 2], t[: n // 2, n // 2][::-1], t[n // 2, n // 2 :]):
+            r = runs(profile)
+            assert (r[0][1] - r[0][0]) * CELL == pytest.approx(CFG.platform_size / 2, abs=0.01)
+            heights = np.array([h for _, _, h in r])
+            np.testing.assert_allclose(np.diff(heights), sign * step, atol=1e-3)
+            treads = np.array([(b - a) * CELL for a, b, _ in r[1:]])
+            np.testing.assert_allclose(treads, CFG.step_width, atol=0.01)
+        # square rings: the ring height along the diagonal matches the axis
+        diag = np.array([t[n // 2 + k, n // 2 + k] for k in range(n // 2)])
+        np.testing.assert_allclose(diag, t[n // 2 :, n // 2], atol=1e-6)
+
+
+def test_gap_width_and_depth(tm: TerrainMap) -> None:
+    for lv in LEVELS:
+        width = tm.parameter(TID["gap"], lv)
+        nominal = PAPER["gap"][0] + (PAPER["gap"][1] - PAPER["gap"][0]) * lv / (NUM_LEVELS - 1)
+        t = tile(tm, "gap", lv)
+        assert np.all(t == t[:, :1]), "pits span the whole tile width"
+        pits = [(a, b) for a, b, h in runs(t[:, 0]) if h < 0]
+        assert len(pits) == len(OBSTACLES_X)
+        for (a, b), xc in zip(pits, OBSTACLES_X, strict=True):
+            assert (b - a) * CELL == pytest.approx(width, abs=1e-6)
+            assert abs((b - a) * CELL - nominal) <= 0.01 + 1e-9
+            assert 0.5 * (a + b) * CELL == pytest.approx(xc, abs=CELL)
+            assert t[a, 0] == pytest.approx(-CFG.floor_depth, abs=1e-6)
+            assert t[a - 1, 0] == 0.0 and t[b, 0] == 0.0
+
+
+@pytest.mark.parametrize("name", ["climb_up", "climb_down"])
+def test_climb_riser_heights(tm: TerrainMap, name: str) -> None:
+    sign = 1.0 if name == "climb_up" else -1.0
+    for lv in LEVELS:
+        h = tm.parameter(TID[name], lv)
+        t = tile(tm, name, lv)
+        assert np.all(t == t[:, :1])
+        r = runs(t[:, 0])
+        np.testing.assert_allclose(np.diff([z for _, _, z in r]), sign * h, atol=1e-3)
+        risers = [a * CELL for a, _, _ in r[1:]]
+        np.testing.assert_allclose(risers, OBSTACLES_X, atol=CELL)
+        assert r[-1][2] == pytest.approx(0.0 if name == "climb_down" else 3 * h, abs=1e-6)
+
+
+@pytest.mark.parametrize("name", ["slope_up", "slope_down"])
+def test_slope_incline(tm: TerrainMap, name: str) -> None:
+    for lv in LEVELS:
+        deg = tm.parameter(TID[name], lv)
+        t = tile(tm, name, lv).astype(np.float64)
+        assert np.allclose(t, t[:, :1], atol=1e-6)
+        p = t[:, 0]
+        platform = p[: round(CFG.platform_size / CELL)]
+        assert np.ptp(platform) == 0.0
+        if deg == 0.0:
+            assert np.ptp(p) == 0.0
+            continue
+        d = np.diff(p)
+        ramp = np.flatnonzero((np.abs(d[1:]) > 1e-6) & (np.abs(d[:-1]) > 1e-6)) + 1
+        assert len(ramp) * CELL > 4.0, "the ramp covers most of the course"
+        x = (ramp + 0.5) * CELL
+        slope = np.polyfit(x, p[ramp], 1)[0]
+        measured = math.degrees(math.atan(abs(slope)))
+        assert measured == pytest.approx(deg, abs=0.5)
+        assert (slope > 0) == (name == "slope_up")
+
+
+def test_rough_height_and_flat_platform(tm: TerrainMap) -> None:
+    n_plat = round(CFG.platform_size / CELL)
+    for lv in LEVELS:
+        t = tile(tm, "rough", lv)
+        n = t.shape[0]
+        height = tm.parameter(TID["rough"], lv)
+        assert np.ptp(t) == pytest.approx(height, rel=0.05, abs=0.01)
+        platform = t[:n_plat, (n - n_plat) // 2 : (n + n_plat) // 2]
+        assert np.abs(platform).max() < 1e-5
+        gx, gy = np.gradient(t.astype(np.float64), CELL)
+        assert np.hypot(gx, gy).max() < 1.0, "smooth noise, no spikes"
+    assert not np.allclose(tile(tm, "rough", 0), tile(tm, "rough", 5) * 0.12 / 0.58)
+
+
+def test_vertical_rays_hit_the_grid_height(tm: TerrainMap, model: mujoco.MjModel) -> None:
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    rng = np.random.default_rng(7)
+    pts = []
+    for t in range(len(TERRAINS)):
+        for lv in LEVELS:
+            ox, oy = tm.tile_origin(t, lv)
+            pts.append(rng.uniform((ox, oy), (ox + tm.tile_size, oy + tm.tile_size), (60, 2)))
+    x0, x1, y0, y1 = tm.grid.extent
+    pts.append(rng.uniform((x0, y0), (x1, y1), (300, 2)))
+    pts = np.concatenate(pts)
+    down = np.array([0.0, 0.0, -1.0])
+    geom = np.zeros(1, np.int32)
+    hit = np.array(
+        [10.0 - mujoco.mj_ray(model, data, np.array([x, y, 10.0]), down, None, 1, -1, geom)
+         for x, y in pts]
+    )  # fmt: skip
+    want = tm.grid.sample(pts[:, 0], pts[:, 1])
+    assert np.all(hit < 10.5), "every ray hits terrain"
+    err = np.abs(hit - want)
+    assert err.max() <= 0.01, pts[np.argmax(err)]
+
+
+def _geoms_per_tile(tm: TerrainMap, model: mujoco.MjModel) -> np.ndarray:
+    """Number of geoms whose centre lies in each tile [num_terrains, num_levels]."""
+    counts = np.zeros((len(TERRAINS), NUM_LEVELS), dtype=int)
+    for x, y, _ in model.geom_pos:
+        col, row = int(x // tm.tile_size), int(y // tm.tile_size)
+        if 0 <= x and 0 <= y and col < NUM_LEVELS and row < len(TERRAINS):
+            counts[row, col] += 1
+    return counts
+
+
+def test_geometry_is_compact(tm: TerrainMap, model: mujoco.MjModel) -> None:
+    counts = _geoms_per_tile(tm, model)
+    rings = math.ceil((tm.tile_size - CFG.platform_size) / 2 / CFG.step_width)
+    k = len(OBSTACLES_X)
+    assert np.all(counts[TID["flat"]] == 1)
+    assert np.all(counts[TID["ascend"]] <= 4 * rings + 1)
+    assert np.all(counts[TID["descend"]] <= 4 * rings + 1)
+    assert np.all(counts[TID["gap"]] == 2 * k + 1)
+    assert np.all(counts[TID["climb_up"]] == k + 1)
+    assert np.all(counts[TID["climb_down"]] == k + 1)
+    assert np.all(counts[TID["rough"]] == 1)
+    assert np.all(counts[TID["slope_up"]] <= 3)
+    assert np.all(counts[TID["slope_down"]] <= 3)
+    assert model.ngeom == counts.sum() + 4  # plus the border frame
+    assert model.nhfield == NUM_LEVELS
+    types = model.geom_type
+    assert np.sum(types == mujoco.mjtGeom.mjGEOM_HFIELD) == NUM_LEVELS
+    assert np.all((model.geom_contype == 0) & (model.geom_conaffinity == 1))
+
+
+def test_spawn_point_is_on_the_platform(tm: TerrainMap) -> None:
+    for t, name in enumerate(TERRAINS):
+        for lv in LEVELS:
+            sp = tm.spawn_point(t, lv)
+            ox, oy = tm.tile_origin(t, lv)
+            lx, ly = sp[0] - ox, sp[1] - oy
+            centred = name in ("flat", "ascend", "descend")
+            assert lx == pytest.approx(tm.tile_size / 2 if centred else CFG.platform_size / 2)
+            assert ly == pytest.approx(tm.tile_size / 2)
+            r = np.linspace(-0.95, 0.95, 11)
+            xs, ys = np.meshgrid(sp[0] + r, sp[1] + r)
+            around = tm.grid.sample(xs, ys)
+            assert np.abs(around - sp[2]).max() < 1e-5, (name, lv)
+
+
+def test_waypoints_follow_the_course(tm: TerrainMap) -> None:
+    goal_x = tm.tile_size - 0.5
+    for t, name in enumerate(TERRAINS):
+        for lv in LEVELS:
+            wp = tm.waypoints(t, lv)
+            ox, oy = tm.tile_origin(t, lv)
+            assert wp.ndim == 2 and wp.shape[1] == 3
+            assert wp[-1, 0] - ox == pytest.approx(goal_x)
+            np.testing.assert_allclose(wp[:, 1], oy + tm.tile_size / 2)
+            np.testing.assert_allclose(wp[:, 2], tm.grid.sample(wp[:, 0], wp[:, 1]), atol=1e-6)
+            if name not in ("gap", "climb_up", "climb_down"):
+                assert len(wp) == 1
+                continue
+            assert len(wp) == len(OBSTACLES_X)
+            xs = np.concatenate(([tm.spawn_point(t, lv)[0]], wp[:, 0])) - ox
+            assert np.all(np.diff(xs) > 0)
+            profile = centreline(tm, name, lv)
+            for a, b, obstacle in zip(xs[:-1], xs[1:], OBSTACLES_X, strict=True):
+                assert a < obstacle < b
+                seg = profile[round(a / CELL) : round(b / CELL)]
+                assert len(runs(seg)) >= 2, "an obstacle between consecutive points"
+
+
+@pytest.mark.parametrize(
+    ("terrain", "level", "match"),
+    [(-1, 0, "terrain"), (len(TERRAINS), 0, "terrain"), (0, -1, "level"),
+     (0, NUM_LEVELS, "level"), (1.5, 0, "terrain"), (0, 2.0, "level")],
+)  # fmt: skip
+def test_invalid_ids_and_levels_raise(tm: TerrainMap, terrain, level, match: str) -> None:
+    for method in (tm.tile_origin, tm.spawn_point, tm.waypoints, tm.parameter):
+        with pytest.raises(ValueError, match=match):
+            method(terrain, level)
+
+
+def test_invalid_seed_raises() -> None:
+    with pytest.raises(ValueError, match="seed"):
+        build_terrain_map(CFG, seed=-1)
+
+
+def test_deterministic_for_a_seed(tm: TerrainMap) -> None:
+    again = build_terrain_map(CFG, seed=0)
+    np.testing.assert_array_equal(again.grid.heights, tm.grid.heights)
+    assert again.geoms_xml == tm.geoms_xml and again.assets_xml == tm.assets_xml
+    other = build_terrain_map(CFG, seed=1)
+    assert not np.array_equal(tile(other, "rough", 2), tile(tm, "rough", 2))
+    np.testing.assert_array_equal(tile(other, "ascend", 2), tile(tm, "ascend", 2))
