@@ -11,6 +11,7 @@ terminations -> episode outcomes -> reset of finished envs -> observations.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -27,9 +28,15 @@ from services.actor.sim.math_utils import quat_to_rot, to_body, yaw_of, yaw_quat
 from services.actor.sim.rewards import RewardManager, RewardState
 from services.actor.sim.terrain import build_terrain_map
 
+_log = logging.getLogger(__name__)
 ACTION_CLIP = 100.0
 RUNAWAY_SPEED = 1e3  # |qvel| above this counts as a physics blow-up
 GAP_ID = TERRAINS.index("gap")
+
+
+def _mujoco_warning(message: str) -> None:
+    """MuJoCo's warnings (e.g. an unstable robot) go to logging, not to a log file."""
+    _log.warning("mujoco: %s", message.strip())
 
 
 @dataclass
@@ -92,6 +99,8 @@ class Go1VecEnv:
             ls_iterations=cfg.sim.solver_ls_iterations,
             extra_assets=self.terrain.assets_xml,
         )
+        if mujoco.get_mju_user_warning() is None:
+            mujoco.set_mju_user_warning(_mujoco_warning)
         self.model = mujoco.MjModel.from_xml_string(xml)
         self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
         self.data = mujoco.MjData(self.model)
