@@ -256,3 +256,20 @@ def test_depth_held_between_updates() -> None:
     changed = [not np.array_equal(images[i], images[i - 1]) for i in range(1, 10)]
     # episode_step after step k is k+1; updates happen when it is a multiple of 5
     assert changed == [False, False, False, True, False, False, False, False, True]
+
+
+def test_observation_noise_per_group() -> None:
+    def first_obs(noisy_students: bool):
+        noise = {"enabled": noisy_students}
+        env = make_env(2, seed=3, observations={"noise_student": noise})
+        env.assign(np.arange(2), np.full(2, FLAT), np.zeros(2), np.array([TEACHER, STUDENT]))
+        return env.reset()
+
+    clean, noisy = first_obs(False), first_obs(True)
+    np.testing.assert_array_equal(clean.proprio[0], noisy.proprio[0])
+    np.testing.assert_array_equal(clean.heightmap[0], noisy.heightmap[0])
+    diff = noisy.proprio[1] - clean.proprio[1]
+    assert np.all(diff[:3] == 0), "commands carry no noise"
+    assert np.abs(diff[3:6]).max() <= 0.2 * 0.25 + 1e-6 and np.abs(diff[3:6]).max() > 0
+    assert np.abs(diff[21:33]).max() <= 1.5 * 0.05 + 1e-6 and np.abs(diff[21:33]).max() > 0
+    assert not np.array_equal(clean.heightmap[1], noisy.heightmap[1])

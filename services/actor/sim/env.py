@@ -361,9 +361,9 @@ class Go1VecEnv:
         if outcomes and self.on_episode_end is not None:
             self.on_episode_end(outcomes)
         self._reset_ids(done)
-        self._resample_commands(done)
+        self._resample_commands()
         if cfg.domain_rand.enabled:
-            self._push(done)
+            self._push()
         obs = self._observe(done)
         return StepResult(obs, reward, terminated, timed_out, outcomes, terms)
 
@@ -429,14 +429,14 @@ class Go1VecEnv:
             ))  # fmt: skip
         return out
 
-    def _resample_commands(self, done: np.ndarray) -> None:
+    def _resample_commands(self) -> None:
         due = np.flatnonzero(
             (self.episode_step % self._resample_steps == 0) & (self.episode_step > 0)
         )
         if due.size:
             self.commands[due] = sample_commands(self.task[due], self.cfg.commands, self.rng)
 
-    def _push(self, done: np.ndarray) -> None:
+    def _push(self) -> None:
         due = np.flatnonzero((self.episode_step % self._push_steps == 0) & (self.episode_step > 0))
         if due.size:
             pv = self.cfg.domain_rand.push_velocity
