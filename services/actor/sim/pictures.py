@@ -55,8 +55,9 @@ def label_rows(img: Image.Image, grid: HeightGrid, tile_size: float, downsample:
 
 
 def depth_image(depth: np.ndarray, scale: int = 6) -> Image.Image:
-    """Normalised depth [H, W] in [-0.5, 0.5] as an RGB image, near = bright."""
-    rgb = colorize(-depth, -0.5, 0.5)
+    """Normalised depth [H, W] as an RGB image, near = bright, the colour ramp stretched over
+    the image's own depth range so that steps and risers stand out."""
+    rgb = colorize(-depth, float(-depth.max()), float(-depth.min()))
     return Image.fromarray(rgb).resize(
         (depth.shape[1] * scale, depth.shape[0] * scale), Image.NEAREST
     )
@@ -74,11 +75,11 @@ def write_pictures(out: Path, cfg: RunConfig | None = None) -> list[Path]:
     label_rows(img, env.terrain.grid, env.terrain.tile_size, ds)
     terrain_path = out / "terrain_map.png"
     img.save(terrain_path)
-    env.assign(
-        np.array([0]), np.array([TERRAINS.index("ascend")]), np.array([3]), np.array([STUDENT])
-    )
+    ascend = TERRAINS.index("ascend")
+    env.assign(np.array([0]), np.array([ascend]), np.array([5]), np.array([STUDENT]))
     env.reset()
-    # face the stairs: the first riser is 1 m ahead along +x of the platform centre
+    # face the stairs 0.7 m before the first riser (1 m from the platform centre along +x)
+    env.qpos[0, 0:2] = env.terrain.spawn_point(ascend, 5)[:2] + (0.3, 0.0)
     env.qpos[0, 3:7] = (1.0, 0.0, 0.0, 0.0)
     obs = env.step(np.zeros((1, 12), np.float32)).obs
     for _ in range(cfg.env.observations.depth.update_interval):

@@ -1,0 +1,21 @@
+"""The pictures a person checks the terrains and the camera with."""
+
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from services.actor.sim.pictures import write_pictures
+
+
+def test_writes_terrain_map_and_stairs_depth(tmp_path: Path) -> None:
+    terrain_png, depth_png = write_pictures(tmp_path)
+    terrain = np.asarray(Image.open(terrain_png))
+    # 9 terrain rows x 6 levels of 8 m tiles plus a 3 m border, 2 cm cells, 4 cells per pixel
+    assert terrain.shape == ((9 * 8 + 6) * 50 // 4, (6 * 8 + 6) * 50 // 4, 3)
+    assert terrain.std() > 10
+    depth = np.asarray(Image.open(depth_png))
+    assert depth.shape == (48 * 6, 64 * 6, 3)
+    rows = depth[:, depth.shape[1] // 2].astype(float).mean(axis=1)
+    # floor, riser, tread: the depth along the centre column is not monotonic
+    assert np.ptp(rows) > 100 and (np.diff(rows[::6]) > 0).any() and (np.diff(rows[::6]) < 0).any()
