@@ -79,7 +79,7 @@ def write_pictures(out: Path, cfg: RunConfig | None = None) -> list[Path]:
     env.assign(np.array([0]), np.array([ascend]), np.array([5]), np.array([STUDENT]))
     env.reset()
     # face the stairs 0.7 m before the first riser (1 m from the platform centre along +x)
-    env.qpos[0, 0:2] = env.terrain.spawn_point(ascend, 5)[:2] + (0.3, 0.0)
+    env.qpos[0, 0:2] = env.terrain.spawn_point(ascend, 5)[:2] + np.array([0.3, 0.0])
     env.qpos[0, 3:7] = (1.0, 0.0, 0.0, 0.0)
     obs = env.step(np.zeros((1, 12), np.float32)).obs
     for _ in range(cfg.env.observations.depth.update_interval):
