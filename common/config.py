@@ -239,6 +239,13 @@ class DomainRandConfig(_Model):
         "friction", "added_mass", "com_offset", "kp_scale", "kd_scale", "motor_strength"
     )(_check_range)
 
+    @field_validator("latency_steps")
+    @classmethod
+    def _latency(cls, v: tuple[int, int]) -> tuple[int, int]:
+        if not 0 <= v[0] <= v[1] <= 20:
+            raise ValueError(f"latency_steps needs 0 <= low <= high <= 20, got {v}")
+        return v
+
 
 class EnvConfig(_Model):
     num_envs: int = Field(64, ge=1, le=4096)

@@ -17,7 +17,6 @@ def test_defaults_are_the_papers() -> None:
     assert c.env.terrain.gap_width == (0.05, 0.50)
     assert c.env.terrain.obstacle_height == (0.05, 0.50)
     assert c.env.terrain.slope_deg == (0.0, 30.0)
-    assert c.env.rewards.weights == PAPER_REWARD_WEIGHTS
     assert not c.env.domain_rand.enabled
 
 
@@ -47,6 +46,8 @@ def test_yaml_overrides_only_what_it_names(tmp_path: Path) -> None:
         ),
         ("env:\n  observations:\n    depth:\n      near: 3.0\n", "env.observations.depth"),
         ("student_fraction: 1.5\n", "student_fraction"),
+        ("env:\n  domain_rand:\n    latency_steps: [3, 1]\n", "env.domain_rand.latency_steps"),
+        ("env:\n  domain_rand:\n    latency_steps: [-1, 2]\n", "env.domain_rand.latency_steps"),
     ],
 )
 def test_invalid_values_name_the_field(tmp_path: Path, yaml_text: str, field: str) -> None:

@@ -131,22 +131,64 @@ def test_outcome_of_a_walked_episode() -> None:
 
 
 def test_physics_blowup_ends_only_that_env() -> None:
-    env = make_env(3)
+    def run(inject: bool) -> tuple[Go1VecEnv, list]:
+        env = make_env(3)
+        assign_all(env, FLAT)
+        env.reset()
+        env.step(zeros(env))
+        if inject:
+            env.qvel[1, 2] = np.nan
+        results = [env.step(zeros(env)) for _ in range(20)]
+        return env, results
+
+    clean_env, clean = run(False)
+    env, res = run(True)
+    assert res[0].terminated[1] and not res[0].terminated[[0, 2]].any()
+    (out,) = res[0].outcomes
+    assert out.slot == 1 and out.blew_up and out.failure and not out.success
+    assert env.physics_blowups == 1
+    assert all(np.isfinite(v).all() for v in out.returns.values())
+    for r in res:
+        assert np.isfinite(r.reward).all()
+        assert all(np.isfinite(t).all() for t in r.reward_terms.values())
+        assert all(np.isfinite(v).all() for v in r.obs.as_dict().values())
+    assert not any(r.terminated.any() for r in res[1:]), "the reset robot runs on"
+    # the neighbours never notice: same states as in a run without the blow-up
+    np.testing.assert_allclose(env.qpos[[0, 2]], clean_env.qpos[[0, 2]], atol=1e-9)
+    np.testing.assert_allclose(res[0].obs.proprio[[0, 2]], clean[0].obs.proprio[[0, 2]], atol=1e-9)
+
+
+def test_assignment_applies_from_the_next_episode() -> None:
+    env = make_env(1, sim={"episode_length_s": 0.2})
     assign_all(env, FLAT)
     env.reset()
     env.step(zeros(env))
-    env.qvel[1, 2] = np.nan
-    res = env.step(zeros(env))
-    assert res.terminated[1] and not res.terminated[[0, 2]].any()
-    (out,) = res.outcomes
-    assert out.slot == 1 and out.blew_up and out.failure and not out.success
-    assert env.physics_blowups == 1
-    assert np.isfinite(res.reward).all()
-    for value in res.obs.as_dict().values():
-        assert np.isfinite(value).all()
-    for _ in range(20):  # the reset robot and its neighbours keep running
+    env.assign(np.array([0]), GAP, 5, STUDENT)
+    for _ in range(8):
         res = env.step(zeros(env))
-        assert not res.terminated.any()
+        assert res.obs.task_id[0] == FLAT and res.obs.group[0] == TEACHER
+    res = env.step(zeros(env))  # timeout: the finished episode is reported as it ran
+    (out,) = res.outcomes
+    assert (out.task, out.level, out.group) == (FLAT, 0, TEACHER)
+    assert res.obs.task_id[0] == GAP and res.obs.group[0] == STUDENT and env.level[0] == 5
+    spawn = env.terrain.spawn_point(GAP, 5)
+    assert np.linalg.norm(env.qpos[0, 0:2] - spawn[:2]) < 0.75
+
+
+def test_commanded_distance_follows_the_heading() -> None:
+    env = make_env(1, sim={"episode_length_s": 0.4})  # 20 policy steps
+    assign_all(env, FLAT)
+    env.reset()
+    env.commands[:] = (0.5, 0.0, 0.0)
+    env.qpos[0, 3:7] = (1.0, 0.0, 0.0, 0.0)  # facing +x
+    for k in range(20):
+        if k == 10:  # turn the robot by 90 degrees: the rest of the command points along +y
+            env.qpos[0, 3:7] = (np.cos(np.pi / 4) * np.array([1, 0, 0, 0])
+                                + np.sin(np.pi / 4) * np.array([0, 0, 0, 1]))  # fmt: skip
+        res = env.step(zeros(env))
+    (out,) = res.outcomes
+    leg = 0.5 * 10 * env.policy_dt  # 0.1 m per half
+    assert out.commanded_distance == pytest.approx(np.hypot(leg, leg), rel=0.05)
 
 
 @pytest.mark.parametrize(
@@ -154,6 +196,7 @@ def test_physics_blowup_ends_only_that_env() -> None:
     [
         (np.zeros((3, 12)), "shape"),
         (np.zeros((4, 11)), "shape"),
+        (np.zeros(48), "shape"),
         (np.full((4, 12), np.nan), "NaN or inf"),
         (np.full((4, 12), np.inf), "NaN or inf"),
     ],
@@ -161,6 +204,15 @@ def test_physics_blowup_ends_only_that_env() -> None:
 def test_bad_actions_raise(flat_env: Go1VecEnv, actions: np.ndarray, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         flat_env.step(actions)
+
+
+def test_bad_assignment_lengths_and_values_raise(flat_env: Go1VecEnv) -> None:
+    with pytest.raises(ValueError, match="2 values for 3 env ids"):
+        flat_env.assign(np.arange(3), np.array([0, 1]), 0, 0)
+    with pytest.raises(ValueError, match="whole numbers"):
+        flat_env.assign(np.array([0]), 0, 2.7, 0)
+    with pytest.raises(ValueError, match="env ids"):
+        flat_env.assign(np.array([7]), 0, 0, 0)
 
 
 @pytest.mark.parametrize(
@@ -273,3 +325,21 @@ def test_observation_noise_per_group() -> None:
     assert np.abs(diff[3:6]).max() <= 0.2 * 0.25 + 1e-6 and np.abs(diff[3:6]).max() > 0
     assert np.abs(diff[21:33]).max() <= 1.5 * 0.05 + 1e-6 and np.abs(diff[21:33]).max() > 0
     assert not np.array_equal(clean.heightmap[1], noisy.heightmap[1])
+
+
+def test_contact_friction_is_the_robot_geoms() -> None:
+    env = make_env(4, domain_rand={"enabled": True})
+    assign_all(env, FLAT)
+    env.reset()
+    for _ in range(5):
+        env.step(zeros(env))
+    m, d = env.model, env.data
+    seen = 0
+    for c in d.contact[: d.ncon]:
+        robot_geom = c.geom2 if m.geom_bodyid[c.geom1] == 0 else c.geom1
+        assert c.friction[0] == pytest.approx(m.geom_friction[robot_geom, 0])
+        seen += 1
+    assert seen >= 4 * 4  # every foot of every robot is down
+    drawn = [m.geom_friction[g[0], 0] for g in env.robot_geoms]
+    lo, hi = env.cfg.domain_rand.friction
+    assert all(lo <= f <= hi for f in drawn) and np.std(drawn) > 0

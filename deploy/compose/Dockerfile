@@ -5,5 +5,5 @@ COPY pyproject.toml constraints-cpu.txt README.md ./
 COPY common ./common
 COPY services ./services
 COPY configs ./configs
-RUN pip install --no-cache-dir -c constraints-cpu.txt .
+RUN pip install --no-cache-dir --extra-index-url https://download.pytorch.org/whl/cpu -c constraints-cpu.txt .
 ENV MUJOCO_GL=disable

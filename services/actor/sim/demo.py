@@ -1,6 +1,7 @@
 """Simulation demo: steps a batch of Go1 envs across all training terrains.
 
-``python -m services.actor.sim.demo [--envs 64] [--steps 250] [--out out]`` prints
+``python -m services.actor.sim.demo [--config run.yaml] [--envs N] [--steps 1100] [--out out]``
+prints
 env-steps/s, episode outcomes per terrain, and writes the terrain map and a depth image
 (see ``pictures``). Actions are a small open-loop trot around the default pose, so the
 robots move without a trained policy.
@@ -44,26 +45,27 @@ def trot_actions(step: int, num_envs: int, policy_dt: float) -> np.ndarray:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, help="YAML run config (overrides the defaults)")
-    parser.add_argument("--envs", type=int, default=64)
+    parser.add_argument("--envs", type=int, help="number of envs (default: env.num_envs, 64)")
     parser.add_argument("--steps", type=int, default=1100, help="policy steps (50 Hz)")
     parser.add_argument("--out", type=Path, default=Path("out"))
     args = parser.parse_args()
     cfg = load_config(args.config) if args.config else RunConfig()
     rng = np.random.default_rng(cfg.seed)
-    env = Go1VecEnv(cfg.env, seed=cfg.seed, num_envs=args.envs)
-    env.assign(np.arange(args.envs), *spread_assignments(args.envs, cfg.student_fraction, rng))
+    n = args.envs or cfg.env.num_envs
+    env = Go1VecEnv(cfg.env, seed=cfg.seed, num_envs=n)
+    env.assign(np.arange(n), *spread_assignments(n, cfg.student_fraction, rng))
     env.reset()
     ends: Counter[tuple[str, str]] = Counter()
     t0 = time.perf_counter()
     for step in range(args.steps):
-        res = env.step(trot_actions(step, args.envs, env.policy_dt))
+        res = env.step(trot_actions(step, n, env.policy_dt))
         for o in res.outcomes:
             kind = "success" if o.success else "failure" if o.failure else "neither"
             ends[(TRAIN_TASKS[o.task], kind)] += 1
     elapsed = time.perf_counter() - t0
-    print(f"{args.envs} envs x {args.steps} steps in {elapsed:.2f} s: "
-          f"{args.envs * args.steps / elapsed:,.0f} env-steps/s "
-          f"({args.envs * args.steps * env.policy_dt / elapsed:,.1f}x real time)")  # fmt: skip
+    print(f"{n} envs x {args.steps} steps in {elapsed:.2f} s: "
+          f"{n * args.steps / elapsed:,.0f} env-steps/s "
+          f"({n * args.steps * env.policy_dt / elapsed:,.1f}x real time)")  # fmt: skip
     for (task, kind), count in sorted(ends.items()):
         print(f"  episodes ended on {task:<11} {kind:<8} {count}")
     print(f"  physics blow-ups: {env.physics_blowups}")

@@ -39,6 +39,26 @@ def _mujoco_warning(message: str) -> None:
     _log.warning("mujoco: %s", message.strip())
 
 
+def _as_ints(name: str, a: np.ndarray | int) -> np.ndarray:
+    """1-D int64 array of ``a``; raises ValueError if a value is not a whole number."""
+    arr = np.atleast_1d(np.asarray(a))
+    if arr.ndim != 1 or not np.issubdtype(arr.dtype, np.number):
+        raise ValueError(f"{name} must be a 1-D array of integers, got {arr!r}")
+    if not np.all(np.isfinite(arr)) or not np.all(arr == np.round(arr)):
+        raise ValueError(f"{name} must hold whole numbers, got {arr.tolist()}")
+    return arr.astype(np.int64)
+
+
+def _per_id(name: str, a: np.ndarray | int, n: int) -> np.ndarray:
+    """``a`` as n integers (a single value is repeated); raises on a length mismatch."""
+    arr = _as_ints(name, a)
+    if arr.size == 1:
+        return np.full(n, arr[0])
+    if arr.size != n:
+        raise ValueError(f"{name} has {arr.size} values for {n} env ids")
+    return arr
+
+
 @dataclass
 class EpisodeOutcome:
     """What one finished episode of one env slot achieved."""
@@ -53,7 +73,7 @@ class EpisodeOutcome:
     timed_out: bool
     blew_up: bool  # physics became non-finite or ran away
     distance: float  # m, xy distance from the spawn point
-    commanded_distance: float  # m, integral of |commanded v_xy|
+    commanded_distance: float  # m, length of the displacement the commands asked for
     length: int  # policy steps
     returns: dict[str, float] = field(default_factory=dict)  # weighted return per reward term
 
@@ -127,11 +147,12 @@ class Go1VecEnv:
             [o.noise_teacher.heightmap * o.noise_teacher.enabled,
              o.noise_student.heightmap * o.noise_student.enabled], np.float32
         )  # fmt: skip
-        self._depth_noise = (o.noise_teacher, o.noise_student)
+        self._depth_noise = o.noise_student  # only student envs see depth
 
         self.task = np.zeros(n, np.int64)
         self.level = np.zeros(n, np.int64)
         self.group = np.zeros(n, np.int8)
+        self._next = np.zeros((3, n), np.int64)  # pending task, level, group per slot
         self._alloc_buffers()
         self.physics_blowups = 0  # count of episodes ended by non-finite / runaway physics
 
@@ -148,18 +169,17 @@ class Go1VecEnv:
         if not (np.all(np.diff(qadr) == go1.NQ) and np.all(np.diff(vadr) == go1.NV)):
             raise RuntimeError("robot state is not laid out contiguously in the model")
         self._q0, self._v0 = int(qadr[0]), int(vadr[0])
+
+        def legs(part: str) -> np.ndarray:
+            return np.array([[bid(f"r{i}_{leg}_{part}") for leg in go1.LEGS] for i in range(n)])
+
         self.trunk_ids = np.array([bid(f"r{i}_trunk") for i in range(n)])
-        self.thigh_ids = np.array(
-            [[bid(f"r{i}_{leg}_thigh") for leg in go1.LEGS] for i in range(n)]
-        )
-        self.calf_ids = np.array([[bid(f"r{i}_{leg}_calf") for leg in go1.LEGS] for i in range(n)])
-        self.foot_ids = np.array([[bid(f"r{i}_{leg}_foot") for leg in go1.LEGS] for i in range(n)])
+        self.foot_ids = legs("foot")
         self.body_contact_ids = np.concatenate(
-            [self.trunk_ids[:, None], self.thigh_ids, self.calf_ids], axis=1
-        )  # [N, 9]: trunk, thighs, calves
+            [self.trunk_ids[:, None], legs("hip"), legs("thigh"), legs("calf")], axis=1
+        )  # [N, 13]: trunk, hips, thighs, calves (the first 9 end an episode on contact)
         robot_bodies = [np.arange(self.trunk_ids[i], self.trunk_ids[i] + 17) for i in range(n)]
         self.robot_geoms = [np.flatnonzero(np.isin(m.geom_bodyid, b)) for b in robot_bodies]
-        self._base_friction = m.geom_friction[:, 0].copy()
         self._base_mass = m.body_mass[self.trunk_ids].copy()
         self._base_ipos = m.body_ipos[self.trunk_ids].copy()
         self.robot_mass = np.full(n, go1.TOTAL_MASS, np.float32)
@@ -187,10 +207,11 @@ class Go1VecEnv:
         self.commands = np.zeros((n, 3), np.float32)
         self.episode_step = np.zeros(n, np.int64)
         self.spawn_xy = np.zeros((n, 2), np.float32)
-        self.commanded_distance = np.zeros(n, np.float32)
+        self._spawn_z = np.zeros(n, np.float32)
+        self.commanded_disp = np.zeros((n, 2), np.float32)  # world xy, m
         self.episode_returns = np.zeros((n, len(self.rewards.term_names)), np.float64)
         self.foot_force = np.zeros((n, 4, 3), np.float32)
-        self.body_force = np.zeros((n, 9), np.float32)
+        self.body_force = np.zeros((n, 13), np.float32)
         self.history = np.zeros((n, H, obs_terms.PROPRIO_DIM), np.float32)
         self.depth = np.zeros((n, d.height, d.width), np.float32)
         self._blown = np.zeros(n, bool)
@@ -218,8 +239,14 @@ class Go1VecEnv:
         level: np.ndarray,
         group: np.ndarray,
     ) -> None:
-        """Set what env slots ``ids`` run from their next reset on. Raises on bad values."""
-        ids, task, level, group = (np.atleast_1d(np.asarray(a)) for a in (ids, task, level, group))
+        """Set what env slots ``ids`` run from their next reset on (an episode in progress
+        keeps its assignment). ``task``, ``level``, ``group``: integers, one per id or one
+        for all. Raises ValueError naming the problem; nothing changes then."""
+        ids = _as_ints("ids", ids)
+        task, level, group = (
+            _per_id(name, a, ids.size)
+            for name, a in (("task", task), ("level", level), ("group", group))
+        )
         if ids.size and (ids.min() < 0 or ids.max() >= self.num_envs):
             raise ValueError(f"env ids must lie in 0..{self.num_envs - 1}, got {ids.tolist()}")
         bad_task = task[(task < 0) | (task >= len(TERRAINS))]
@@ -233,12 +260,12 @@ class Go1VecEnv:
         bad_group = group[(group != 0) & (group != 1)]
         if bad_group.size:
             raise ValueError(f"group must be 0 (teacher) or 1 (student), got {bad_group.tolist()}")
-        self.task[ids], self.level[ids], self.group[ids] = task, level, group
+        self._next[:, ids] = task, level, group
 
     # ------------------------------------------------------------------ reset
-    def reset(self, ids: np.ndarray | None = None) -> obs_terms.Observations:
-        """Reset env slots (all by default) to their assignment; returns all observations."""
-        ids = np.arange(self.num_envs) if ids is None else np.asarray(ids, np.int64)
+    def reset(self) -> obs_terms.Observations:
+        """Reset every env slot to its assignment; returns the observations."""
+        ids = np.arange(self.num_envs)
         self._reset_ids(ids)
         return self._observe(ids)
 
@@ -246,6 +273,8 @@ class Go1VecEnv:
         if ids.size == 0:
             return
         k, rng, cfg = ids.size, self.rng, self.cfg
+        self.task[ids], self.level[ids] = self._next[0, ids], self._next[1, ids]
+        self.group[ids] = self._next[2, ids]
         spawn = np.stack(
             [
                 self.terrain.spawn_point(t, lv)
@@ -264,6 +293,7 @@ class Go1VecEnv:
         self._dof_rows(self.data.qacc_warmstart)[ids] = 0.0  # NaN must not survive a reset
         self._dof_rows(self.data.qacc)[ids] = 0.0
         self.spawn_xy[ids] = q[ids, 0:2]
+        self._spawn_z[ids] = spawn[:, 2]
         self._randomize(ids)
         self.actuator.reset(ids, np.broadcast_to(self.default_pose, (k, 12)))
         self.waypoints.reset(
@@ -279,7 +309,7 @@ class Go1VecEnv:
             buf[ids] = 0.0
         self.foot_force[ids] = 0.0
         self.episode_step[ids] = 0
-        self.commanded_distance[ids] = 0.0
+        self.commanded_disp[ids] = 0.0
         self.episode_returns[ids] = 0.0
         self._blown[ids] = False
         self.history[ids] = 0.0
@@ -318,12 +348,6 @@ class Go1VecEnv:
         self._simulate()
 
         q, v = self.qpos, self.qvel
-        blown = ~(np.isfinite(q).all(1) & np.isfinite(v).all(1)) | (
-            np.abs(v).max(1) > RUNAWAY_SPEED
-        )
-        if blown.any():
-            self._blown |= blown
-            q[blown], v[blown] = 0.0, 0.0  # keep garbage out of the arithmetic below
         rot = quat_to_rot(q[:, 3:7])
         gravity = -rot[:, 2, :].astype(np.float32)
         lin_vel = to_body(rot, v[:, 0:3]).astype(np.float32)
@@ -332,7 +356,8 @@ class Go1VecEnv:
         self.dof_acc[:] = (dof_vel - self._last_dof_vel) / self.policy_dt
         self._last_dof_vel[:] = dof_vel
         self._read_contacts()
-        sx, sy = obs_terms.scan_points_world(q[:, 0:3], yaw_of(rot))
+        yaw = yaw_of(rot)
+        sx, sy = obs_terms.scan_points_world(q[:, 0:3], yaw)
         base_height = q[:, 2] - self.terrain.grid.sample(sx, sy).mean(1)
         self.waypoints.update(q[:, 0:2])
 
@@ -354,7 +379,11 @@ class Go1VecEnv:
         reward = np.where(self._blown, 0.0, reward).astype(np.float32)
         for j, name in enumerate(self.rewards.term_names):
             self.episode_returns[:, j] += terms[name]
-        self.commanded_distance += np.linalg.norm(self.commands[:, :2], axis=1) * self.policy_dt
+        # what the commands asked for: the commanded body velocity turned by the actual heading
+        c, si = np.cos(yaw), np.sin(yaw)
+        vx, vy = self.commands[:, 0], self.commands[:, 1]
+        self.commanded_disp[:, 0] += (c * vx - si * vy) * self.policy_dt
+        self.commanded_disp[:, 1] += (si * vx + c * vy) * self.policy_dt
 
         done = np.flatnonzero(terminated | timed_out)
         outcomes = self._outcomes(done, terminated, timed_out)
@@ -384,20 +413,39 @@ class Go1VecEnv:
         ctrl = d.ctrl.reshape(self.num_envs, 12)
         for _ in range(self.cfg.sim.decimation):
             self.torques[:] = self.actuator.torques(q[:, 7:], v[:, 6:])
+            self.torques[self._blown] = 0.0  # a NaN control would disable every motor
             ctrl[:] = self.torques
             mujoco.mj_step(m, d)
+            if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
+                self._park(~(np.isfinite(q).all(1) & np.isfinite(v).all(1)))
+        runaway = np.abs(v).max(1) > RUNAWAY_SPEED
+        if runaway.any():
+            self._park(runaway)
         mujoco.mj_rnePostConstraint(m, d)  # fills cfrc_ext (contact wrenches per body)
+
+    def _park(self, mask: np.ndarray) -> None:
+        """Mark robots whose physics blew up and hold them, at rest, 1 m above their spawn
+        point until the end of the step resets them; their neighbours are untouched."""
+        self._blown |= mask
+        q, v = self.qpos, self.qvel
+        q[mask, 0:2] = self.spawn_xy[mask]
+        q[mask, 2] = self._spawn_z[mask] + 1.0
+        q[mask, 3:7] = (1.0, 0.0, 0.0, 0.0)
+        q[mask, 7:] = self.default_pose
+        v[mask] = 0.0
+        self._dof_rows(self.data.qacc_warmstart)[mask] = 0.0
 
     def _read_contacts(self) -> None:
         f = self.data.cfrc_ext
         self.foot_force[:] = f[self.foot_ids, 3:6]
         self.body_force[:] = np.linalg.norm(f[self.body_contact_ids, 3:6], axis=2)
         bad = ~np.isfinite(self.foot_force).all((1, 2)) | ~np.isfinite(self.body_force).all(1)
+        bad |= self._blown
         self.foot_force[bad], self.body_force[bad] = 0.0, 0.0
 
     def _terminations(self, q: np.ndarray, gravity: np.ndarray) -> np.ndarray:
         t = self.cfg.termination
-        contact = (self.body_force[:, :5] > t.contact_force).any(1)  # trunk or a thigh
+        contact = (self.body_force[:, :9] > t.contact_force).any(1)  # trunk, hips or thighs
         tilt = gravity[:, 2] > -np.cos(np.deg2rad(t.max_tilt_deg))
         fall = q[:, 2] < self._floor_ref[self.task, self.level] - t.fall_depth
         return contact | tilt | fall
@@ -410,9 +458,10 @@ class Go1VecEnv:
         q = self.qpos
         dist = np.linalg.norm(q[done, 0:2] - self.spawn_xy[done], axis=1)
         dist = np.where(self._blown[done], 0.0, dist)
+        commanded = np.linalg.norm(self.commanded_disp[done], axis=1)
         goal = self.waypoints.goal_reached[done] & is_point_task(self.task[done])
         success, failure = classify_episode(
-            dist, self.commanded_distance[done], goal, self._blown[done], self.terrain.tile_size
+            dist, commanded, goal, self._blown[done], self.terrain.tile_size
         )
         self.physics_blowups += int(self._blown[done].sum())
         names = self.rewards.term_names
@@ -423,7 +472,7 @@ class Go1VecEnv:
                 success=bool(success[j]), failure=bool(failure[j]),
                 terminated=bool(terminated[i]), timed_out=bool(timed_out[i]),
                 blew_up=bool(self._blown[i]), distance=float(dist[j]),
-                commanded_distance=float(self.commanded_distance[i]),
+                commanded_distance=float(commanded[j]),
                 length=int(self.episode_step[i]),
                 returns={name: float(self.episode_returns[i, k]) for k, name in enumerate(names)},
             ))  # fmt: skip
@@ -485,7 +534,6 @@ class Go1VecEnv:
             return
         origin, crot = self.camera.pose(q[ids, 0:3], rot[ids])
         depth = self.camera.render(self.terrain.grid, origin, crot)
-        noise = self._depth_noise[STUDENT]
-        if noise.enabled:
-            depth = self.camera.add_noise(depth, noise, self.rng)
+        if self._depth_noise.enabled:
+            depth = self.camera.add_noise(depth, self._depth_noise, self.rng)
         self.depth[ids] = self.camera.normalize(depth)

@@ -3,8 +3,9 @@
 Primitive collision geoms only (no meshes). One MJCF holds the terrain and N robot copies
 (``r{i}_`` name prefix); robot geoms collide with the terrain only (contype 1/conaffinity 0
 for robots, 0/1 for terrain), never with each other or themselves, so one ``mj_step``
-advances N independent robots. Feet are separate welded bodies so that their contact
-force can be read from ``cfrc_ext``.
+advances N independent robots. Robot geoms have the higher contact priority, so a contact's
+friction is the robot geom's (the foot's 0.8, or a randomised value). Feet are separate
+welded bodies so that their contact force can be read from ``cfrc_ext``.
 """
 
 from __future__ import annotations
@@ -122,7 +123,7 @@ def scene_xml(
   <default>
     <geom contype="0" conaffinity="1" condim="3" friction="1.0 0.005 0.0001"/>
     <default class="col">
-      <geom contype="1" conaffinity="0" condim="3" density="0" group="1"/>
+      <geom contype="1" conaffinity="0" condim="3" density="0" group="1" priority="1"/>
     </default>
     <default class="abduction">
       <joint axis="1 0 0" range="-0.863 0.863" damping="1" armature="0.01" frictionloss="0.2"/>

@@ -48,6 +48,9 @@ class RewardState:
     hip_ids: np.ndarray  # [4] int, abduction joint indices
 
 
+WAYPOINT_MIN_SPEED = 0.1  # m/s, floor of the waypoint term's denominator
+
+
 def _f32(x: np.ndarray) -> np.ndarray:
     return np.asarray(x, dtype=_F32)
 
@@ -72,16 +75,17 @@ def ang_vel_z(s: RewardState, cfg: RewardConfig) -> np.ndarray:
 
 
 def waypoint(s: RewardState, cfg: RewardConfig) -> np.ndarray:
-    """min(d . v_xy_world, c_x) / (c_x + 1e-5), d = unit xy vector from base to waypoint.
+    """min(d . v_xy_world, c_x) / max(c_x, 0.1), d = unit xy vector from base to waypoint.
 
     1 when moving straight at the waypoint at the commanded speed c_x (m/s) or faster;
-    negative when moving away from it.
+    negative when moving away from it. The denominator is floored at 0.1 m/s so that a near
+    zero command does not turn a small backward speed into a huge penalty.
     """
     rel = s.waypoint[:, :2] - s.base_pos[:, :2]
     d = rel / (np.linalg.norm(rel, axis=1, keepdims=True) + 1e-5)
     speed = np.einsum("ij,ij->i", d, s.lin_vel_world[:, :2])
     cx = s.commands[:, 0]
-    return _f32(np.minimum(speed, cx) / (cx + 1e-5))
+    return _f32(np.minimum(speed, cx) / np.maximum(cx, WAYPOINT_MIN_SPEED))
 
 
 # --- regularisation ------------------------------------------------------------------------
