@@ -284,10 +284,11 @@ def test_heightmap_scan_on_a_known_step() -> None:
     for yaw in (0.0, np.pi / 2):
         env.qpos[0, 0:3] = (base_x, y, profile[0] + 0.6)
         env.qpos[0, 3:7] = (np.cos(yaw / 2), 0, 0, np.sin(yaw / 2))
-        obs = env._observe(np.array([], np.int64))
+        obs = env.step(zeros(env)).obs  # in the air for one step: it drops by ~2 mm
+        now_x = env.qpos[0, 0]
         px, py = HEIGHT_SCAN_POINTS[:, 0], HEIGHT_SCAN_POINTS[:, 1]
         dx = np.cos(yaw) * px - np.sin(yaw) * py  # world x offset of each scan point
-        h = np.interp(base_x + dx, xs, profile)  # profile is constant away from risers
+        h = np.interp(now_x + dx, xs, profile)  # profile is constant away from risers
         expect = np.clip(env.qpos[0, 2] - 0.5 - h, -1, 1) * 5.0
         np.testing.assert_allclose(obs.heightmap[0], expect, atol=1e-4)
         sees_step = obs.heightmap[0] < obs.heightmap[0].max() - 0.1
@@ -343,3 +344,24 @@ def test_contact_friction_is_the_robot_geoms() -> None:
     drawn = [m.geom_friction[g[0], 0] for g in env.robot_geoms]
     lo, hi = env.cfg.domain_rand.friction
     assert all(lo <= f <= hi for f in drawn) and np.std(drawn) > 0
+
+
+def test_domain_randomization_covers_every_parameter() -> None:
+    env = make_env(16, domain_rand={"enabled": True, "push_interval_s": 0.04})  # push every 2
+    assign_all(env, FLAT)
+    env.reset()
+    dr = env.cfg.domain_rand
+    offset = env.model.body_ipos[env.trunk_ids] - env._base_ipos
+    assert np.all((offset >= dr.com_offset[0]) & (offset <= dr.com_offset[1])) and offset.std() > 0
+    s = env.actuator.strength
+    assert np.all((s >= dr.motor_strength[0]) & (s <= dr.motor_strength[1])) and s.std() > 0
+    lat = env.actuator.latency
+    assert lat.min() >= dr.latency_steps[0] and lat.max() <= dr.latency_steps[1]
+    assert len(set(lat.tolist())) > 1
+    kd = env.actuator.kd / env.cfg.robot.kd
+    assert np.all((kd >= dr.kd_scale[0]) & (kd <= dr.kd_scale[1])) and kd.std() > 0
+    env.step(zeros(env))
+    before = env.qvel[:, 0:2].copy()
+    env.step(zeros(env))  # episode step 2: a push adds up to 0.5 m/s to the base velocity
+    kick = np.abs(env.qvel[:, 0:2] - before)
+    assert kick.max() > 0.05 and kick.max() <= dr.push_velocity + 0.1

@@ -267,7 +267,8 @@ class Go1VecEnv:
         """Reset every env slot to its assignment; returns the observations."""
         ids = np.arange(self.num_envs)
         self._reset_ids(ids)
-        return self._observe(ids)
+        q = self.qpos
+        return self._observe(ids, self._scan(q, yaw_of(quat_to_rot(q[:, 3:7]))))
 
     def _reset_ids(self, ids: np.ndarray) -> None:
         if ids.size == 0:
@@ -357,8 +358,8 @@ class Go1VecEnv:
         self._last_dof_vel[:] = dof_vel
         self._read_contacts()
         yaw = yaw_of(rot)
-        sx, sy = obs_terms.scan_points_world(q[:, 0:3], yaw)
-        base_height = q[:, 2] - self.terrain.grid.sample(sx, sy).mean(1)
+        terrain_h = self._scan(q, yaw)  # [N, 187] terrain heights under the scan points
+        base_height = q[:, 2] - terrain_h.mean(1)
         self.waypoints.update(q[:, 0:2])
 
         terminated = self._terminations(q, gravity) | self._blown
@@ -393,7 +394,9 @@ class Go1VecEnv:
         self._resample_commands()
         if cfg.domain_rand.enabled:
             self._push()
-        obs = self._observe(done)
+        if done.size:  # reset robots moved: scan again where they are now
+            terrain_h[done] = self._scan(q[done], yaw_of(quat_to_rot(q[done, 3:7])))
+        obs = self._observe(done, terrain_h)
         return StepResult(obs, reward, terminated, timed_out, outcomes, terms)
 
     def _check_actions(self, actions: np.ndarray) -> np.ndarray:
@@ -492,7 +495,13 @@ class Go1VecEnv:
             self.qvel[due, 0:2] += self.rng.uniform(-pv, pv, (due.size, 2))
 
     # ------------------------------------------------------------------ observations
-    def _observe(self, reset_ids: np.ndarray) -> obs_terms.Observations:
+    def _scan(self, q: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+        """Terrain heights [K, 187] (m) under the heightmap points of robots with state q."""
+        sx, sy = obs_terms.scan_points_world(q[:, 0:3].astype(np.float32), yaw.astype(np.float32))
+        return self.terrain.grid.sample(sx, sy)
+
+    def _observe(self, reset_ids: np.ndarray, terrain_h: np.ndarray) -> obs_terms.Observations:
+        """Observations of every env; ``terrain_h`` [N, 187] are the current scan heights."""
         o = self.cfg.observations
         q, v = self.qpos, self.qvel
         rot = quat_to_rot(q[:, 3:7])
@@ -508,8 +517,7 @@ class Go1VecEnv:
         self.history[:, -1] = p
         if reset_ids.size:
             self.history[reset_ids] = p[reset_ids, None, :]
-        sx, sy = obs_terms.scan_points_world(q[:, 0:3], yaw_of(rot))
-        hm = obs_terms.heightmap(q[:, 2], self.terrain.grid.sample(sx, sy), o)
+        hm = obs_terms.heightmap(q[:, 2], terrain_h, o)
         if self._height_noise.any():
             hm += (self.rng.uniform(-1, 1, hm.shape) * self._height_noise[grp][:, None]
                    * o.heightmap_scale).astype(np.float32)  # fmt: skip

@@ -21,7 +21,9 @@ PRIVILEGED_DIM = 56
 # 17 x 11 scan points in the yaw-aligned base frame, x-major order (x -0.8..0.8, y -0.5..0.5).
 _XS = np.linspace(-0.8, 0.8, 17)
 _YS = np.linspace(-0.5, 0.5, 11)
-HEIGHT_SCAN_POINTS = np.stack(np.meshgrid(_XS, _YS, indexing="ij"), axis=-1).reshape(-1, 2)
+HEIGHT_SCAN_POINTS = (
+    np.stack(np.meshgrid(_XS, _YS, indexing="ij"), axis=-1).reshape(-1, 2).astype(np.float32)
+)
 
 
 @dataclass
