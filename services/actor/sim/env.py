@@ -95,6 +95,10 @@ def classify_episode(
 
 @dataclass
 class StepResult:
+    """One policy step. Finished envs are already reset: their ``obs`` row is the first of
+    the new episode, and no terminal observation is kept; a learner bootstraps a timeout
+    from the value it computed before the step (as rsl-rl does)."""
+
     obs: obs_terms.Observations  # post-reset for envs that finished
     reward: np.ndarray  # [N] float32, the env's task reward
     terminated: np.ndarray  # [N] bool, failure ends (no bootstrap)
