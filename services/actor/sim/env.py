@@ -280,12 +280,7 @@ class Go1VecEnv:
         k, rng, cfg = ids.size, self.rng, self.cfg
         self.task[ids], self.level[ids] = self._next[0, ids], self._next[1, ids]
         self.group[ids] = self._next[2, ids]
-        spawn = np.stack(
-            [
-                self.terrain.spawn_point(t, lv)
-                for t, lv in zip(self.task[ids], self.level[ids], strict=True)
-            ]
-        )
+        spawn = self.terrain.spawns[self.task[ids], self.level[ids]]  # [k, 3]
         point = is_point_task(self.task[ids])
         jitter = rng.uniform(-1, 1, (k, 2)) * np.where(point, 0.3, 0.5)[:, None]
         yaw = np.where(point, rng.uniform(-0.1, 0.1, k), rng.uniform(-np.pi, np.pi, k))
