@@ -12,7 +12,6 @@ import numpy as np
 from common.config import POINT_TRACKING_TASKS, TERRAINS, TRAIN_TASKS, CommandConfig
 
 _POINT_IDS = np.array([TERRAINS.index(t) for t in POINT_TRACKING_TASKS])
-_VELOCITY_IDS = np.arange(3)  # flat, ascend, descend
 
 
 def is_point_task(task_ids: np.ndarray) -> np.ndarray:

@@ -182,7 +182,7 @@ class Go1VecEnv:
         self.body_contact_ids = np.concatenate(
             [self.trunk_ids[:, None], legs("hip"), legs("thigh"), legs("calf")], axis=1
         )  # [N, 13]: trunk, hips, thighs, calves (the first 9 end an episode on contact)
-        robot_bodies = [np.arange(self.trunk_ids[i], self.trunk_ids[i] + 17) for i in range(n)]
+        robot_bodies = [np.arange(t, t + go1.NBODY) for t in self.trunk_ids]
         self.robot_geoms = [np.flatnonzero(np.isin(m.geom_bodyid, b)) for b in robot_bodies]
         self._base_mass = m.body_mass[self.trunk_ids].copy()
         self._base_ipos = m.body_ipos[self.trunk_ids].copy()
@@ -192,13 +192,15 @@ class Go1VecEnv:
         """Lowest walkable surface per (terrain, level) [9, 6], m (gap pits excluded)."""
         ref = np.zeros((len(TERRAINS), NUM_LEVELS), np.float32)
         g, ts = self.terrain.grid, self.terrain.tile_size
+        cells = round(ts / g.cell)
         for t in range(len(TERRAINS)):
             for lv in range(NUM_LEVELS):
                 x0, y0 = self.terrain.tile_origin(t, lv)
-                xs = np.linspace(x0 + 0.01, x0 + ts - 0.01, 200)
-                ys = np.linspace(y0 + 0.01, y0 + ts - 0.01, 200)
-                h = g.sample(*np.meshgrid(xs, ys, indexing="ij"))
-                low = float(h.min())
+                i, j = divmod(
+                    int(g.index(np.array([x0 + g.cell / 2]), np.array([y0 + g.cell / 2]))[0]),
+                    g.shape[1],
+                )
+                low = float(g.heights[i : i + cells, j : j + cells].min())
                 ref[t, lv] = low + self.cfg.terrain.floor_depth if t == GAP_ID else low
         return ref
 

@@ -17,6 +17,7 @@ JOINTS_PER_LEG = ("hip", "thigh", "calf")
 JOINT_NAMES = tuple(f"{leg}_{j}_joint" for leg in LEGS for j in JOINTS_PER_LEG)
 NUM_JOINTS = 12
 NQ, NV = 19, 18  # per robot: free joint (7 / 6) + 12 hinges
+NBODY = 17  # per robot: trunk + 4 x (hip, thigh, calf, foot), consecutive ids
 
 JOINT_LOWER = np.array([-0.863, -0.686, -2.818] * 4, dtype=np.float32)
 JOINT_UPPER = np.array([0.863, 4.501, -0.888] * 4, dtype=np.float32)
