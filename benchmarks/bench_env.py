@@ -7,7 +7,8 @@ Three measurements, each in its own process pinned to one core (peak RSS per pro
                running env, restored every 25 policy steps), ``decimation`` calls per step;
   (b) teacher: the full env, every env in the teacher group;
   (c) student: the full env with 15 % student envs (depth at the default update interval).
-Prints env-steps/s, (b)/(a), and what depth adds to a student env's cost.
+Prints env-steps/s, (b)/(a), and what depth adds to a student env's cost: timed directly
+around the env's depth update in (c), and as the difference of (c) and (b).
 """
 
 from __future__ import annotations
@@ -39,18 +40,28 @@ def _make_env(num_envs: int, student_fraction: float):
     return env
 
 
-def run_env(num_envs: int, steps: int, student_fraction: float) -> float:
-    """Full env steps/s (env-steps = policy steps x envs)."""
+def run_env(num_envs: int, steps: int, student_fraction: float) -> tuple[float, float]:
+    """Full env steps/s (env-steps = policy steps x envs), and the seconds of it spent
+    updating depth images."""
     from services.actor.sim.demo import trot_actions
 
     env = _make_env(num_envs, student_fraction)
     actions = [trot_actions(s, num_envs, env.policy_dt) for s in range(steps + 50)]
+    update_depth, depth_time = env._update_depth, [0.0]
+
+    def timed_update_depth(*args) -> None:
+        t = time.perf_counter()
+        update_depth(*args)
+        depth_time[0] += time.perf_counter() - t
+
+    env._update_depth = timed_update_depth
     for s in range(50):
         env.step(actions[s])
+    depth_time[0] = 0.0
     t0 = time.perf_counter()
     for s in range(50, 50 + steps):
         env.step(actions[s])
-    return num_envs * steps / (time.perf_counter() - t0)
+    return num_envs * steps / (time.perf_counter() - t0), depth_time[0]
 
 
 def run_bound(num_envs: int, steps: int) -> float:
@@ -83,12 +94,13 @@ def run_bound(num_envs: int, steps: int) -> float:
 
 def child(mode: str, num_envs: int, steps: int) -> None:
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    depth_s = 0.0
     if mode == "bound":
         rate = run_bound(num_envs, steps)
     else:
-        rate = run_env(num_envs, steps, 0.15 if mode == "student" else 0.0)
+        rate, depth_s = run_env(num_envs, steps, 0.15 if mode == "student" else 0.0)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(json.dumps({"mode": mode, "rate": rate, "peak_mb": peak_mb}))
+    print(json.dumps({"mode": mode, "rate": rate, "depth_s": depth_s, "peak_mb": peak_mb}))
 
 
 def main() -> None:
@@ -113,14 +125,20 @@ def main() -> None:
     a, b, c = (res[k]["rate"] for k in ("bound", "teacher", "student"))
     per_env_b = 1.0 / b  # s per env-step, teacher env
     depth_add = (1.0 / c - 1.0 / b) * n / n_student  # extra s per student env-step
+    depth_timed = res["student"]["depth_s"] / (args.steps * n_student)  # timed directly
     print(f"{n} envs, {args.steps} policy steps, one core")
     print(f"{'run':<34}{'env-steps/s':>12}{'vs bound':>10}{'peak RSS MB':>13}")
     rows = [("(a) bound: mj_step alone", a), ("(b) env, teacher envs only", b),
             (f"(c) env, {n_student} student envs (15 %)", c)]  # fmt: skip
     for (label, rate), key in zip(rows, ("bound", "teacher", "student"), strict=True):
         print(f"{label:<34}{rate:>12,.0f}{rate / a:>10.2f}{res[key]['peak_mb']:>13.0f}")
-    print(f"depth adds {depth_add / per_env_b:.0%} to a student env's cost "
-          f"({depth_add * 1e6:.0f} us per student env-step)")  # fmt: skip
+    print(
+        f"depth adds {depth_timed / per_env_b:.0%} to a student env's cost, timed in the "
+        f"env ({depth_timed * 1e6:.0f} us per student env-step; a teacher env-step takes "
+        f"{per_env_b * 1e6:.0f} us)"
+    )
+    print(f"  from the difference of (c) and (b): {depth_add / per_env_b:.0%} "
+          f"({depth_add * 1e6:.0f} us), which includes run-to-run physics noise")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -168,8 +168,6 @@ class DepthConfig(_Model):
     near: float = Field(0.05, ge=0)
     far: float = Field(2.0, gt=0)
     update_interval: int = Field(5, ge=1, description="policy steps between depth updates")
-    march_step: float = Field(0.05, gt=0, description="coarse ray-march step, m")
-    refine_iterations: int = Field(4, ge=0, description="bisection steps after the coarse march")
 
     @model_validator(mode="after")
     def _clip(self) -> DepthConfig:

@@ -55,8 +55,6 @@ env:
       near: 0.05
       far: 2.0
       update_interval: 5
-      march_step: 0.05
-      refine_iterations: 4
     noise_teacher:
       enabled: false
       ang_vel: 0.2

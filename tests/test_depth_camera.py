@@ -215,19 +215,42 @@ SCENES: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
 }
 
 
-@pytest.mark.parametrize("scene", list(SCENES))
-@pytest.mark.parametrize("step", [0.05, 0.01])
-def test_matches_brute_force_march(scene: str, step: float) -> None:
-    cam = DepthCamera(DepthConfig(width=32, height=24, march_step=step))
-    grid = terrain(SCENES[scene])
+def scene_cameras(cam: DepthCamera, grid: HeightGrid) -> tuple[np.ndarray, np.ndarray]:
+    """Two cameras over a test scene: one level, one yawed and rolled."""
     pos = np.array([[0.0, 0.0, 0.3], [0.2, 0.3, 0.32]])
     pos[:, 2] += grid.sample(pos[:, 0], pos[:, 1])
-    origin, rot = cam.pose(pos, np.stack([np.eye(3), rot_z(0.3) @ rot_x(0.05)]))
+    return cam.pose(pos, np.stack([np.eye(3), rot_z(0.3) @ rot_x(0.05)]))
+
+
+@pytest.mark.parametrize("scene", list(SCENES))
+def test_matches_brute_force_march(scene: str) -> None:
+    cam = DepthCamera(DepthConfig(width=32, height=24))
+    grid = terrain(SCENES[scene])
+    origin, rot = scene_cameras(cam, grid)
     depth = cam.render(grid, origin, rot)
-    err = np.abs(depth - brute_force(cam, grid, origin, rot))
-    # misses are rays under the surface for less than a step (clipping a box corner)
-    assert np.mean(err > TOL) < (0.02 if step > 0.02 else 0.005)
-    assert np.median(err) < 0.002
+    ref = brute_force(cam, grid, origin, rot)
+    # every hit is real: just past it the ray is under the surface
+    dirs = np.einsum("mij,pj->mpi", rot.astype(float), cam.dirs.astype(float))
+    past = origin[:, None, :] + (depth.reshape(2, -1, 1) + 1e-4) * dirs
+    hit = depth.reshape(2, -1) < cam.cfg.far
+    assert hit.mean() > 0.5
+    assert (past[..., 2] < grid.sample(past[..., 0], past[..., 1]))[hit].all()
+    # ... and first: never after the reference's first sample under the surface, and
+    # within its 1 mm step of it except where the reference steps over a corner
+    assert (depth <= ref + 1e-5).all()
+    assert np.mean(depth < ref - 0.0011) < 0.005
+    assert np.median(ref - depth) < 0.001
+
+
+@pytest.mark.parametrize("scene", list(SCENES))
+def test_empty_space_blocks_do_not_change_the_image(scene: str) -> None:
+    grid = terrain(SCENES[scene])
+    cells = DepthCamera(DepthConfig(), block=1)  # every cell is its own block
+    origin, rot = scene_cameras(cells, grid)
+    want = cells.render(grid, origin, rot)
+    for block in (4, 8, 13):
+        got = DepthCamera(DepthConfig(), block=block).render(grid, origin, rot)
+        np.testing.assert_allclose(got, want, atol=1e-5)
 
 
 # --- yaw and roll ---------------------------------------------------------------------------

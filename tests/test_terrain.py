@@ -12,6 +12,7 @@ import pytest
 
 from common.config import NUM_LEVELS, TERRAINS, TerrainConfig
 from services.actor.sim.go1 import scene_xml
+from services.actor.sim.height_grid import HeightGrid
 from services.actor.sim.terrain import TerrainMap, build_terrain_map
 
 CFG = TerrainConfig()
@@ -286,3 +287,13 @@ def test_deterministic_for_a_seed(tm: TerrainMap) -> None:
     other = build_terrain_map(CFG, seed=1)
     assert not np.array_equal(tile(other, "rough", 2), tile(tm, "rough", 2))
     np.testing.assert_array_equal(tile(other, "ascend", 2), tile(tm, "ascend", 2))
+
+
+def test_block_bounds_cover_every_cell_including_a_ragged_edge() -> None:
+    h = np.random.default_rng(0).normal(size=(21, 10)).astype(np.float32)
+    lo, hi = HeightGrid(h, origin=(0.0, 0.0), cell=0.02).blocks(4)
+    assert lo.shape == hi.shape == (6, 3)
+    for i in range(6):
+        for j in range(3):
+            win = h[4 * i : 4 * i + 4, 4 * j : 4 * j + 4]
+            assert (lo[i, j], hi[i, j]) == (win.min(), win.max())

@@ -25,6 +25,7 @@ class HeightGrid:
         self._flat = self.heights.ravel()
         self._inv = 1.0 / self.cell
         self._nx, self._ny = self.heights.shape
+        self._blocks: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -47,6 +48,20 @@ class HeightGrid:
     def sample(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Surface height (m) at world points ``x, y`` (same shape), float32."""
         return self._flat[self.index(x, y)]
+
+    def blocks(self, block: int) -> tuple[np.ndarray, np.ndarray]:
+        """Lowest and highest cell (m) of each ``block`` x ``block`` square of cells, each
+        [ceil(nx / block), ceil(ny / block)] float32; block (I, J) holds cells
+        [I*block, (I+1)*block) x [J*block, (J+1)*block). Computed once per block size."""
+        if block not in self._blocks:
+            bx, by = -(-self._nx // block), -(-self._ny // block)
+            pad = ((0, bx * block - self._nx), (0, by * block - self._ny))
+            h = np.pad(self.heights, pad, mode="edge").reshape(bx, block, by, block)
+            self._blocks[block] = (
+                np.ascontiguousarray(h.min(axis=(1, 3))),
+                np.ascontiguousarray(h.max(axis=(1, 3))),
+            )
+        return self._blocks[block]
 
     def cell_centres(self) -> tuple[np.ndarray, np.ndarray]:
         """World x [nx] and y [ny] of cell centres, m."""
