@@ -257,11 +257,89 @@ class EnvConfig(_Model):
     domain_rand: DomainRandConfig = DomainRandConfig()
 
 
+Hidden = tuple[int, ...]
+
+
+class PolicyConfig(_Model):
+    """The paper's network table: encoders, router, experts and critics."""
+
+    latent_dim: int = Field(32, ge=1, description="z, the teacher and student latent")
+    activation: str = "elu"
+    # teacher encoder psi_t: MLP(e) (+) MLP(h) (+) one-hot(c) -> Linear + LayerNorm -> z
+    privileged_hidden: Hidden = (512, 256)
+    privileged_out: int = Field(32, ge=1)
+    heightmap_hidden: Hidden = (512, 256)
+    heightmap_out: int = Field(128, ge=1)
+    # student encoder psi_s: MLP(o^p history) (+) GRU(CNN(d) (+) o^p) -> Linear + LN -> z
+    history_hidden: Hidden = (512, 256)
+    history_out: int = Field(32, ge=1)
+    depth_channels: Hidden = (16, 32, 64)
+    depth_out: int = Field(128, ge=1)
+    gru_hidden: int = Field(256, ge=1)
+    blind: bool = Field(False, description="drop the depth branch (the blind baselines)")
+    # actor: router MLP(z) -> E logits; experts MLP(z (+) o^p) -> 12 action means
+    router_hidden: Hidden = (512, 256)
+    num_experts: int = Field(6, ge=1, description="E; 1 is the CTS-Single baseline")
+    expert_hidden: Hidden = (512, 256, 128)
+    init_std: float = Field(1.0, gt=0, description="initial action std")
+    # critics: MLP(z_teacher (+) o^p) -> 1, one head per task (or one shared)
+    critic_hidden: Hidden = (512, 256, 128)
+    shared_critic: bool = Field(False, description="one value head for all tasks (ablation)")
+
+
+class AlgorithmConfig(_Model):
+    """The paper's hyperparameter table (PPO, MoE auxiliary losses, distillation)."""
+
+    clip: float = Field(0.2, gt=0)
+    learning_rate: float = Field(1e-3, gt=0)
+    schedule: str = Field("adaptive", pattern="^(adaptive|fixed)$")
+    desired_kl: float = Field(0.01, gt=0)
+    gamma: float = Field(0.99, gt=0, le=1)
+    lam: float = Field(0.95, ge=0, le=1)
+    num_epochs: int = Field(5, ge=1)
+    num_mini_batches: int = Field(4, ge=1)
+    value_coef: float = Field(1.0, ge=0)
+    entropy_coef: float = Field(0.005, ge=0)
+    max_grad_norm: float = Field(1.0, gt=0)
+    huber_delta: float = Field(1.0, gt=0, description="Huber loss threshold, whitened units")
+    popart_beta: float = Field(0.05, gt=0, le=1, description="EMA rate of the return stats")
+    router_entropy_coef: float = Field(5e-4, ge=0)
+    balance_coef: float = Field(2e-3, ge=0)
+    logit_coef: float = Field(1e-5, ge=0)
+    behavior_coef: float = Field(1.0, ge=0, description="distillation MSE coefficient")
+    distill_learning_rate: float = Field(1e-3, gt=0)
+    distill_epochs: int = Field(2, ge=1)
+    distill_mini_batches: int = Field(1, ge=1, description="over student envs")
+
+
+class TrainerConfig(_Model):
+    device: str = Field("cpu", description="torch device: cpu, cuda, cuda:1, ...")
+    tasks: tuple[str, ...] = Field(TRAIN_TASKS, description="training tasks, cycled over envs")
+    max_initial_level: int = Field(0, ge=0, lt=NUM_LEVELS, description="levels drawn 0..this")
+    torch_threads: int = Field(0, ge=0, description="0: leave torch's default")
+    steps_per_env: int = Field(24, ge=1, description="T, policy steps per rollout")
+    iterations: int = Field(1500, ge=1)
+    save_interval: int = Field(50, ge=1, description="iterations between checkpoints")
+    keep_checkpoints: int = Field(5, ge=1)
+    log_dir: str = Field("runs", description="runs are written to log_dir/name")
+
+    @field_validator("tasks")
+    @classmethod
+    def _tasks(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        unknown = [t for t in v if t not in TRAIN_TASKS]
+        if unknown or not v:
+            raise ValueError(f"tasks must be training tasks {TRAIN_TASKS}, got {v}")
+        return v
+
+
 class RunConfig(_Model):
     name: str = Field("cts-moe", pattern=r"^[A-Za-z0-9_\-]+$")
     seed: int = 0
     student_fraction: float = Field(0.15, ge=0, le=1, description="share of student-group envs")
     env: EnvConfig = EnvConfig()
+    policy: PolicyConfig = PolicyConfig()
+    algorithm: AlgorithmConfig = AlgorithmConfig()
+    trainer: TrainerConfig = TrainerConfig()
 
 
 def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

@@ -115,3 +115,56 @@ env:
     latency_steps: [0, 4]
     push_interval_s: 8.0
     push_velocity: 0.5
+# Networks (the paper's network table).
+policy:
+  latent_dim: 32
+  activation: elu
+  privileged_hidden: [512, 256]
+  privileged_out: 32
+  heightmap_hidden: [512, 256]
+  heightmap_out: 128
+  history_hidden: [512, 256]
+  history_out: 32
+  depth_channels: [16, 32, 64]
+  depth_out: 128
+  gru_hidden: 256
+  blind: false
+  router_hidden: [512, 256]
+  num_experts: 6
+  expert_hidden: [512, 256, 128]
+  init_std: 1.0
+  critic_hidden: [512, 256, 128]
+  shared_critic: false
+# PPO, MoE auxiliary losses and distillation (the paper's hyperparameter table).
+algorithm:
+  clip: 0.2
+  learning_rate: 0.001
+  schedule: adaptive
+  desired_kl: 0.01
+  gamma: 0.99
+  lam: 0.95
+  num_epochs: 5
+  num_mini_batches: 4
+  value_coef: 1.0
+  entropy_coef: 0.005
+  max_grad_norm: 1.0
+  huber_delta: 1.0
+  popart_beta: 0.05
+  router_entropy_coef: 0.0005
+  balance_coef: 0.002
+  logit_coef: 1.0e-05
+  behavior_coef: 1.0
+  distill_learning_rate: 0.001
+  distill_epochs: 2
+  distill_mini_batches: 1
+# The in-process trainer.
+trainer:
+  device: cpu
+  tasks: [flat, ascend, descend, gap, climb_up, climb_down]
+  max_initial_level: 0
+  torch_threads: 0
+  steps_per_env: 24
+  iterations: 1500
+  save_interval: 50
+  keep_checkpoints: 5
+  log_dir: runs

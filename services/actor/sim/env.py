@@ -19,6 +19,7 @@ import mujoco
 import numpy as np
 
 from common.config import NUM_LEVELS, STUDENT, TERRAINS, EnvConfig
+from common.obs_spec import PROPRIO_DIM
 from services.actor.sim import go1
 from services.actor.sim import observations as obs_terms
 from services.actor.sim.actuator import DelayedPDActuator
@@ -218,7 +219,7 @@ class Go1VecEnv:
         self.episode_returns = np.zeros((n, len(self.rewards.term_names)), np.float64)
         self.foot_force = np.zeros((n, 4, 3), np.float32)
         self.body_force = np.zeros((n, 13), np.float32)
-        self.history = np.zeros((n, H, obs_terms.PROPRIO_DIM), np.float32)
+        self.history = np.zeros((n, H, PROPRIO_DIM), np.float32)
         self.depth = np.zeros((n, d.height, d.width), np.float32)
         self._blown = np.zeros(n, bool)
 

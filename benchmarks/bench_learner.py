@@ -1,0 +1,332 @@
+"""Learner update throughput against rsl-rl-lib's own PPO update, on this CPU, in one run.
+
+    python benchmarks/bench_learner.py [--envs 256] [--steps 24] [--threads 2] [--repeats 3]
+
+Two measurements, each in its own process pinned to the first ``--threads`` cores with
+``--threads`` torch (and OpenMP/MKL) threads, on the same T x N samples:
+  (a) rsl-rl: ``rsl_rl.algorithms.PPO.update()`` (5 epochs x 4 mini-batches, the paper's PPO
+      hyperparameters) on an MLPModel actor (Gaussian) and MLPModel critic whose hidden sizes
+      are chosen so that each matches its CTS-MoE counterpart's parameter count (actor vs
+      policy, critic vs multi-critic; hence also the total), over the concatenated teacher-
+      side actor inputs (proprio 45 + privileged 56 + heightmap 187 + task one-hot 6). Its
+      RolloutStorage is filled through the normal act / process_env_step / compute_returns
+      path with random observations; only ``update()`` is timed.
+  (b) ours:   ``CTSPPO.update(batch)`` at the paper's network sizes (``RunConfig()``): batch
+      validation, values / GAE / POPArt, PPO epochs (5 x 4), distillation and normaliser
+      update. The batch is random but valid, with 15 % student envs; its actions, log-probs,
+      distribution parameters and student latents come from the current policy, so the
+      importance ratios stay near 1 as in training. Only ``update()`` is timed.
+Each side runs one warm-up update, then ``--repeats`` timed updates (a fresh rollout before
+each, untimed); the median is reported as samples/s (T x N samples per update). Our split
+into PPO epochs, distillation and the rest comes from wrapping the instance's bound
+``_ppo_epochs`` / ``_distill`` methods (the library code is not changed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+STUDENT_FRACTION = 0.15
+DONE_PROB = 0.02  # per step; about a third of the ends are timeouts
+TIMEOUT_SHARE = 0.3
+
+
+def _pin(threads: int) -> None:
+    import torch
+
+    cores = sorted(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, set(cores[:threads]))
+    torch.set_num_threads(threads)
+    torch.set_num_interop_threads(1)
+
+
+def _params(module) -> int:
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)
+
+
+# ---------------------------------------------------------------------- ours (CTS-MoE)
+def _our_counts() -> dict[str, int]:
+    from common.config import RunConfig
+    from common.models.cts_policy import CTSPolicy
+    from services.learner.critic import MultiCritic
+
+    cfg = RunConfig()
+    return {
+        "policy": _params(CTSPolicy(cfg.policy, cfg.env)),
+        "critic": _params(MultiCritic(cfg.policy, cfg.algorithm)),
+    }
+
+
+def _make_batch(algo, cfg, t: int, n: int, gen):
+    """A random RolloutBatch that passes ``validate``; actions and latents from the policy."""
+    import torch
+
+    from common.models.cts_policy import NUM_TASKS
+    from common.obs_spec import HEIGHTMAP_DIM, NUM_ACTIONS, PRIVILEGED_DIM, PROPRIO_DIM
+    from services.learner.rollout import RolloutBatch
+
+    p = algo.policy
+    s = round(STUDENT_FRACTION * n)
+    hist = cfg.env.observations.history_length
+    d = cfg.env.observations.depth
+
+    def randn(*shape):
+        return torch.randn(*shape, generator=gen)
+
+    def rand(*shape):
+        return torch.rand(*shape, generator=gen)
+
+    proprio, privileged = randn(t + 1, n, PROPRIO_DIM), randn(t + 1, n, PRIVILEGED_DIM)
+    heightmap = randn(t + 1, n, HEIGHTMAP_DIM).clamp(-1.0, 1.0)
+    task = torch.randint(0, NUM_TASKS, (n,), generator=gen).expand(t + 1, n).contiguous()
+    student_ids = torch.randperm(n, generator=gen)[:s].sort().values
+    student = torch.zeros(t, n, dtype=torch.bool)
+    student[:, student_ids] = True
+    dones = rand(t, n) < DONE_PROB
+    timeouts = dones & (rand(t, n) < TIMEOUT_SHARE)
+    history = randn(t, s, hist, PROPRIO_DIM)
+    depth = rand(t, s, d.height, d.width) - 0.5
+    hidden0 = torch.tanh(randn(s, cfg.policy.gru_hidden))
+    with torch.no_grad():
+        z_s = p.student_sequence(history, depth, proprio[:-1, student_ids], hidden0,
+                                 dones[:, student_ids])  # fmt: skip
+        z = p.teacher_latent(privileged[:-1], heightmap[:-1], task[:-1])
+        z[:, student_ids] = z_s
+        mean, _, _ = p.action_mean(z.reshape(t * n, -1), proprio[:-1].reshape(t * n, -1))
+        p.distribution.update(mean)
+        mean = mean.view(t, n, NUM_ACTIONS)
+        std = p.distribution.std.detach().reshape(t, n, NUM_ACTIONS).clone()
+        actions = mean + std * randn(t, n, NUM_ACTIONS)
+        log_prob = torch.distributions.Normal(mean, std).log_prob(actions).sum(-1)
+    return RolloutBatch(
+        proprio=proprio, privileged=privileged, heightmap=heightmap, task=task,
+        student=student, actions=actions, log_prob=log_prob, action_mean=mean,
+        action_std=std, rewards=0.1 * randn(t, n), dones=dones, timeouts=timeouts,
+        student_ids=student_ids, history=history, depth=depth,
+        student_latent=z_s.contiguous(), hidden0=hidden0,
+    )  # fmt: skip
+
+
+def run_ours(t: int, n: int, repeats: int) -> dict:
+    import torch
+
+    from common.config import RunConfig
+    from services.learner.cts_ppo import CTSPPO
+
+    torch.manual_seed(0)
+    gen = torch.Generator().manual_seed(0)
+    cfg = RunConfig()
+    algo = CTSPPO(cfg, "cpu")
+    split = {"ppo": 0.0, "distill": 0.0}
+
+    def timed(name, fn):
+        def wrapper(*args):
+            t0 = time.perf_counter()
+            out = fn(*args)
+            split[name] += time.perf_counter() - t0
+            return out
+
+        return wrapper
+
+    algo._ppo_epochs = timed("ppo", algo._ppo_epochs)
+    algo._distill = timed("distill", algo._distill)
+    times, ppo_s, distill_s, skipped = [], [], [], 0
+    for i in range(repeats + 1):
+        batch = _make_batch(algo, cfg, t, n, gen)
+        batch.validate(cfg)
+        split["ppo"] = split["distill"] = 0.0
+        t0 = time.perf_counter()
+        stats = algo.update(batch)
+        dt = time.perf_counter() - t0
+        if i == 0:
+            continue  # warm-up
+        times.append(dt)
+        ppo_s.append(split["ppo"])
+        distill_s.append(split["distill"])
+        skipped += stats.skipped_steps
+    k = times.index(statistics.median(times)) if len(times) % 2 else None
+    pick = (lambda xs: xs[k]) if k is not None else statistics.median
+    return {
+        "times": times, "median": statistics.median(times), "ppo_s": pick(ppo_s),
+        "distill_s": pick(distill_s), "skipped": skipped, "params": _params(algo.policy)
+        + _params(algo.critic), "student_envs": int(batch.student_ids.numel()),
+    }  # fmt: skip
+
+
+# ---------------------------------------------------------------------- rsl-rl PPO
+def _obs_dims() -> dict[str, int]:
+    from common.models.cts_policy import NUM_TASKS
+    from common.obs_spec import HEIGHTMAP_DIM, PRIVILEGED_DIM, PROPRIO_DIM
+
+    return {"proprio": PROPRIO_DIM, "privileged": PRIVILEGED_DIM, "heightmap": HEIGHTMAP_DIM,
+            "task": NUM_TASKS}  # fmt: skip
+
+
+def _mlp_params(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> int:
+    dims = [in_dim, *hidden, out_dim]
+    return sum(a * b + b for a, b in itertools.pairwise(dims))
+
+
+def _match_hidden(target: int, in_dim: int, out_dim: int, extra: int) -> tuple[int, ...]:
+    """Hidden sizes (4h, 2h, h), the shape of the paper's 512-256-128, whose MLP (plus
+    ``extra`` parameters) is nearest to ``target`` parameters."""
+
+    def count(h: int) -> int:
+        return _mlp_params(in_dim, (4 * h, 2 * h, h), out_dim) + extra
+
+    h = min(range(1, 4096), key=lambda h: abs(count(h) - target))
+    return (4 * h, 2 * h, h)
+
+
+def _rsl_sizes(ours: dict[str, int]) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    from common.obs_spec import NUM_ACTIONS
+
+    obs_dim = sum(_obs_dims().values())
+    actor = _match_hidden(ours["policy"], obs_dim, NUM_ACTIONS, NUM_ACTIONS)  # + std param
+    critic = _match_hidden(ours["critic"], obs_dim, 1, 0)
+    return actor, critic
+
+
+def _random_obs(n: int, gen):
+    import torch
+    from tensordict import TensorDict
+
+    from common.models.cts_policy import NUM_TASKS
+
+    dims = _obs_dims()
+    obs = {k: torch.randn(n, v, generator=gen) for k, v in dims.items() if k != "task"}
+    task = torch.randint(0, NUM_TASKS, (n,), generator=gen)
+    obs["task"] = torch.nn.functional.one_hot(task, NUM_TASKS).float()
+    return TensorDict(obs, batch_size=[n])
+
+
+def run_rsl(t: int, n: int, repeats: int, actor_hidden, critic_hidden) -> dict:
+    import torch
+    from rsl_rl.algorithms import PPO
+    from rsl_rl.models import MLPModel
+    from rsl_rl.storage import RolloutStorage
+
+    from common.config import RunConfig
+    from common.obs_spec import NUM_ACTIONS
+
+    torch.manual_seed(0)
+    gen = torch.Generator().manual_seed(0)
+    alg = RunConfig().algorithm
+    obs = _random_obs(n, gen)
+    groups = {"actor": list(_obs_dims()), "critic": list(_obs_dims())}
+    dist = {"class_name": "GaussianDistribution", "init_std": RunConfig().policy.init_std}
+    actor = MLPModel(obs, groups, "actor", NUM_ACTIONS, actor_hidden, "elu", True, dist)
+    critic = MLPModel(obs, groups, "critic", 1, critic_hidden, "elu", True)
+    storage = RolloutStorage("rl", n, t, obs, [NUM_ACTIONS], "cpu")
+    ppo = PPO(
+        actor, critic, storage, num_learning_epochs=alg.num_epochs,
+        num_mini_batches=alg.num_mini_batches, clip_param=alg.clip, gamma=alg.gamma,
+        lam=alg.lam, value_loss_coef=alg.value_coef, entropy_coef=alg.entropy_coef,
+        learning_rate=alg.learning_rate, max_grad_norm=alg.max_grad_norm,
+        schedule=alg.schedule, desired_kl=alg.desired_kl, device="cpu",
+    )  # fmt: skip
+    ppo.train_mode()
+    times = []
+    for i in range(repeats + 1):
+        with torch.inference_mode():
+            o = obs
+            for _ in range(t):
+                ppo.act(o)
+                o = _random_obs(n, gen)
+                dones = (torch.rand(n, generator=gen) < DONE_PROB).long()
+                time_outs = (dones.bool() & (torch.rand(n, generator=gen) < TIMEOUT_SHARE)).float()
+                rewards = 0.1 * torch.randn(n, generator=gen)
+                ppo.process_env_step(o, rewards, dones, {"time_outs": time_outs})
+            ppo.compute_returns(o)
+            obs = o
+        t0 = time.perf_counter()
+        ppo.update()
+        dt = time.perf_counter() - t0
+        if i:
+            times.append(dt)
+    return {"times": times, "median": statistics.median(times),
+            "params": _params(actor) + _params(critic), "actor_params": _params(actor),
+            "critic_params": _params(critic)}  # fmt: skip
+
+
+# ---------------------------------------------------------------------- driver
+def child(args: argparse.Namespace) -> None:
+    _pin(args.threads)
+    if args.mode == "ours":
+        res = run_ours(args.steps, args.envs, args.repeats)
+    else:
+        actor_hidden, critic_hidden = _rsl_sizes(_our_counts())
+        res = run_rsl(args.steps, args.envs, args.repeats, actor_hidden, critic_hidden)
+        res["actor_hidden"], res["critic_hidden"] = actor_hidden, critic_hidden
+    res["peak_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps(res))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--envs", type=int, default=256, help="N, envs per rollout")
+    parser.add_argument("--steps", type=int, default=24, help="T, policy steps per rollout")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (and cores)")
+    parser.add_argument("--repeats", type=int, default=3, help="timed updates per side")
+    parser.add_argument("--mode", choices=["ours", "rsl"], help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.mode:
+        child(args)
+        return
+    th = str(args.threads)
+    env = dict(os.environ, OMP_NUM_THREADS=th, MKL_NUM_THREADS=th, OPENBLAS_NUM_THREADS=th)
+    res = {}
+    for mode in ("rsl", "ours"):
+        proc = subprocess.run(
+            [sys.executable, __file__, "--mode", mode, "--envs", str(args.envs),
+             "--steps", str(args.steps), "--threads", th, "--repeats", str(args.repeats)],
+            env=env, capture_output=True, text=True,
+        )  # fmt: skip
+        if proc.returncode:
+            sys.exit(f"{mode} run failed (exit {proc.returncode}):\n{proc.stderr}")
+        res[mode] = json.loads(proc.stdout.strip().splitlines()[-1])
+    ours, rsl = res["ours"], res["rsl"]
+    counts = _our_counts()
+    samples = args.envs * args.steps
+    print(
+        f"{args.envs} envs x {args.steps} steps = {samples:,} samples per update "
+        f"({ours['student_envs']} student envs), {args.threads} torch threads, "
+        f"warm-up 1 + median of {args.repeats} updates"
+    )
+    print(
+        f"parameters: CTS-MoE {ours['params']:,} (policy {counts['policy']:,} + critic "
+        f"{counts['critic']:,}); rsl-rl {rsl['params']:,} (actor {rsl['actor_params']:,} "
+        f"hidden {list(rsl['actor_hidden'])} + critic {rsl['critic_params']:,} hidden "
+        f"{list(rsl['critic_hidden'])}), {rsl['params'] / ours['params'] - 1:+.1%}"
+    )
+    print(f"{'run':<34}{'s/update':>10}{'samples/s':>11}{'peak RSS MB':>13}   runs (s)")
+    for label, r in (("(a) rsl-rl PPO.update, MLP", rsl), ("(b) CTSPPO.update (ours)", ours)):
+        runs = " ".join(f"{x:.2f}" for x in r["times"])
+        print(f"{label:<34}{r['median']:>10.2f}{samples / r['median']:>11,.0f}"
+              f"{r['peak_mb']:>13.0f}   {runs}")  # fmt: skip
+    ratio = rsl["median"] / ours["median"]
+    verdict = "met" if ratio >= 1.0 else "not met"
+    print(f"ours / rsl-rl samples/s: {ratio:.2f} (goal >= 1.0: {verdict})")
+    rest = ours["median"] - ours["ppo_s"] - ours["distill_s"]
+    m = ours["median"]
+    print(
+        f"our split: PPO epochs {ours['ppo_s']:.2f} s ({ours['ppo_s'] / m:.0%}), "
+        f"distillation {ours['distill_s']:.2f} s ({ours['distill_s'] / m:.0%}), "
+        f"rest (validate, GAE/POPArt, normalisers) {rest:.2f} s ({rest / m:.0%}); "
+        f"skipped optimiser steps: {ours['skipped']}"
+    )
+
+
+if __name__ == "__main__":
+    main()

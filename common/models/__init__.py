@@ -1,0 +1,1 @@
+"""Networks shared by the actor (inference) and the learner (training)."""

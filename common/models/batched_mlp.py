@@ -1,0 +1,46 @@
+"""K independent MLPs evaluated as one batched operation (experts, critic heads)."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import torch
+from rsl_rl.utils import resolve_nn_activation
+from torch import nn
+
+
+class BatchedLinear(nn.Module):
+    """K linear layers: weight [K, in, out], bias [K, 1, out], initialised as ``nn.Linear``."""
+
+    def __init__(self, k: int, in_dim: int, out_dim: int) -> None:
+        super().__init__()
+        bound = 1.0 / math.sqrt(in_dim)
+        self.weight = nn.Parameter(torch.empty(k, in_dim, out_dim).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(k, 1, out_dim).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """[B, in] (the same input for every layer) or [K, B, in] -> [K, B, out]."""
+        if x.dim() == 2:  # one GEMM for all K layers
+            k, i, o = self.weight.shape
+            w = self.weight.permute(1, 0, 2).reshape(i, k * o)
+            return (x @ w).view(-1, k, o).transpose(0, 1) + self.bias
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class BatchedMLP(nn.Module):
+    """K MLPs of the same shape: [B, in] -> [K, B, out]; hidden layers use ``activation``,
+    the output layer is linear (``self.layers[-1]``, rescaled by POPArt for critic heads)."""
+
+    def __init__(
+        self, k: int, in_dim: int, hidden: tuple[int, ...], out_dim: int, activation: str
+    ) -> None:
+        super().__init__()
+        dims = [in_dim, *hidden, out_dim]
+        self.layers = nn.ModuleList(BatchedLinear(k, a, b) for a, b in itertools.pairwise(dims))
+        self.act = resolve_nn_activation(activation)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for layer in self.layers[:-1]:
+            x = self.act(layer(x))
+        return self.layers[-1](x)

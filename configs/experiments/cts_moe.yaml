@@ -1,0 +1,2 @@
+# CTS-MoE (the paper's method): the default configuration.
+name: cts-moe

@@ -1,0 +1,68 @@
+"""Checkpoints: written atomically (temp file, then rename), the last K kept, loaded without
+executing code (``torch.load(weights_only=True)`` accepts tensors and plain containers only).
+
+A checkpoint is a dict: ``iteration`` (int), ``config`` (the run's config as plain data),
+``algorithm`` (``CTSPPO.state_dict()``: weights, optimisers, POPArt statistics, observation
+normalisers, learning rate) and ``rng`` (torch's RNG state).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+from typing import Any
+
+import torch
+
+PATTERN = re.compile(r"^model_(\d+)\.pt$")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is missing, unreadable or not one of ours."""
+
+
+def checkpoint_path(folder: Path, iteration: int) -> Path:
+    return folder / f"model_{iteration:06d}.pt"
+
+
+def save_checkpoint(folder: Path, iteration: int, state: dict[str, Any], keep: int) -> Path:
+    """Write ``state`` as the checkpoint of ``iteration`` and delete all but the newest
+    ``keep`` checkpoints in ``folder``; returns the file written."""
+    folder.mkdir(parents=True, exist_ok=True)
+    path = checkpoint_path(folder, iteration)
+    tmp = path.with_suffix(".pt.tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+    for old in list_checkpoints(folder)[:-keep]:
+        old.unlink(missing_ok=True)
+    return path
+
+
+def list_checkpoints(folder: Path) -> list[Path]:
+    """Checkpoint files in ``folder``, oldest first."""
+    if not folder.is_dir():
+        return []
+    found = [(int(m.group(1)), p) for p in folder.iterdir() if (m := PATTERN.match(p.name))]
+    return [p for _, p in sorted(found)]
+
+
+def latest_checkpoint(folder: Path) -> Path | None:
+    found = list_checkpoints(folder)
+    return found[-1] if found else None
+
+
+def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict[str, Any]:
+    """Read a checkpoint safely; raises ``CheckpointError`` naming the file and problem."""
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: no such checkpoint") from None
+    except Exception as err:  # unpickling refused, truncated file, not a torch file
+        raise CheckpointError(f"{path}: cannot be read safely: {err}") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: not a training checkpoint (a {type(state).__name__})")
+    missing = {"iteration", "config", "algorithm", "rng"} - set(state)
+    if missing:
+        raise CheckpointError(f"{path}: not a training checkpoint (missing {sorted(missing)})")
+    return state
