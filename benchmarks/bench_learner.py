@@ -19,7 +19,9 @@ Two measurements, each in its own process pinned to the first ``--threads`` core
 Each side runs one warm-up update, then ``--repeats`` timed updates (a fresh rollout before
 each, untimed); the median is reported as samples/s (T x N samples per update). Our split
 into PPO epochs, distillation and the rest comes from wrapping the instance's bound
-``_ppo_epochs`` / ``_distill`` methods (the library code is not changed).
+``_ppo_epochs`` / ``_distill`` methods (the library code is not changed). "min cores" is the
+lowest CPU-seconds / wall-seconds of a timed update: below ``--threads`` the process did not
+get its cores (other work on the machine), and the run warns that its timings are not clean.
 """
 
 from __future__ import annotations
@@ -141,24 +143,25 @@ def run_ours(t: int, n: int, repeats: int) -> dict:
 
     algo._ppo_epochs = timed("ppo", algo._ppo_epochs)
     algo._distill = timed("distill", algo._distill)
-    times, ppo_s, distill_s, skipped = [], [], [], 0
+    times, cpu_share, ppo_s, distill_s, skipped = [], [], [], [], 0
     for i in range(repeats + 1):
         batch = _make_batch(algo, cfg, t, n, gen)
         batch.validate(cfg)
         split["ppo"] = split["distill"] = 0.0
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         stats = algo.update(batch)
-        dt = time.perf_counter() - t0
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         if i == 0:
             continue  # warm-up
         times.append(dt)
+        cpu_share.append(cpu / dt)
         ppo_s.append(split["ppo"])
         distill_s.append(split["distill"])
         skipped += stats.skipped_steps
     k = times.index(statistics.median(times)) if len(times) % 2 else None
     pick = (lambda xs: xs[k]) if k is not None else statistics.median
     return {
-        "times": times, "median": statistics.median(times), "ppo_s": pick(ppo_s),
+        "times": times, "median": statistics.median(times), "cpu": cpu_share, "ppo_s": pick(ppo_s),
         "distill_s": pick(distill_s), "skipped": skipped, "params": _params(algo.policy)
         + _params(algo.critic), "student_envs": int(batch.student_ids.numel()),
     }  # fmt: skip
@@ -237,7 +240,7 @@ def run_rsl(t: int, n: int, repeats: int, actor_hidden, critic_hidden) -> dict:
         schedule=alg.schedule, desired_kl=alg.desired_kl, device="cpu",
     )  # fmt: skip
     ppo.train_mode()
-    times = []
+    times, cpu_share = [], []
     for i in range(repeats + 1):
         with torch.inference_mode():
             o = obs
@@ -250,12 +253,13 @@ def run_rsl(t: int, n: int, repeats: int, actor_hidden, critic_hidden) -> dict:
                 ppo.process_env_step(o, rewards, dones, {"time_outs": time_outs})
             ppo.compute_returns(o)
             obs = o
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         ppo.update()
-        dt = time.perf_counter() - t0
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         if i:
             times.append(dt)
-    return {"times": times, "median": statistics.median(times),
+            cpu_share.append(cpu / dt)
+    return {"times": times, "median": statistics.median(times), "cpu": cpu_share,
             "params": _params(actor) + _params(critic), "actor_params": _params(actor),
             "critic_params": _params(critic)}  # fmt: skip
 
@@ -286,6 +290,7 @@ def main() -> None:
         return
     th = str(args.threads)
     env = dict(os.environ, OMP_NUM_THREADS=th, MKL_NUM_THREADS=th, OPENBLAS_NUM_THREADS=th)
+    load = os.getloadavg()[0]  # other work on these cores makes the timings noisy
     res = {}
     for mode in ("rsl", "ours"):
         proc = subprocess.run(
@@ -302,7 +307,7 @@ def main() -> None:
     print(
         f"{args.envs} envs x {args.steps} steps = {samples:,} samples per update "
         f"({ours['student_envs']} student envs), {args.threads} torch threads, "
-        f"warm-up 1 + median of {args.repeats} updates"
+        f"warm-up 1 + median of {args.repeats} updates; load average before: {load:.2f}"
     )
     print(
         f"parameters: CTS-MoE {ours['params']:,} (policy {counts['policy']:,} + critic "
@@ -310,11 +315,15 @@ def main() -> None:
         f"hidden {list(rsl['actor_hidden'])} + critic {rsl['critic_params']:,} hidden "
         f"{list(rsl['critic_hidden'])}), {rsl['params'] / ours['params'] - 1:+.1%}"
     )
-    print(f"{'run':<34}{'s/update':>10}{'samples/s':>11}{'peak RSS MB':>13}   runs (s)")
+    print(f"{'run':<30}{'s/update':>9}{'samples/s':>11}{'peak RSS MB':>13}"
+          f"{'min cores':>11}   runs (s)")  # fmt: skip
     for label, r in (("(a) rsl-rl PPO.update, MLP", rsl), ("(b) CTSPPO.update (ours)", ours)):
         runs = " ".join(f"{x:.2f}" for x in r["times"])
-        print(f"{label:<34}{r['median']:>10.2f}{samples / r['median']:>11,.0f}"
-              f"{r['peak_mb']:>13.0f}   {runs}")  # fmt: skip
+        print(f"{label:<30}{r['median']:>9.2f}{samples / r['median']:>11,.0f}"
+              f"{r['peak_mb']:>13.0f}{min(r['cpu']):>11.2f}   {runs}")  # fmt: skip
+    if min(min(r["cpu"]) for r in (rsl, ours)) < 0.9 * args.threads:
+        print(f"  warning: an update got less than 90 % of {args.threads} cores (CPU s / wall s);"
+              " other work on the machine, the timings are not clean")  # fmt: skip
     ratio = rsl["median"] / ours["median"]
     verdict = "met" if ratio >= 1.0 else "not met"
     print(f"ours / rsl-rl samples/s: {ratio:.2f} (goal >= 1.0: {verdict})")

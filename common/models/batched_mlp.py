@@ -29,7 +29,7 @@ class BatchedLinear(nn.Module):
 
 
 class BatchedMLP(nn.Module):
-    """K MLPs of the same shape: [B, in] -> [K, B, out]; hidden layers use ``activation``,
+    """K MLPs of the same shape: [*B, in] -> [K, *B, out]; hidden layers use ``activation``,
     the output layer is linear (``self.layers[-1]``, rescaled by POPArt for critic heads)."""
 
     def __init__(
@@ -41,6 +41,9 @@ class BatchedMLP(nn.Module):
         self.act = resolve_nn_activation(activation)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        lead = x.shape[:-1]
+        x = x.reshape(-1, x.shape[-1])  # one shared input for every MLP's first layer
         for layer in self.layers[:-1]:
             x = self.act(layer(x))
-        return self.layers[-1](x)
+        x = self.layers[-1](x)
+        return x.view(x.shape[0], *lead, x.shape[-1])

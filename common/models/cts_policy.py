@@ -109,8 +109,8 @@ class StudentEncoder(nn.Module):
 
 
 class MoEActor(nn.Module):
-    """Router and experts: (z [B, latent], o^p [B, 45]) -> (mean [B, 12], router logits
-    [B, E], expert means [E, B, 12]). The E experts run as one batched MLP."""
+    """Router and experts: (z [*B, latent], o^p [*B, 45]) -> (mean [*B, 12], router logits
+    [*B, E], expert means [E, *B, 12]). The E experts run as one batched MLP."""
 
     def __init__(self, cfg: PolicyConfig) -> None:
         super().__init__()
@@ -124,9 +124,9 @@ class MoEActor(nn.Module):
         self, z: torch.Tensor, proprio: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         logits = self.router(z)
-        means = self.experts(torch.cat([z, proprio], dim=-1))  # [E, B, 12]
-        g = torch.softmax(logits, dim=-1)  # [B, E]
-        return torch.einsum("be,eba->ba", g, means), logits, means
+        means = self.experts(torch.cat([z, proprio], dim=-1))  # [E, *B, 12]
+        g = torch.softmax(logits, dim=-1).movedim(-1, 0).unsqueeze(-1)  # [E, *B, 1]
+        return (g * means).sum(0), logits, means
 
 
 class CTSPolicy(nn.Module):

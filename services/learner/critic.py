@@ -36,10 +36,8 @@ class MultiCritic(nn.Module):
     def forward(self, z_t: torch.Tensor, proprio: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
         """Whitened value [*B] of each sample from its task's head: z_t [*B, latent],
         normalised o^p [*B, 45], task [*B] int64 (training tasks only)."""
-        x = torch.cat([z_t, proprio], dim=-1)
-        out = self.heads(x.reshape(-1, x.shape[-1]))[..., 0]  # [K, prod(B)]
-        head = self.head_of(task).reshape(1, -1)
-        return out.gather(0, head)[0].view(task.shape)
+        out = self.heads(torch.cat([z_t, proprio], dim=-1))[..., 0]  # [K, *B]
+        return out.gather(0, self.head_of(task).unsqueeze(0))[0]
 
     def value(self, z_t: torch.Tensor, proprio: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
         """Unnormalised value [B] (return units)."""

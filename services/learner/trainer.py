@@ -227,7 +227,9 @@ class Trainer:
             w.add_scalar(f"Loss/{name}", getattr(s, name), it)
         w.add_scalar("Policy/kl", s.kl, it)
         w.add_scalar("Policy/learning_rate", s.learning_rate, it)
-        w.add_scalar("Policy/mean_std", float(self.policy.distribution.std_param.mean()), it)
+        w.add_scalar(
+            "Policy/mean_std", float(self.policy.distribution.std_param.detach().mean()), it
+        )
         w.add_scalar("Perf/env_steps_per_s", rate, it)
         w.add_scalar("Perf/skipped_steps", s.skipped_steps, it)
         for k, task in enumerate(TRAIN_TASKS):

@@ -1,0 +1,132 @@
+"""In-process trainer on the real env: learning trend, exact resume, safe checkpoints."""
+
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from batches import random_batch, small_config
+
+from common.config import STUDENT, RunConfig
+from services.learner.checkpoint import CheckpointError, list_checkpoints, load_checkpoint
+from services.learner.train import main as train_main
+from services.learner.trainer import IncompatibleCheckpointError, Trainer
+
+
+def tiny_run(**over: dict) -> RunConfig:
+    base = {
+        "env": {"num_envs": 8},
+        "trainer": {"steps_per_env": 12, "save_interval": 2, "keep_checkpoints": 2},
+    }
+    for k, v in over.items():
+        base[k] = {**base.get(k, {}), **v}
+    return small_config(**base)
+
+
+def test_collect_builds_a_valid_batch_with_the_student_columns(tmp_path: Path) -> None:
+    cfg = tiny_run(env={"num_envs": 8})
+    tr = Trainer(cfg, tmp_path, resume=False)
+    batch, info = tr.collect()
+    batch.validate(cfg)
+    assert batch.proprio.shape == (13, 8, 45) and batch.actions.shape == (12, 8, 12)
+    students = np.flatnonzero(tr.obs.group == STUDENT)
+    assert batch.student_ids.tolist() == students.tolist() == [0]  # 15 % of 8 envs
+    assert batch.student[:, 0].all() and not batch.student[:, 1:].any()
+    assert batch.depth.abs().sum() > 0  # the student's camera sees the floor
+    assert set(info.reward_per_task) == {"flat", "ascend", "descend", "gap", "climb_up",
+                                         "climb_down"}  # fmt: skip
+
+
+def test_short_training_run_on_flat_raises_the_reward(tmp_path: Path) -> None:
+    # a fixed learning rate: over the first few thousand samples the KL-adaptive rate of
+    # these tiny networks sits near its floor and the trend would take far longer to show
+    cfg = tiny_run(
+        env={"num_envs": 16},
+        trainer={"tasks": ["flat"], "steps_per_env": 24, "save_interval": 100},
+        algorithm={"schedule": "fixed"},
+    )
+    tr = Trainer(cfg, tmp_path, resume=False)
+    rewards = [info.reward_per_task["flat"] for info, _ in tr.train(30)]
+    # the trend, not a number: the last iterations beat the first ones clearly
+    assert np.mean(rewards[-5:]) > np.mean(rewards[:5]) + 0.0015, rewards
+    assert np.polyfit(np.arange(len(rewards)), rewards, 1)[0] > 0, rewards
+
+
+def test_resume_gives_the_same_next_update_as_an_uninterrupted_run(tmp_path: Path) -> None:
+    cfg = tiny_run()
+    a = Trainer(cfg, tmp_path, resume=False)
+    for seed in (1, 2):  # some history: Adam moments, POPArt statistics, normalisers
+        a.alg.update(random_batch(cfg, t=6, n=8, s=1, seed=seed))
+    a.iteration = 2
+    a.save()
+    nxt = random_batch(cfg, t=6, n=8, s=1, seed=3)
+    a.alg.update(nxt)
+    b = Trainer(cfg, tmp_path, resume=True)
+    assert b.iteration == 2
+    b.alg.update(nxt)
+    for name in ("policy", "critic"):
+        sa, sb = getattr(a.alg, name).state_dict(), getattr(b.alg, name).state_dict()
+        for k in sa:
+            assert torch.equal(sa[k], sb[k]), f"{name}.{k} differs after resume"
+    assert a.alg.learning_rate == b.alg.learning_rate
+
+
+def test_trainer_checkpoints_keep_the_last_k_and_continue_the_count(tmp_path: Path) -> None:
+    cfg = tiny_run()
+    Trainer(cfg, tmp_path, resume=False).train(5)
+    names = [p.name for p in list_checkpoints(tmp_path / "checkpoints")]
+    assert names == ["model_000004.pt", "model_000005.pt"]  # every 2, the end, keep 2
+    resumed = Trainer(cfg, tmp_path, resume=True)
+    assert resumed.iteration == 5
+    resumed.train(1)
+    assert list_checkpoints(tmp_path / "checkpoints")[-1].name == "model_000006.pt"
+    assert not list((tmp_path / "checkpoints").glob("*.tmp"))
+    assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
+
+
+def test_checkpoint_of_other_network_sizes_is_refused(tmp_path: Path) -> None:
+    Trainer(tiny_run(), tmp_path, resume=False).save()
+    other = tiny_run(policy={"num_experts": 3, "gru_hidden": 8})
+    with pytest.raises(IncompatibleCheckpointError) as err:
+        Trainer(other, tmp_path, resume=True)
+    assert "policy.num_experts: checkpoint 6, config 3" in str(err.value)
+    assert "policy.gru_hidden: checkpoint 16, config 8" in str(err.value)
+
+
+class Boom:
+    def __reduce__(self):  # runs on unpickling
+        return (print, ("code ran",))
+
+
+def test_checkpoints_load_without_executing_code(tmp_path: Path, capsys) -> None:
+    path = tmp_path / "model_000001.pt"
+    torch.save({"iteration": 1, "config": {}, "algorithm": Boom(), "rng": {}}, path)
+    with pytest.raises(CheckpointError, match="cannot be read safely"):
+        load_checkpoint(path)
+    assert "code ran" not in capsys.readouterr().out
+    path.write_bytes(pickle.dumps({"iteration": 1}))
+    with pytest.raises(CheckpointError):
+        load_checkpoint(path)
+    torch.save({"iteration": 1}, path)
+    with pytest.raises(CheckpointError, match="missing"):
+        load_checkpoint(path)
+
+
+def test_train_command_runs_and_resumes(tmp_path: Path, capsys) -> None:
+    cfg_file = tmp_path / "run.yaml"
+    cfg_file.write_text(
+        "env:\n  num_envs: 4\ntrainer:\n  steps_per_env: 4\n  tasks: [flat]\n"
+        "policy:\n  gru_hidden: 8\n  expert_hidden: [16]\n  router_hidden: [16]\n"
+        "  critic_hidden: [16]\n  privileged_hidden: [16]\n  heightmap_hidden: [16]\n"
+        "  history_hidden: [16]\n  depth_channels: [2, 2, 2]\n"
+    )
+    run = tmp_path / "run"
+    train_main(["--config", str(cfg_file), "--iterations", "2", "--run-dir", str(run)])
+    out = capsys.readouterr().out
+    assert "it     1 |" in out and "it     2 |" in out and "reward/step  flat" in out
+    train_main(["--config", str(cfg_file), "--iterations", "1", "--run-dir", str(run)])
+    out = capsys.readouterr().out
+    assert "resumed from" in out and "it     3 |" in out
