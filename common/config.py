@@ -308,7 +308,7 @@ class AlgorithmConfig(_Model):
     logit_coef: float = Field(1e-5, ge=0)
     behavior_coef: float = Field(1.0, ge=0, description="distillation MSE coefficient")
     distill_learning_rate: float = Field(1e-3, gt=0)
-    distill_epochs: int = Field(2, ge=1)
+    distill_epochs: int = Field(1, ge=1)
     distill_mini_batches: int = Field(1, ge=1, description="over student envs")
 
 

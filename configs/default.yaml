@@ -155,7 +155,7 @@ algorithm:
   logit_coef: 1.0e-05
   behavior_coef: 1.0
   distill_learning_rate: 0.001
-  distill_epochs: 2
+  distill_epochs: 1
   distill_mini_batches: 1
 # The in-process trainer.
 trainer:

@@ -71,3 +71,48 @@ def test_not_a_mapping_and_not_yaml(tmp_path: Path) -> None:
 def test_make_config_merges_nested_overrides() -> None:
     c = make_config({"env": {"rewards": {"shared_reward": True}}})
     assert c.env.rewards.shared_reward and c.env.rewards.weights == PAPER_REWARD_WEIGHTS
+
+
+EXPERIMENTS = {
+    "cts_moe": {},
+    "cts_single": {("policy", "num_experts"): 1},
+    "blind_cts_moe": {("policy", "blind"): True},
+    "blind_cts_single": {("policy", "num_experts"): 1, ("policy", "blind"): True},
+    "mc_mr": {},
+    "sc_mr": {("policy", "shared_critic"): True},
+    "mc_sr": {("env", "rewards", "shared_reward"): True},
+    "sc_sr": {("policy", "shared_critic"): True, ("env", "rewards", "shared_reward"): True},
+}
+ABLATION_TASKS = {("trainer", "tasks"): ("flat", "climb_up")}
+
+
+def _leaves(d: dict, prefix: tuple = ()) -> dict[tuple, object]:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and k != "weights":
+            out.update(_leaves(v, (*prefix, k)))
+        else:
+            out[(*prefix, k)] = v
+    return out
+
+
+@pytest.mark.parametrize("name", list(EXPERIMENTS))
+def test_experiment_configs_differ_from_the_default_only_in_their_switch(name: str) -> None:
+    cfg = load_config(CONFIGS / "experiments" / f"{name}.yaml")
+    base = _leaves(RunConfig().model_dump())
+    got = _leaves(cfg.model_dump())
+    diff = {k: v for k, v in got.items() if base[k] != v and k != ("name",)}
+    want = dict(EXPERIMENTS[name])
+    if name[:2] in ("mc", "sc"):
+        want.update(ABLATION_TASKS)
+    assert diff == want
+    assert cfg.name == name.replace("_", "-")
+
+
+def test_compact_preset_shrinks_networks_and_envs_only() -> None:
+    cfg = load_config(CONFIGS / "compact_cpu.yaml")
+    base = RunConfig()
+    assert cfg.env.num_envs < base.env.num_envs
+    assert cfg.policy.expert_hidden[0] < base.policy.expert_hidden[0]
+    assert cfg.algorithm == base.algorithm
+    assert cfg.env.model_dump(exclude={"num_envs"}) == base.env.model_dump(exclude={"num_envs"})

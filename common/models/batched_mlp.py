@@ -21,10 +21,8 @@ class BatchedLinear(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """[B, in] (the same input for every layer) or [K, B, in] -> [K, B, out]."""
-        if x.dim() == 2:  # one GEMM for all K layers
-            k, i, o = self.weight.shape
-            w = self.weight.permute(1, 0, 2).reshape(i, k * o)
-            return (x @ w).view(-1, k, o).transpose(0, 1) + self.bias
+        if x.dim() == 2:
+            x = x.expand(self.weight.shape[0], -1, -1)
         return torch.baddbmm(self.bias, x, self.weight)
 
 
@@ -39,6 +37,8 @@ class BatchedMLP(nn.Module):
         dims = [in_dim, *hidden, out_dim]
         self.layers = nn.ModuleList(BatchedLinear(k, a, b) for a, b in itertools.pairwise(dims))
         self.act = resolve_nn_activation(activation)
+        if hasattr(self.act, "inplace"):  # on each layer's fresh output: saves a copy
+            self.act.inplace = True
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         lead = x.shape[:-1]
@@ -47,3 +47,11 @@ class BatchedMLP(nn.Module):
             x = self.act(layer(x))
         x = self.layers[-1](x)
         return x.view(x.shape[0], *lead, x.shape[-1])
+
+    def member(self, k: int, x: torch.Tensor) -> torch.Tensor:
+        """MLP k alone: [M, in] -> [M, out]."""
+        for i, layer in enumerate(self.layers):
+            x = torch.addmm(layer.bias[k], x, layer.weight[k])
+            if i < len(self.layers) - 1:
+                x = self.act(x)
+        return x

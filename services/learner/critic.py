@@ -3,8 +3,8 @@
     v~_k(z_t, o^p) = MLP_k(z_t (+) o^p)        whitened value of task k (POPArt)
     V(s)           = sigma_c v~_c + mu_c        a sample's value comes from its task c only
 
-All heads run as one batched MLP and each sample's value is gathered from its own task's
-head, so a head gets no gradient from other tasks' samples. ``shared_critic`` keeps one head
+Each sample goes through its own task's head only (the samples of one task at a time), so
+a head gets no gradient from other tasks' samples and no head computes values it discards. ``shared_critic`` keeps one head
 (and one set of return statistics) for all tasks: the paper's single-critic ablation.
 """
 
@@ -36,8 +36,13 @@ class MultiCritic(nn.Module):
     def forward(self, z_t: torch.Tensor, proprio: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
         """Whitened value [*B] of each sample from its task's head: z_t [*B, latent],
         normalised o^p [*B, 45], task [*B] int64 (training tasks only)."""
-        out = self.heads(torch.cat([z_t, proprio], dim=-1))[..., 0]  # [K, *B]
-        return out.gather(0, self.head_of(task).unsqueeze(0))[0]
+        x = torch.cat([z_t, proprio], dim=-1).reshape(-1, z_t.shape[-1] + proprio.shape[-1])
+        head = self.head_of(task).reshape(-1)
+        out = x.new_empty(x.shape[0])
+        for k in torch.unique(head).tolist():
+            idx = (head == k).nonzero().squeeze(1)
+            out[idx] = self.heads.member(k, x[idx])[:, 0]
+        return out.view(task.shape)
 
     def value(self, z_t: torch.Tensor, proprio: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
         """Unnormalised value [B] (return units)."""

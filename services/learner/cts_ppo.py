@@ -117,9 +117,9 @@ class CTSPPO:
             *self.policy.distribution.parameters(),
             *self.critic.parameters(),
         ]
-        self.optimizer = torch.optim.Adam(rl_params, lr=self.learning_rate)
+        self.optimizer = torch.optim.Adam(rl_params, lr=self.learning_rate, fused=True)
         self.distill_optimizer = torch.optim.Adam(
-            self.policy.student.parameters(), lr=self.alg.distill_learning_rate
+            self.policy.student.parameters(), lr=self.alg.distill_learning_rate, fused=True
         )
         self.skipped_total = 0  # optimiser steps skipped since start
 
