@@ -101,6 +101,7 @@ class Boom:
         return (print, ("code ran",))
 
 
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol")
 def test_checkpoints_load_without_executing_code(tmp_path: Path, capsys) -> None:
     path = tmp_path / "model_000001.pt"
     torch.save({"iteration": 1, "config": {}, "algorithm": Boom(), "rng": {}}, path)

@@ -4,8 +4,9 @@
     V(s)           = sigma_c v~_c + mu_c        a sample's value comes from its task c only
 
 Each sample goes through its own task's head only (the samples of one task at a time), so
-a head gets no gradient from other tasks' samples and no head computes values it discards. ``shared_critic`` keeps one head
-(and one set of return statistics) for all tasks: the paper's single-critic ablation.
+a head gets no gradient from other tasks' samples and no head computes values it discards.
+``shared_critic`` keeps one head (and one set of return statistics) for all tasks: the
+paper's single-critic ablation.
 """
 
 from __future__ import annotations

@@ -202,12 +202,14 @@ class Trainer:
         """One progress block on stdout and the same figures as TensorBoard scalars."""
         it, w = self.iteration, self.writer
         rate = samples / (info.seconds + update_s)
-        ep_len = float(np.mean(info.episode_lengths)) if info.episode_lengths else float("nan")
+        ep_len = float(np.mean(info.episode_lengths)) if info.episode_lengths else 0.0
+        episodes = f"episodes {len(info.episode_lengths)}"
+        if info.episode_lengths:
+            episodes += f", mean length {ep_len:.0f}, successes {info.successes}"
         rewards = "  ".join(f"{k} {v:+.3f}" for k, v in info.reward_per_task.items())
         print(
             f"it {it:5d} | {rate:7.0f} env-steps/s (collect {info.seconds:.2f} s, update "
-            f"{update_s:.2f} s) | episodes {len(info.episode_lengths)}, mean length "
-            f"{ep_len:.0f}\n"
+            f"{update_s:.2f} s) | {episodes}\n"
             f"   reward/step  {rewards}\n"
             f"   value {s.value_loss:.4f}  surrogate t {s.surrogate_teacher:+.4f} "
             f"s {s.surrogate_student:+.4f}  entropy {s.entropy:.3f}  distill "
