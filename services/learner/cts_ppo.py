@@ -34,6 +34,7 @@ student samples z_t is detached, so that psi_t is shaped by the teacher group's 
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import torch
@@ -46,6 +47,7 @@ from services.learner.critic import MultiCritic
 from services.learner.rollout import RolloutBatch
 
 LR_MIN, LR_MAX = 1e-5, 1e-2  # adaptive-KL learning-rate bounds (rsl-rl's)
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -135,6 +137,11 @@ class CTSPPO:
         self.policy.update_normalization(b.proprio[:-1], b.privileged[:-1], b.heightmap[:-1])
         stats.learning_rate = self.learning_rate
         self.skipped_total += stats.skipped_steps
+        if stats.skipped_steps:
+            log.warning(
+                "skipped %d optimiser steps with a non-finite loss or gradient (%d so far); "
+                "their weights are unchanged", stats.skipped_steps, self.skipped_total,
+            )  # fmt: skip
         return stats
 
     # ------------------------------------------------------------------ steps 1-4

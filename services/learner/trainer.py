@@ -207,6 +207,11 @@ class Trainer:
         if info.episode_lengths:
             episodes += f", mean length {ep_len:.0f}, successes {info.successes}"
         rewards = "  ".join(f"{k} {v:+.3f}" for k, v in info.reward_per_task.items())
+        usage = "  ".join(
+            f"{task} " + "/".join(f"{100 * u:.0f}" for u in s.expert_usage_per_task[k])
+            for k, task in enumerate(TRAIN_TASKS)
+            if task in info.reward_per_task
+        )
         print(
             f"it {it:5d} | {rate:7.0f} env-steps/s (collect {info.seconds:.2f} s, update "
             f"{update_s:.2f} s) | {episodes}\n"
@@ -214,7 +219,8 @@ class Trainer:
             f"   value {s.value_loss:.4f}  surrogate t {s.surrogate_teacher:+.4f} "
             f"s {s.surrogate_student:+.4f}  entropy {s.entropy:.3f}  distill "
             f"{s.distill_loss:.4f}  kl {s.kl:.4f}  lr {s.learning_rate:.2e}  router entropy "
-            f"{s.router_entropy:.3f}  skipped {s.skipped_steps}",
+            f"{s.router_entropy:.3f}  skipped {s.skipped_steps}\n"
+            f"   expert usage % {usage}",
             flush=True,
         )
         for k, v in info.reward_per_task.items():
@@ -245,7 +251,10 @@ class Trainer:
             "iteration": self.iteration,
             "config": self.cfg.model_dump(mode="json"),
             "algorithm": self.alg.state_dict(),
-            "rng": {"torch": torch.get_rng_state()},
+            "rng": {
+                "torch": torch.get_rng_state(),
+                "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+            },
         }
 
     def save(self) -> Path:
@@ -259,5 +268,7 @@ class Trainer:
         check_compatible(self.cfg, state["config"])
         self.alg.load_state_dict(state["algorithm"])
         torch.set_rng_state(state["rng"]["torch"].cpu())
+        if state["rng"].get("cuda") and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all([r.cpu() for r in state["rng"]["cuda"]])
         self.iteration = int(state["iteration"])
         print(f"resumed from {path} at iteration {self.iteration}", flush=True)
