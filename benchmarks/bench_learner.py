@@ -76,7 +76,7 @@ def _make_batch(algo, cfg, t: int, n: int, gen):
 
     from common.models.cts_policy import NUM_TASKS
     from common.obs_spec import HEIGHTMAP_DIM, NUM_ACTIONS, PRIVILEGED_DIM, PROPRIO_DIM
-    from services.learner.rollout import RolloutBatch
+    from common.rollout import RolloutBatch
 
     p = algo.policy
     s = round(STUDENT_FRACTION * n)

@@ -332,6 +332,22 @@ class TrainerConfig(_Model):
         return v
 
 
+class ClusterConfig(_Model):
+    """The distributed services: transport, message limits, batching, state files, metrics."""
+
+    router: str = Field("tcp/127.0.0.1:7447", description="Zenoh endpoint of the router")
+    max_message_bytes: int = Field(64 * 2**20, ge=1024, description="larger messages drop")
+    learner_batch_env_steps: int = Field(
+        1536, ge=1, description="env-steps (T x envs over chunks) per learner iteration"
+    )
+    max_policy_lag: int = Field(4, ge=0, description="older chunks (in versions) are dropped")
+    curriculum_state: str = Field("curriculum_state.json", description="under the run folder")
+    outcome_log_s: float = Field(60.0, gt=0, description="a drop reason is logged this often")
+    metrics_port_learner: int = Field(9100, ge=0, le=65535, description="0: no endpoint")
+    metrics_port_curriculum: int = Field(9101, ge=0, le=65535)
+    metrics_port_actor: int = Field(9102, ge=0, le=65535, description="first actor's port")
+
+
 class RunConfig(_Model):
     name: str = Field("cts-moe", pattern=r"^[A-Za-z0-9_\-]+$")
     seed: int = 0
@@ -340,6 +356,7 @@ class RunConfig(_Model):
     policy: PolicyConfig = PolicyConfig()
     algorithm: AlgorithmConfig = AlgorithmConfig()
     trainer: TrainerConfig = TrainerConfig()
+    cluster: ClusterConfig = ClusterConfig()
 
 
 def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

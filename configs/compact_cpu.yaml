@@ -3,7 +3,7 @@
 # not named here is the paper's default (configs/default.yaml).
 name: cts-moe-compact
 env:
-  num_envs: 32
+  num_envs: 40  # 6 student envs: one per training task
 policy:
   privileged_hidden: [128, 64]
   heightmap_hidden: [128, 64]

@@ -168,3 +168,14 @@ trainer:
   save_interval: 50
   keep_checkpoints: 5
   log_dir: runs
+# The distributed services.
+cluster:
+  router: tcp/127.0.0.1:7447
+  max_message_bytes: 67108864
+  learner_batch_env_steps: 1536
+  max_policy_lag: 4
+  curriculum_state: curriculum_state.json
+  outcome_log_s: 60.0
+  metrics_port_learner: 9100
+  metrics_port_curriculum: 9101
+  metrics_port_actor: 9102

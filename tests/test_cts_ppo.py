@@ -11,9 +11,9 @@ from batches import random_batch, small_config
 
 from common.config import TRAIN_TASKS
 from common.models.cts_policy import CTSPolicy
+from common.rollout import BatchError
 from services.learner.critic import MultiCritic
 from services.learner.cts_ppo import CTSPPO, UpdateStats, normalize_per_group, router_losses
-from services.learner.rollout import BatchError
 
 
 def grads_are_none(module: torch.nn.Module) -> bool:
@@ -50,14 +50,21 @@ def test_student_group_surrogate_reaches_the_actor_but_not_either_encoder() -> N
     torch.manual_seed(0)
     alg = CTSPPO(small_config())
     b = random_batch(alg.cfg, n=6, s=6)  # every env is a student
-    b.task[:] = 0
-    z_s = b.student_latent.reshape(-1, alg.cfg.policy.latent_dim).requires_grad_(True)
-    p = alg.policy
-    mean, _, _ = p.action_mean(z_s, b.proprio[:-1].reshape(-1, 45))
-    p.distribution.update(mean)
-    p.distribution.log_prob(b.actions.reshape(-1, 12)).sum().backward()
-    assert not grads_are_none(p.actor)
-    assert grads_are_none(p.teacher) and grads_are_none(p.student)
+    m = b.num_steps * b.num_envs
+    mb = {
+        "proprio": b.proprio[:-1].reshape(m, -1), "privileged": b.privileged[:-1].reshape(m, -1),
+        "heightmap": b.heightmap[:-1].reshape(m, -1), "task": b.task[:-1].reshape(m),
+        "student": b.student.reshape(m), "actions": b.actions.reshape(m, -1),
+        "log_prob": b.log_prob.reshape(m), "mean": b.action_mean.reshape(m, -1),
+        "std": b.action_std.reshape(m, -1), "adv": torch.randn(m), "target": torch.randn(m),
+        "z_s": b.student_latent.reshape(m, -1),
+    }  # fmt: skip
+    teacher = snapshot(alg.policy.teacher)
+    assert alg._ppo_step(mb) is not None
+    assert not grads_are_none(alg.policy.actor)
+    assert grads_are_none(alg.policy.student)
+    assert all(p.grad is None or not p.grad.any() for p in alg.policy.teacher.parameters())
+    assert same(teacher, snapshot(alg.policy.teacher))
 
 
 def test_a_critic_head_gets_no_gradient_from_other_tasks() -> None:
@@ -228,7 +235,43 @@ def test_bad_batches_are_rejected_before_the_optimiser(field: str, corrupt, mess
     assert same(before[0], snapshot(alg.policy)) and same(before[1], snapshot(alg.critic))
 
 
-def test_a_non_finite_loss_skips_the_step_and_keeps_the_weights() -> None:
+def test_gae_with_timeouts_and_terminations_matches_a_hand_loop() -> None:
+    torch.manual_seed(0)
+    alg = CTSPPO(small_config())
+    b = random_batch(alg.cfg, t=10, n=6, s=2)
+    values = alg._values(b)  # [T + 1, N]
+    returns, _ = alg._returns_and_advantages(b, UpdateStats())
+    gamma, lam = alg.alg.gamma, alg.alg.lam
+    for j in range(b.num_envs):
+        gae, want = 0.0, [0.0] * b.num_steps
+        for t in reversed(range(b.num_steps)):
+            r = float(b.rewards[t, j])
+            if b.timeouts[t, j]:
+                r += gamma * float(values[t, j])  # bootstrap the cut-off episode
+            nxt = 0.0 if b.dones[t, j] else float(values[t + 1, j])
+            delta = r + gamma * nxt - float(values[t, j])
+            gae = delta + (0.0 if b.dones[t, j] else gamma * lam * gae)
+            want[t] = gae + float(values[t, j])
+        torch.testing.assert_close(returns[:, j], torch.tensor(want), rtol=1e-4, atol=1e-5)
+
+
+def test_a_nan_loss_skips_the_step_logs_it_and_keeps_the_weights(monkeypatch, caplog) -> None:
+    import services.learner.cts_ppo as module
+
+    torch.manual_seed(0)
+    alg = CTSPPO(small_config())
+    nan = torch.tensor(float("nan"))
+    monkeypatch.setattr(module, "router_losses", lambda logits: (nan, nan, nan))
+    before, lr = snapshot(alg.policy.actor), alg.learning_rate
+    with caplog.at_level("WARNING"):
+        stats = alg.update(random_batch(alg.cfg))
+    steps = alg.cfg.algorithm.num_epochs * alg.cfg.algorithm.num_mini_batches
+    assert stats.skipped_steps == steps and alg.learning_rate == lr
+    assert same(before, snapshot(alg.policy.actor))
+    assert f"skipped {steps} optimiser steps" in caplog.text
+
+
+def test_a_non_finite_gradient_skips_the_step_and_keeps_the_weights() -> None:
     torch.manual_seed(0)
     alg = CTSPPO(small_config())
     b = random_batch(alg.cfg)

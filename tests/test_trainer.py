@@ -11,9 +11,14 @@ import torch
 from batches import random_batch, small_config
 
 from common.config import STUDENT, RunConfig
-from services.learner.checkpoint import CheckpointError, list_checkpoints, load_checkpoint
+from services.learner.checkpoint import (
+    CheckpointError,
+    IncompatibleCheckpointError,
+    list_checkpoints,
+    load_checkpoint,
+)
 from services.learner.train import main as train_main
-from services.learner.trainer import IncompatibleCheckpointError, Trainer
+from services.learner.trainer import Trainer
 
 
 def tiny_run(**over: dict) -> RunConfig:
@@ -32,7 +37,7 @@ def test_collect_builds_a_valid_batch_with_the_student_columns(tmp_path: Path) -
     batch, info = tr.collect()
     batch.validate(cfg)
     assert batch.proprio.shape == (13, 8, 45) and batch.actions.shape == (12, 8, 12)
-    students = np.flatnonzero(tr.obs.group == STUDENT)
+    students = np.flatnonzero(tr.collector.obs.group == STUDENT)
     assert batch.student_ids.tolist() == students.tolist() == [0]  # 15 % of 8 envs
     assert batch.student[:, 0].all() and not batch.student[:, 1:].any()
     assert batch.depth.abs().sum() > 0  # the student's camera sees the floor
@@ -131,3 +136,20 @@ def test_train_command_runs_and_resumes(tmp_path: Path, capsys) -> None:
     train_main(["--config", str(cfg_file), "--iterations", "1", "--run-dir", str(run)])
     out = capsys.readouterr().out
     assert "resumed from" in out and "it     3 |" in out
+
+
+def test_collected_student_latents_match_the_distillation_unroll(tmp_path: Path) -> None:
+    # short episodes, so that the student columns see dones inside the rollout
+    cfg = tiny_run(env={"num_envs": 14, "sim": {"episode_length_s": 0.2}})
+    tr = Trainer(cfg, tmp_path, resume=False)
+    tr.collect()  # a second rollout starts from a non-zero GRU state
+    batch, _ = tr.collect()
+    assert batch.dones[:, batch.student_ids].any()
+    cols = batch.student_ids
+    with torch.no_grad():
+        z = tr.policy.student_sequence(
+            batch.history, batch.depth, batch.proprio[:-1, cols], batch.hidden0,
+            batch.dones[:, cols],
+        )  # fmt: skip
+    assert batch.hidden0.abs().sum() > 0
+    torch.testing.assert_close(z, batch.student_latent, rtol=1e-4, atol=1e-5)

@@ -15,11 +15,17 @@ from typing import Any
 
 import torch
 
+from common.config import RunConfig
+
 PATTERN = re.compile(r"^model_(\d+)\.pt$")
 
 
 class CheckpointError(ValueError):
     """A checkpoint file is missing, unreadable or not one of ours."""
+
+
+class IncompatibleCheckpointError(ValueError):
+    """A checkpoint was written for networks or observations of another shape."""
 
 
 def checkpoint_path(folder: Path, iteration: int) -> Path:
@@ -66,3 +72,57 @@ def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict[str,
     if missing:
         raise CheckpointError(f"{path}: not a training checkpoint (missing {sorted(missing)})")
     return state
+
+
+def check_compatible(cfg: RunConfig, saved: dict) -> None:
+    """Raise ``IncompatibleCheckpointError`` naming every network or observation setting that
+    differs between ``cfg`` and a checkpoint's saved config."""
+    old = RunConfig.model_validate(saved)
+    diffs = [
+        f"policy.{k}: checkpoint {v!r}, config {getattr(cfg.policy, k)!r}"
+        for k, v in old.policy.model_dump().items()
+        if getattr(cfg.policy, k) != v and k not in ("init_std",)
+    ]
+    ob_old, ob_new = old.env.observations, cfg.env.observations
+    if ob_old.history_length != ob_new.history_length:
+        diffs.append(
+            f"env.observations.history_length: checkpoint {ob_old.history_length}, "
+            f"config {ob_new.history_length}"
+        )
+    old_hw, new_hw = (
+        (ob_old.depth.height, ob_old.depth.width),
+        (ob_new.depth.height, ob_new.depth.width),
+    )
+    if old_hw != new_hw:
+        diffs.append(
+            f"env.observations.depth (height, width): checkpoint {old_hw}, config {new_hw}"
+        )
+    if diffs:
+        raise IncompatibleCheckpointError(
+            "checkpoint does not fit this config:\n  " + "\n  ".join(diffs)
+        )
+
+
+def learner_state(cfg: RunConfig, iteration: int, alg) -> dict[str, Any]:
+    """The checkpoint of a learner (``CTSPPO``) at ``iteration``."""
+    return {
+        "iteration": iteration,
+        "config": cfg.model_dump(mode="json"),
+        "algorithm": alg.state_dict(),
+        "rng": {
+            "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        },
+    }
+
+
+def restore_learner(alg, cfg: RunConfig, path: Path) -> int:
+    """Load a checkpoint into ``alg`` (refusing one of other network shapes) and torch's RNG;
+    returns its iteration."""
+    state = load_checkpoint(path, alg.device)
+    check_compatible(cfg, state["config"])
+    alg.load_state_dict(state["algorithm"])
+    torch.set_rng_state(state["rng"]["torch"].cpu())
+    if state["rng"].get("cuda") and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all([r.cpu() for r in state["rng"]["cuda"]])
+    return int(state["iteration"])

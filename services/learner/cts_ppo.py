@@ -43,8 +43,8 @@ from torch.nn import functional as F  # noqa: N812
 
 from common.config import AlgorithmConfig, RunConfig
 from common.models.cts_policy import NUM_TASKS, CTSPolicy
+from common.rollout import RolloutBatch
 from services.learner.critic import MultiCritic
-from services.learner.rollout import RolloutBatch
 
 LR_MIN, LR_MAX = 1e-5, 1e-2  # adaptive-KL learning-rate bounds (rsl-rl's)
 log = logging.getLogger(__name__)
@@ -261,9 +261,9 @@ class CTSPPO:
             + alg.router_entropy_coef * ent + alg.balance_coef * bal + alg.logit_coef * l_logit
         )  # fmt: skip
 
-        kl = self._adapt_learning_rate(mb["mean"], mb["std"], mean.detach())
         if not torch.isfinite(loss):
-            return None
+            return None  # before the learning-rate step: a skipped step changes nothing
+        kl = self._adapt_learning_rate(mb["mean"], mb["std"], mean.detach())
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         params = [q for g in self.optimizer.param_groups for q in g["params"]]

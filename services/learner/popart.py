@@ -17,7 +17,7 @@ from torch import nn
 
 from common.models.batched_mlp import BatchedLinear
 
-SIGMA_MIN = 1e-4  # floor on sigma_k, return units
+SIGMA_MIN = 1e-3  # floor on sigma_k, return units
 SIGMA_MAX = 1e6
 
 
@@ -46,12 +46,15 @@ class PopArt(nn.Module):
 
     @torch.no_grad()
     def update(self, returns: torch.Tensor, task: torch.Tensor, head: BatchedLinear) -> None:
-        """Move the statistics of every task present in ``returns`` [M] (task ids [M]) by the
-        EMA rate (the first batch of a task sets them outright) and rescale the output layer
-        ``head`` (weight [K, in, 1], bias [K, 1, 1]) to preserve unnormalised outputs."""
+        """Move the statistics of every task with at least two finite returns in ``returns``
+        [M] (task ids [M]) by the EMA rate (the first such batch of a task sets them
+        outright) and rescale the output layer ``head`` (weight [K, in, 1], bias [K, 1, 1])
+        to preserve unnormalised outputs. Non-finite returns are left out."""
         k = self.mu.shape[0]
+        finite = torch.isfinite(returns)
+        returns, task = returns[finite], task[finite]
         n = torch.bincount(task, minlength=k)
-        present = n > 0
+        present = n > 1
         if not present.any():
             return
         n_f = n.clamp(min=1).to(returns.dtype)

@@ -1,0 +1,136 @@
+"""Message headers and small messages (pydantic), and the array specs of the large ones.
+
+Every message is packed by ``common.wire.encode`` under its kind (the constants below).
+"""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from common.config import NUM_LEVELS, TRAIN_TASKS, RunConfig
+from common.obs_spec import HEIGHTMAP_DIM, NUM_ACTIONS, PRIVILEGED_DIM, PROPRIO_DIM
+from common.wire import ArraySpec
+
+ROLLOUT, WEIGHTS, OUTCOMES, ASSIGN_REQUEST, ASSIGNMENTS = (
+    "rollout", "weights", "outcomes", "assign_request", "assignments",
+)  # fmt: skip
+CONFIG, CURRICULUM_STATE, CURRICULUM_SUMMARY, PROGRESS = (
+    "config", "curriculum_state", "curriculum_summary", "progress",
+)  # fmt: skip
+
+ActorId = str
+_ID = r"^[A-Za-z0-9_\-]+$"
+
+
+class _Msg(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+# ---------------------------------------------------------------------- learner <-> actors
+class EpisodeSummary(_Msg):
+    task: int = Field(ge=0, lt=len(TRAIN_TASKS))
+    length: int = Field(ge=0)
+    ret: float  # summed reward of the episode
+
+
+class RolloutHeader(_Msg):
+    actor: ActorId = Field(pattern=_ID)
+    chunk: int = Field(ge=0, description="the actor's chunk counter")
+    policy_version: int = Field(ge=0, description="oldest weights version in the chunk")
+    num_steps: int = Field(ge=1)
+    num_envs: int = Field(ge=1)
+    num_students: int = Field(ge=0)
+    seconds: float = Field(ge=0, description="wall time the actor spent on the chunk")
+    episodes: list[EpisodeSummary] = []
+
+
+def rollout_specs(cfg: RunConfig) -> dict[str, ArraySpec]:
+    """Arrays of a rollout chunk: the ``RolloutBatch`` fields, dims T, T1 = T + 1, N, S."""
+    h = cfg.env.observations.history_length
+    d = cfg.env.observations.depth
+    f, i, b = "float32", "int64", "bool"
+    return {
+        "proprio": ArraySpec(f, ("T1", "N", PROPRIO_DIM)),
+        "privileged": ArraySpec(f, ("T1", "N", PRIVILEGED_DIM)),
+        "heightmap": ArraySpec(f, ("T1", "N", HEIGHTMAP_DIM)),
+        "task": ArraySpec(i, ("T1", "N")),
+        "student": ArraySpec(b, ("T", "N")),
+        "actions": ArraySpec(f, ("T", "N", NUM_ACTIONS)),
+        "log_prob": ArraySpec(f, ("T", "N")),
+        "action_mean": ArraySpec(f, ("T", "N", NUM_ACTIONS)),
+        "action_std": ArraySpec(f, ("T", "N", NUM_ACTIONS)),
+        "rewards": ArraySpec(f, ("T", "N")),
+        "dones": ArraySpec(b, ("T", "N")),
+        "timeouts": ArraySpec(b, ("T", "N")),
+        "student_ids": ArraySpec(i, ("S",)),
+        "history": ArraySpec(f, ("T", "S", h, PROPRIO_DIM)),
+        "depth": ArraySpec(f, ("T", "S", d.height, d.width)),
+        "student_latent": ArraySpec(f, ("T", "S", cfg.policy.latent_dim)),
+        "hidden0": ArraySpec(f, ("S", cfg.policy.gru_hidden)),
+    }
+
+
+class WeightsHeader(_Msg):
+    version: int = Field(ge=0, description="policy version = learner iteration")
+
+
+class Progress(_Msg):
+    """One learner iteration, for dashboards and the cluster's console."""
+
+    iteration: int
+    samples_per_s: float
+    update_s: float
+    mean_reward: float  # per env-step, over the batch
+    reward_per_task: dict[str, float]
+    episodes: int
+    actors: list[ActorId]
+    dropped_stale: int
+
+
+# ---------------------------------------------------------------------- curriculum <-> actors
+class SlotAssignment(_Msg):
+    slot: int = Field(ge=0, description="global slot id, owned by the curriculum service")
+    task: int = Field(ge=0, lt=len(TRAIN_TASKS))
+    level: int = Field(ge=0, lt=NUM_LEVELS)
+    group: int = Field(ge=0, le=1, description="0 teacher, 1 student")
+
+
+class AssignRequest(_Msg):
+    actor: ActorId = Field(pattern=_ID)
+    num_slots: int = Field(ge=1, le=4096)
+
+
+class Assignments(_Msg):
+    """Slots leased to an actor (the reply to ``AssignRequest``), or new levels for some of
+    its slots (pushed after outcomes)."""
+
+    actor: ActorId = Field(pattern=_ID)
+    slots: list[SlotAssignment]
+
+
+class Outcome(_Msg):
+    """A finished episode of one slot, as the actor's env reported it."""
+
+    slot: int = Field(ge=0)
+    task: int = Field(ge=0, lt=len(TRAIN_TASKS))
+    level: int = Field(ge=0, lt=NUM_LEVELS)
+    group: int = Field(ge=0, le=1)
+    success: bool
+    failure: bool
+    length: int = Field(ge=0)
+
+
+class Outcomes(_Msg):
+    actor: ActorId = Field(pattern=_ID)
+    outcomes: list[Outcome]
+
+
+class CurriculumSummary(_Msg):
+    """Levels per terrain (training tasks, by name) over all slots."""
+
+    mean_level: dict[str, float]
+    level_counts: dict[str, list[int]]  # [NUM_LEVELS] slots at each level
+    success_rate: dict[str, float]  # over the outcomes received so far
+    episodes: dict[str, int]
+    free_slots: int
+    leased_slots: int

@@ -1,0 +1,45 @@
+"""Prometheus metrics shared by the services, and the drop counter for bad messages."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+from prometheus_client import CollectorRegistry, Counter, start_http_server
+
+log = logging.getLogger(__name__)
+
+
+def serve_metrics(registry: CollectorRegistry, port: int) -> int:
+    """Serve ``registry`` on http://0.0.0.0:port/metrics (port 0: no endpoint); returns it."""
+    if port:
+        start_http_server(port, registry=registry)
+    return port
+
+
+class DropCounter:
+    """Counts dropped messages by channel and reason (``<service>_messages_dropped_total``)
+    and logs each (channel, reason) at most once per ``log_interval_s``."""
+
+    def __init__(
+        self, registry: CollectorRegistry, service: str, run: str, log_interval_s: float = 60.0
+    ) -> None:
+        self._counter = Counter(
+            f"{service}_messages_dropped",
+            "Messages dropped, by channel and reason",
+            ["run", "channel", "reason"],
+            registry=registry,
+        )
+        self.run = run
+        self.interval = log_interval_s
+        self._last: dict[tuple[str, str], float] = {}
+        self.counts: dict[tuple[str, str], int] = {}
+
+    def drop(self, channel: str, reason: str, detail: str = "") -> None:
+        self._counter.labels(self.run, channel, reason).inc()
+        key = (channel, reason)
+        self.counts[key] = self.counts.get(key, 0) + 1
+        now = time.monotonic()
+        if now - self._last.get(key, -1e18) >= self.interval:
+            self._last[key] = now
+            log.warning("dropped a %s message (%s): %s", channel, reason, detail)

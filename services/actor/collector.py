@@ -1,0 +1,161 @@
+"""Rollout collection: T policy steps of a batched env with the CTS-MoE policy.
+
+Used by the in-process trainer and by the actor service. Teacher-group envs act through the
+teacher encoder, student-group envs through the student encoder and its GRU, whose state is
+kept per env and zeroed when an episode ends. An env slot may change group at a reset in
+the middle of a rollout; the batch's student columns are every column that was a student
+env at some step, and its student rows are zeros (and not student samples) elsewhere.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from common.config import STUDENT, TRAIN_TASKS
+from common.models.cts_policy import CTSPolicy
+from common.rollout import RolloutBatch
+from services.actor.sim.env import EpisodeOutcome, Go1VecEnv
+from services.actor.sim.observations import Observations
+
+
+@dataclass
+class RolloutInfo:
+    """What the envs did during one rollout."""
+
+    seconds: float = 0.0
+    reward_per_task: dict[str, float] = field(default_factory=dict)  # mean per step
+    outcomes: list[EpisodeOutcome] = field(default_factory=list)
+
+    @property
+    def episode_lengths(self) -> list[int]:
+        return [o.length for o in self.outcomes]
+
+    @property
+    def episode_returns(self) -> list[float]:
+        return [sum(o.returns.values()) for o in self.outcomes]
+
+    @property
+    def successes(self) -> int:
+        return sum(o.success for o in self.outcomes)
+
+
+class RolloutCollector:
+    """Steps ``env`` with ``policy`` and packs T steps at a time into a ``RolloutBatch``."""
+
+    def __init__(
+        self, env: Go1VecEnv, policy: CTSPolicy, steps: int, device: torch.device | str
+    ) -> None:
+        self.env, self.policy, self.steps = env, policy, steps
+        self.device = torch.device(device)
+        self.obs = env.reset()
+        self.hidden = policy.initial_hidden(env.num_envs, self.device)
+
+    def reset(self) -> None:
+        """Start every env's episode anew (e.g. after new assignments)."""
+        self.obs = self.env.reset()
+        self.hidden.zero_()
+
+    def _tensor(self, a: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(a, device=self.device)
+
+    def _obs(self, obs: Observations) -> dict[str, torch.Tensor]:
+        t = self._tensor
+        return {
+            "proprio": t(obs.proprio), "privileged": t(obs.privileged),
+            "heightmap": t(obs.heightmap), "task": t(obs.task_id),
+        }  # fmt: skip
+
+    @torch.no_grad()
+    def collect(
+        self, between_steps: Callable[[], None] | None = None
+    ) -> tuple[RolloutBatch, RolloutInfo]:
+        """T policy steps of every env; ``between_steps`` runs before each step (e.g. to
+        swap in new weights, never in the middle of one)."""
+        t0 = time.perf_counter()
+        p, n = self.policy, self.env.num_envs
+        rows: dict[str, list[torch.Tensor]] = {}
+        students: list[tuple[np.ndarray, torch.Tensor, torch.Tensor, torch.Tensor]] = []
+        hidden0 = self.hidden.clone()
+        info = RolloutInfo()
+        reward_sum, reward_n = np.zeros(len(TRAIN_TASKS)), np.zeros(len(TRAIN_TASKS))
+        for _ in range(self.steps):
+            if between_steps is not None:
+                between_steps()
+            obs = self.obs
+            o = self._obs(obs)
+            for k, v in o.items():
+                rows.setdefault(k, []).append(v)
+            cols = np.flatnonzero(obs.group == STUDENT)
+            sid = self._tensor(cols)
+            z = p.teacher_latent(o["privileged"], o["heightmap"], o["task"])
+            hist = self._tensor(obs.proprio_history[cols])
+            depth = self._tensor(obs.depth[cols])
+            z_s, h = p.student_latent(hist, depth, o["proprio"][sid], self.hidden[sid])
+            z[sid] = z_s
+            self.hidden[sid] = h
+            students.append((cols, hist, depth, z_s))
+            mean, _, _ = p.action_mean(z, o["proprio"])
+            p.distribution.update(mean)
+            actions = p.distribution.sample()
+            res = self.env.step(actions.cpu().numpy())
+            done = res.terminated | res.timed_out
+            self.hidden[self._tensor(done)] = 0.0
+            step = {
+                "student": self._tensor(obs.group == STUDENT),
+                "actions": actions,
+                "log_prob": p.distribution.log_prob(actions),
+                "action_mean": mean,
+                "action_std": p.distribution.std,
+                "rewards": self._tensor(res.reward),
+                "dones": self._tensor(done),
+                "timeouts": self._tensor(res.timed_out),
+            }
+            for k, v in step.items():
+                rows.setdefault(k, []).append(v)
+            np.add.at(reward_sum, obs.task_id, res.reward)
+            np.add.at(reward_n, obs.task_id, 1)
+            info.outcomes.extend(res.outcomes)
+            self.obs = res.obs
+        for k, v in self._obs(self.obs).items():
+            rows[k].append(v)
+        batch = RolloutBatch(
+            **{k: torch.stack(v) for k, v in rows.items()},
+            **self._student_part(students, hidden0, n),
+        )
+        info.reward_per_task = {
+            TRAIN_TASKS[k]: float(reward_sum[k] / reward_n[k])
+            for k in range(len(TRAIN_TASKS))
+            if reward_n[k]
+        }
+        info.seconds = time.perf_counter() - t0
+        return batch, info
+
+    def _student_part(
+        self,
+        students: list[tuple[np.ndarray, torch.Tensor, torch.Tensor, torch.Tensor]],
+        hidden0: torch.Tensor,
+        n: int,
+    ) -> dict[str, torch.Tensor]:
+        """The student columns (every column that was a student at some step) and their
+        [T, S, ...] rows, zeros where a column was not a student."""
+        union = np.unique(np.concatenate([c for c, *_ in students]))
+        pos = np.full(n, -1)
+        pos[union] = np.arange(union.size)
+        t, s = len(students), union.size
+        _, hist0, depth0, z0 = students[0]
+        out = {
+            "history": hist0.new_zeros(t, s, *hist0.shape[1:]),
+            "depth": depth0.new_zeros(t, s, *depth0.shape[1:]),
+            "student_latent": z0.new_zeros(t, s, z0.shape[1]),
+        }
+        for k, (cols, hist, depth, z_s) in enumerate(students):
+            idx = self._tensor(pos[cols])
+            out["history"][k, idx], out["depth"][k, idx] = hist, depth
+            out["student_latent"][k, idx] = z_s
+        ids = self._tensor(union.astype(np.int64))
+        return {**out, "student_ids": ids, "hidden0": hidden0[ids].clone()}

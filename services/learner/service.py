@@ -1,0 +1,329 @@
+"""Learner service: rollouts in over Zenoh, CTS-MoE updates, versioned weights out.
+
+Message flow (keys in ``common/keys.py``):
+- serves the run's config (``config``) and the latest weights (``weights/latest``);
+- subscribes to rollout chunks (``rollout/*``): each is decoded and checked against the
+  config (shapes, dtypes, finite values, task ids) and its policy lag; bad or stale
+  chunks are dropped and counted by reason;
+- once the queued chunks hold ``cluster.learner_batch_env_steps`` env-steps it assembles
+  them into one ``RolloutBatch`` (chunks side by side along the env axis), runs
+  ``CTSPPO.update`` and publishes the new weights (``weights``, version = iteration) and a
+  ``Progress`` summary (``progress``);
+- checkpoints every ``trainer.save_interval`` iterations and on exit, and resumes from the
+  newest checkpoint on start: the iteration (and so the weights version) continues.
+
+A chunk made by weights newer than the learner's (published before a restart, lost since)
+is dropped as ``future_version``; actors take whatever version the learner publishes.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import zenoh
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+
+from common.config import TRAIN_TASKS, RunConfig
+from common.keys import Keys
+from common.messages import (
+    CONFIG,
+    CURRICULUM_SUMMARY,
+    PROGRESS,
+    ROLLOUT,
+    WEIGHTS,
+    CurriculumSummary,
+    Progress,
+    RolloutHeader,
+    WeightsHeader,
+    rollout_specs,
+)
+from common.metrics import DropCounter, serve_metrics
+from common.rollout import BatchError, RolloutBatch
+from common.transport import open_client
+from common.wire import DecodeError, check_arrays, decode, encode
+from services.learner.checkpoint import (
+    latest_checkpoint,
+    learner_state,
+    restore_learner,
+    save_checkpoint,
+)
+from services.learner.cts_ppo import CTSPPO, UpdateStats
+
+log = logging.getLogger("learner")
+
+
+class ConfigMsg(RolloutHeader.__base__):  # type: ignore[misc]
+    """The run's config as plain data (the reply to a config query)."""
+
+    config: dict
+
+
+@dataclass
+class Chunk:
+    header: RolloutHeader
+    batch: RolloutBatch
+
+
+def weights_message(policy: torch.nn.Module, version: int) -> bytes:
+    """The policy's state dict as a weights message (float and int arrays, no pickle)."""
+    arrays = {k: v.detach().cpu().numpy() for k, v in policy.state_dict().items()}
+    return encode(WEIGHTS, WeightsHeader(version=version), arrays)
+
+
+def chunk_from_message(payload: bytes, cfg: RunConfig) -> Chunk:
+    """Decode and check a rollout chunk; raises ``DecodeError`` naming the reason."""
+    header, arrays = decode(payload, ROLLOUT, RolloutHeader, cfg.cluster.max_message_bytes)
+    if header.num_steps != cfg.trainer.steps_per_env:
+        raise DecodeError("shape", f"chunk of {header.num_steps} steps, expected "
+                          f"{cfg.trainer.steps_per_env}")  # fmt: skip
+    dims = {"T": header.num_steps, "T1": header.num_steps + 1, "N": header.num_envs,
+            "S": header.num_students}  # fmt: skip
+    check_arrays(arrays, rollout_specs(cfg), dims)
+    batch = RolloutBatch(**{k: torch.from_numpy(np.array(v)) for k, v in arrays.items()})
+    try:
+        batch.validate(cfg)
+    except BatchError as err:
+        reason = "unknown_task" if str(err).startswith("task:") else "invalid"
+        raise DecodeError(reason, str(err)) from None
+    return Chunk(header, batch)
+
+
+def assemble(chunks: list[Chunk]) -> RolloutBatch:
+    """Chunks side by side along the env axis (student columns offset accordingly)."""
+    env_axis = ("proprio", "privileged", "heightmap", "task", "student", "actions",
+                "log_prob", "action_mean", "action_std", "rewards", "dones", "timeouts",
+                "history", "depth", "student_latent")  # fmt: skip
+    parts = [c.batch for c in chunks]
+    out = {k: torch.cat([getattr(b, k) for b in parts], dim=1) for k in env_axis}
+    offsets = np.cumsum([0] + [b.num_envs for b in parts[:-1]])
+    out["student_ids"] = torch.cat(
+        [b.student_ids + int(o) for b, o in zip(parts, offsets, strict=True)]
+    )
+    out["hidden0"] = torch.cat([b.hidden0 for b in parts], dim=0)
+    return RolloutBatch(**out)
+
+
+class LearnerMetrics:
+    def __init__(self, run: str, max_lag: int) -> None:
+        r = self.registry = CollectorRegistry()
+        self.run = run
+        self.iteration = Gauge("learner_iteration", "Learner iteration", ["run"], registry=r)
+        self.update_s = Gauge("learner_update_seconds", "Last update's time", ["run"],
+                              registry=r)  # fmt: skip
+        self.samples = Gauge("learner_samples_per_second", "Env-steps learned per second",
+                             ["run"], registry=r)  # fmt: skip
+        self.loss = Gauge("learner_loss", "Losses of the last update", ["run", "loss"],
+                          registry=r)  # fmt: skip
+        self.kl = Gauge("learner_kl", "Mean KL of the last update", ["run"], registry=r)
+        self.lr = Gauge("learner_learning_rate", "Learning rate", ["run"], registry=r)
+        self.router_entropy = Gauge("learner_router_entropy", "Router entropy (nats)",
+                                    ["run"], registry=r)  # fmt: skip
+        self.usage = Gauge("learner_expert_usage", "Mean router weight per terrain",
+                           ["run", "terrain", "expert"], registry=r)  # fmt: skip
+        self.reward = Gauge("learner_mean_reward", "Mean reward per env-step",
+                            ["run", "terrain"], registry=r)  # fmt: skip
+        self.ep_len = Gauge("learner_episode_length_steps", "Mean episode length",
+                            ["run", "terrain"], registry=r)  # fmt: skip
+        self.lag = Histogram("learner_policy_lag_versions", "Policy lag of used chunks",
+                             ["run"], buckets=list(range(max_lag + 2)), registry=r)  # fmt: skip
+        self.received = Counter("learner_rollouts_received", "Rollout chunks accepted",
+                                ["run", "actor"], registry=r)  # fmt: skip
+        self.env_steps = Counter("learner_env_steps", "Env-steps used in updates", ["run"],
+                                 registry=r)  # fmt: skip
+        self.level = Gauge("learner_curriculum_level_mean", "Mean curriculum level per terrain",
+                           ["run", "terrain"], registry=r)  # fmt: skip
+        self.dropped = DropCounter(r, "learner", run)
+
+
+class LearnerService:
+    def __init__(
+        self, cfg: RunConfig, run_dir: Path, router: str, metrics_port: int | None = None
+    ) -> None:
+        self.cfg, self.run_dir, self.router = cfg, Path(run_dir), router
+        self.keys = Keys(cfg.name)
+        if cfg.trainer.torch_threads:
+            torch.set_num_threads(cfg.trainer.torch_threads)
+        torch.manual_seed(cfg.seed)
+        self.alg = CTSPPO(cfg, cfg.trainer.device)
+        self.ckpt_dir = self.run_dir / "checkpoints"
+        self.iteration = 0
+        if (path := latest_checkpoint(self.ckpt_dir)) is not None:
+            self.iteration = restore_learner(self.alg, cfg, path)
+            log.info("resumed from %s at iteration %d", path, self.iteration)
+        self.metrics = LearnerMetrics(cfg.name, cfg.cluster.max_policy_lag)
+        port = cfg.cluster.metrics_port_learner if metrics_port is None else metrics_port
+        serve_metrics(self.metrics.registry, port)
+        self.chunks: queue.Queue[Chunk] = queue.Queue()
+        self.stop = threading.Event()
+        self._weights = weights_message(self.alg.policy, self.iteration)
+        self._weights_lock = threading.Lock()
+        self._config_msg = encode(CONFIG, ConfigMsg(config=cfg.model_dump(mode="json")))
+        self.session: zenoh.Session | None = None
+
+    # ------------------------------------------------------------------ transport
+    def start(self) -> None:
+        s = self.session = open_client(self.router)
+        k = self.keys
+        self._token = s.liveliness().declare_token(k.alive("learner", "0"))
+        self._decls = [
+            s.declare_queryable(k.config, lambda q: q.reply(q.key_expr, self._config_msg)),
+            s.declare_queryable(k.weights_latest, self._on_weights_query),
+            s.declare_subscriber(k.rollouts, self._on_rollout),
+            s.declare_subscriber(k.curriculum_summary, self._on_summary),
+        ]
+        self._pub_weights = s.declare_publisher(k.weights)
+        self._pub_weights.put(self._weights)
+        log.info("learner of run %s at iteration %d, router %s", self.cfg.name,
+                 self.iteration, self.router)  # fmt: skip
+
+    def _on_weights_query(self, query: zenoh.Query) -> None:
+        with self._weights_lock:
+            payload = self._weights
+        query.reply(query.key_expr, payload)
+
+    def _on_rollout(self, sample: zenoh.Sample) -> None:
+        try:
+            chunk = chunk_from_message(sample.payload.to_bytes(), self.cfg)
+            reason = self._lag_reason(chunk.header.policy_version)
+            if reason:
+                raise DecodeError(reason, f"version {chunk.header.policy_version}, learner "
+                                  f"{self.iteration}")  # fmt: skip
+        except DecodeError as err:
+            self.metrics.dropped.drop("rollout", err.reason, err.detail)
+            return
+        except Exception as err:  # never let a message take the service down
+            log.exception("rollout handler failed")
+            self.metrics.dropped.drop("rollout", "handler_error", repr(err))
+            return
+        self.chunks.put(chunk)
+
+    def _on_summary(self, sample: zenoh.Sample) -> None:
+        try:
+            summary, _ = decode(sample.payload.to_bytes(), CURRICULUM_SUMMARY,
+                                CurriculumSummary, self.cfg.cluster.max_message_bytes)  # fmt: skip
+        except DecodeError as err:
+            self.metrics.dropped.drop("curriculum_summary", err.reason, err.detail)
+            return
+        for terrain, level in summary.mean_level.items():
+            self.metrics.level.labels(self.cfg.name, terrain).set(level)
+
+    def _lag_reason(self, version: int) -> str | None:
+        if version > self.iteration:
+            return "future_version"
+        if self.iteration - version > self.cfg.cluster.max_policy_lag:
+            return "stale"
+        return None
+
+    # ------------------------------------------------------------------ iterations
+    def next_batch(self, timeout_s: float = 0.5) -> tuple[list[Chunk], RolloutBatch] | None:
+        """Queued chunks until they hold a batch's worth of env-steps; None on stop."""
+        want = self.cfg.cluster.learner_batch_env_steps
+        taken: list[Chunk] = []
+        while sum(c.header.num_steps * c.header.num_envs for c in taken) < want:
+            if self.stop.is_set():
+                return None
+            try:
+                chunk = self.chunks.get(timeout=timeout_s)
+            except queue.Empty:
+                continue
+            reason = self._lag_reason(chunk.header.policy_version)
+            if reason:  # went stale while queued
+                self.metrics.dropped.drop("rollout", reason, "while queued")
+                continue
+            taken.append(chunk)
+        return taken, assemble(taken)
+
+    def step(self) -> UpdateStats | None:
+        """One iteration: wait for a batch, update, publish, checkpoint."""
+        t_wait = time.perf_counter()
+        got = self.next_batch()
+        if got is None:
+            return None
+        chunks, batch = got
+        t0 = time.perf_counter()
+        stats = self.alg.update(batch)
+        update_s = time.perf_counter() - t0
+        self.iteration += 1
+        payload = weights_message(self.alg.policy, self.iteration)
+        with self._weights_lock:
+            self._weights = payload
+        self._pub_weights.put(payload)
+        self._record(chunks, batch, stats, update_s, time.perf_counter() - t_wait)
+        if self.iteration % self.cfg.trainer.save_interval == 0:
+            self.save()
+        return stats
+
+    def _record(self, chunks: list[Chunk], batch: RolloutBatch, s: UpdateStats,
+                update_s: float, wall_s: float) -> None:  # fmt: skip
+        m, run = self.metrics, self.cfg.name
+        samples = batch.num_steps * batch.num_envs
+        m.iteration.labels(run).set(self.iteration)
+        m.update_s.labels(run).set(update_s)
+        m.samples.labels(run).set(samples / max(wall_s, 1e-9))
+        m.env_steps.labels(run).inc(samples)
+        for name in ("surrogate_teacher", "surrogate_student", "value_loss", "entropy",
+                     "distill_loss", "balance_loss", "logit_loss"):  # fmt: skip
+            m.loss.labels(run, name).set(getattr(s, name))
+        m.kl.labels(run).set(s.kl)
+        m.lr.labels(run).set(s.learning_rate)
+        m.router_entropy.labels(run).set(s.router_entropy)
+        task = batch.task[:-1]
+        rewards = {}
+        for k, name in enumerate(TRAIN_TASKS):
+            sel = task == k
+            if sel.any():
+                rewards[name] = float(batch.rewards[sel].mean())
+                m.reward.labels(run, name).set(rewards[name])
+                for e, u in enumerate(s.expert_usage_per_task[k]):
+                    m.usage.labels(run, name, str(e)).set(u)
+        episodes = [e for c in chunks for e in c.header.episodes]
+        for k, name in enumerate(TRAIN_TASKS):
+            lengths = [e.length for e in episodes if e.task == k]
+            if lengths:
+                m.ep_len.labels(run, name).set(float(np.mean(lengths)))
+        for c in chunks:
+            m.received.labels(run, c.header.actor).inc()
+            m.lag.labels(run).observe(self.iteration - 1 - c.header.policy_version)
+        stale = sum(v for (ch, r), v in m.dropped.counts.items() if r == "stale")
+        progress = Progress(
+            iteration=self.iteration, samples_per_s=samples / max(wall_s, 1e-9),
+            update_s=update_s, mean_reward=float(batch.rewards.mean()),
+            reward_per_task=rewards, episodes=len(episodes),
+            actors=sorted({c.header.actor for c in chunks}), dropped_stale=stale,
+        )  # fmt: skip
+        assert self.session is not None
+        self.session.put(self.keys.progress, encode(PROGRESS, progress))
+        log.info("it %d | %.0f env-steps/s | update %.2f s | reward/step %+.4f | actors %s",
+                 self.iteration, progress.samples_per_s, update_s, progress.mean_reward,
+                 ",".join(progress.actors))  # fmt: skip
+
+    def save(self) -> Path:
+        state = learner_state(self.cfg, self.iteration, self.alg)
+        return save_checkpoint(self.ckpt_dir, self.iteration, state,
+                               self.cfg.trainer.keep_checkpoints)  # fmt: skip
+
+    def run_forever(self) -> None:
+        """Iterate until SIGTERM/SIGINT (or ``trainer.iterations``), then checkpoint."""
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: self.stop.set())
+        while not self.stop.is_set() and self.iteration < self.cfg.trainer.iterations:
+            self.step()
+        self.close()
+
+    def close(self) -> None:
+        self.stop.set()
+        if self.iteration:
+            self.save()
+        if self.session is not None:
+            self._token.undeclare()
+            self.session.close()
+            self.session = None
+        log.info("learner stopped at iteration %d", self.iteration)
