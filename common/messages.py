@@ -70,6 +70,12 @@ def rollout_specs(cfg: RunConfig) -> dict[str, ArraySpec]:
     }
 
 
+class ConfigReply(_Msg):
+    """The run's config as plain data (the learner's answer to a config query)."""
+
+    config: dict
+
+
 class WeightsHeader(_Msg):
     version: int = Field(ge=0, description="policy version = learner iteration")
 

@@ -37,7 +37,9 @@ def encode(kind: str, header: BaseModel, arrays: dict[str, np.ndarray] | None = 
     copies are made only for arrays that are not already)."""
     packed = {}
     for name, a in (arrays or {}).items():
-        a = np.ascontiguousarray(a)
+        a = np.asarray(a)
+        if not a.flags.c_contiguous:  # (np.ascontiguousarray would make 0-d arrays 1-d)
+            a = a.copy(order="C")
         if a.dtype.name not in DTYPES:
             raise TypeError(f"array {name}: dtype {a.dtype} cannot be sent")
         packed[name] = [a.dtype.name, list(a.shape), memoryview(a).cast("B")]

@@ -39,6 +39,7 @@ from common.messages import (
     PROGRESS,
     ROLLOUT,
     WEIGHTS,
+    ConfigReply,
     CurriculumSummary,
     Progress,
     RolloutHeader,
@@ -60,12 +61,6 @@ from services.learner.cts_ppo import CTSPPO, UpdateStats
 log = logging.getLogger("learner")
 
 
-class ConfigMsg(RolloutHeader.__base__):  # type: ignore[misc]
-    """The run's config as plain data (the reply to a config query)."""
-
-    config: dict
-
-
 @dataclass
 class Chunk:
     header: RolloutHeader
@@ -82,10 +77,15 @@ def chunk_from_message(payload: bytes, cfg: RunConfig) -> Chunk:
     """Decode and check a rollout chunk; raises ``DecodeError`` naming the reason."""
     header, arrays = decode(payload, ROLLOUT, RolloutHeader, cfg.cluster.max_message_bytes)
     if header.num_steps != cfg.trainer.steps_per_env:
-        raise DecodeError("shape", f"chunk of {header.num_steps} steps, expected "
-                          f"{cfg.trainer.steps_per_env}")  # fmt: skip
-    dims = {"T": header.num_steps, "T1": header.num_steps + 1, "N": header.num_envs,
-            "S": header.num_students}  # fmt: skip
+        raise DecodeError(
+            "shape", f"chunk of {header.num_steps} steps, expected {cfg.trainer.steps_per_env}"
+        )
+    dims = {
+        "T": header.num_steps,
+        "T1": header.num_steps + 1,
+        "N": header.num_envs,
+        "S": header.num_students,
+    }
     check_arrays(arrays, rollout_specs(cfg), dims)
     batch = RolloutBatch(**{k: torch.from_numpy(np.array(v)) for k, v in arrays.items()})
     try:
@@ -98,9 +98,23 @@ def chunk_from_message(payload: bytes, cfg: RunConfig) -> Chunk:
 
 def assemble(chunks: list[Chunk]) -> RolloutBatch:
     """Chunks side by side along the env axis (student columns offset accordingly)."""
-    env_axis = ("proprio", "privileged", "heightmap", "task", "student", "actions",
-                "log_prob", "action_mean", "action_std", "rewards", "dones", "timeouts",
-                "history", "depth", "student_latent")  # fmt: skip
+    env_axis = (
+        "proprio",
+        "privileged",
+        "heightmap",
+        "task",
+        "student",
+        "actions",
+        "log_prob",
+        "action_mean",
+        "action_std",
+        "rewards",
+        "dones",
+        "timeouts",
+        "history",
+        "depth",
+        "student_latent",
+    )
     parts = [c.batch for c in chunks]
     out = {k: torch.cat([getattr(b, k) for b in parts], dim=1) for k in env_axis}
     offsets = np.cumsum([0] + [b.num_envs for b in parts[:-1]])
@@ -116,30 +130,47 @@ class LearnerMetrics:
         r = self.registry = CollectorRegistry()
         self.run = run
         self.iteration = Gauge("learner_iteration", "Learner iteration", ["run"], registry=r)
-        self.update_s = Gauge("learner_update_seconds", "Last update's time", ["run"],
-                              registry=r)  # fmt: skip
-        self.samples = Gauge("learner_samples_per_second", "Env-steps learned per second",
-                             ["run"], registry=r)  # fmt: skip
-        self.loss = Gauge("learner_loss", "Losses of the last update", ["run", "loss"],
-                          registry=r)  # fmt: skip
+        self.update_s = Gauge("learner_update_seconds", "Last update's time", ["run"], registry=r)
+        self.samples = Gauge(
+            "learner_samples_per_second", "Env-steps learned per second", ["run"], registry=r
+        )
+        self.loss = Gauge("learner_loss", "Losses of the last update", ["run", "loss"], registry=r)
         self.kl = Gauge("learner_kl", "Mean KL of the last update", ["run"], registry=r)
         self.lr = Gauge("learner_learning_rate", "Learning rate", ["run"], registry=r)
-        self.router_entropy = Gauge("learner_router_entropy", "Router entropy (nats)",
-                                    ["run"], registry=r)  # fmt: skip
-        self.usage = Gauge("learner_expert_usage", "Mean router weight per terrain",
-                           ["run", "terrain", "expert"], registry=r)  # fmt: skip
-        self.reward = Gauge("learner_mean_reward", "Mean reward per env-step",
-                            ["run", "terrain"], registry=r)  # fmt: skip
-        self.ep_len = Gauge("learner_episode_length_steps", "Mean episode length",
-                            ["run", "terrain"], registry=r)  # fmt: skip
-        self.lag = Histogram("learner_policy_lag_versions", "Policy lag of used chunks",
-                             ["run"], buckets=list(range(max_lag + 2)), registry=r)  # fmt: skip
-        self.received = Counter("learner_rollouts_received", "Rollout chunks accepted",
-                                ["run", "actor"], registry=r)  # fmt: skip
-        self.env_steps = Counter("learner_env_steps", "Env-steps used in updates", ["run"],
-                                 registry=r)  # fmt: skip
-        self.level = Gauge("learner_curriculum_level_mean", "Mean curriculum level per terrain",
-                           ["run", "terrain"], registry=r)  # fmt: skip
+        self.router_entropy = Gauge(
+            "learner_router_entropy", "Router entropy (nats)", ["run"], registry=r
+        )
+        self.usage = Gauge(
+            "learner_expert_usage",
+            "Mean router weight per terrain",
+            ["run", "terrain", "expert"],
+            registry=r,
+        )
+        self.reward = Gauge(
+            "learner_mean_reward", "Mean reward per env-step", ["run", "terrain"], registry=r
+        )
+        self.ep_len = Gauge(
+            "learner_episode_length_steps", "Mean episode length", ["run", "terrain"], registry=r
+        )
+        self.lag = Histogram(
+            "learner_policy_lag_versions",
+            "Policy lag of used chunks",
+            ["run"],
+            buckets=list(range(max_lag + 2)),
+            registry=r,
+        )
+        self.received = Counter(
+            "learner_rollouts_received", "Rollout chunks accepted", ["run", "actor"], registry=r
+        )
+        self.env_steps = Counter(
+            "learner_env_steps", "Env-steps used in updates", ["run"], registry=r
+        )
+        self.level = Gauge(
+            "learner_curriculum_level_mean",
+            "Mean curriculum level per terrain",
+            ["run", "terrain"],
+            registry=r,
+        )
         self.dropped = DropCounter(r, "learner", run)
 
 
@@ -165,7 +196,7 @@ class LearnerService:
         self.stop = threading.Event()
         self._weights = weights_message(self.alg.policy, self.iteration)
         self._weights_lock = threading.Lock()
-        self._config_msg = encode(CONFIG, ConfigMsg(config=cfg.model_dump(mode="json")))
+        self._config_msg = encode(CONFIG, ConfigReply(config=cfg.model_dump(mode="json")))
         self.session: zenoh.Session | None = None
 
     # ------------------------------------------------------------------ transport
@@ -181,8 +212,12 @@ class LearnerService:
         ]
         self._pub_weights = s.declare_publisher(k.weights)
         self._pub_weights.put(self._weights)
-        log.info("learner of run %s at iteration %d, router %s", self.cfg.name,
-                 self.iteration, self.router)  # fmt: skip
+        log.info(
+            "learner of run %s at iteration %d, router %s",
+            self.cfg.name,
+            self.iteration,
+            self.router,
+        )
 
     def _on_weights_query(self, query: zenoh.Query) -> None:
         with self._weights_lock:
@@ -194,8 +229,9 @@ class LearnerService:
             chunk = chunk_from_message(sample.payload.to_bytes(), self.cfg)
             reason = self._lag_reason(chunk.header.policy_version)
             if reason:
-                raise DecodeError(reason, f"version {chunk.header.policy_version}, learner "
-                                  f"{self.iteration}")  # fmt: skip
+                raise DecodeError(
+                    reason, f"version {chunk.header.policy_version}, learner {self.iteration}"
+                )
         except DecodeError as err:
             self.metrics.dropped.drop("rollout", err.reason, err.detail)
             return
@@ -207,8 +243,12 @@ class LearnerService:
 
     def _on_summary(self, sample: zenoh.Sample) -> None:
         try:
-            summary, _ = decode(sample.payload.to_bytes(), CURRICULUM_SUMMARY,
-                                CurriculumSummary, self.cfg.cluster.max_message_bytes)  # fmt: skip
+            summary, _ = decode(
+                sample.payload.to_bytes(),
+                CURRICULUM_SUMMARY,
+                CurriculumSummary,
+                self.cfg.cluster.max_message_bytes,
+            )
         except DecodeError as err:
             self.metrics.dropped.drop("curriculum_summary", err.reason, err.detail)
             return
@@ -261,16 +301,29 @@ class LearnerService:
             self.save()
         return stats
 
-    def _record(self, chunks: list[Chunk], batch: RolloutBatch, s: UpdateStats,
-                update_s: float, wall_s: float) -> None:  # fmt: skip
+    def _record(
+        self,
+        chunks: list[Chunk],
+        batch: RolloutBatch,
+        s: UpdateStats,
+        update_s: float,
+        wall_s: float,
+    ) -> None:
         m, run = self.metrics, self.cfg.name
         samples = batch.num_steps * batch.num_envs
         m.iteration.labels(run).set(self.iteration)
         m.update_s.labels(run).set(update_s)
         m.samples.labels(run).set(samples / max(wall_s, 1e-9))
         m.env_steps.labels(run).inc(samples)
-        for name in ("surrogate_teacher", "surrogate_student", "value_loss", "entropy",
-                     "distill_loss", "balance_loss", "logit_loss"):  # fmt: skip
+        for name in (
+            "surrogate_teacher",
+            "surrogate_student",
+            "value_loss",
+            "entropy",
+            "distill_loss",
+            "balance_loss",
+            "logit_loss",
+        ):
             m.loss.labels(run, name).set(getattr(s, name))
         m.kl.labels(run).set(s.kl)
         m.lr.labels(run).set(s.learning_rate)
@@ -294,21 +347,31 @@ class LearnerService:
             m.lag.labels(run).observe(self.iteration - 1 - c.header.policy_version)
         stale = sum(v for (ch, r), v in m.dropped.counts.items() if r == "stale")
         progress = Progress(
-            iteration=self.iteration, samples_per_s=samples / max(wall_s, 1e-9),
-            update_s=update_s, mean_reward=float(batch.rewards.mean()),
-            reward_per_task=rewards, episodes=len(episodes),
-            actors=sorted({c.header.actor for c in chunks}), dropped_stale=stale,
-        )  # fmt: skip
+            iteration=self.iteration,
+            samples_per_s=samples / max(wall_s, 1e-9),
+            update_s=update_s,
+            mean_reward=float(batch.rewards.mean()),
+            reward_per_task=rewards,
+            episodes=len(episodes),
+            actors=sorted({c.header.actor for c in chunks}),
+            dropped_stale=stale,
+        )
         assert self.session is not None
         self.session.put(self.keys.progress, encode(PROGRESS, progress))
-        log.info("it %d | %.0f env-steps/s | update %.2f s | reward/step %+.4f | actors %s",
-                 self.iteration, progress.samples_per_s, update_s, progress.mean_reward,
-                 ",".join(progress.actors))  # fmt: skip
+        log.info(
+            "it %d | %.0f env-steps/s | update %.2f s | reward/step %+.4f | actors %s",
+            self.iteration,
+            progress.samples_per_s,
+            update_s,
+            progress.mean_reward,
+            ",".join(progress.actors),
+        )
 
     def save(self) -> Path:
         state = learner_state(self.cfg, self.iteration, self.alg)
-        return save_checkpoint(self.ckpt_dir, self.iteration, state,
-                               self.cfg.trainer.keep_checkpoints)  # fmt: skip
+        return save_checkpoint(
+            self.ckpt_dir, self.iteration, state, self.cfg.trainer.keep_checkpoints
+        )
 
     def run_forever(self) -> None:
         """Iterate until SIGTERM/SIGINT (or ``trainer.iterations``), then checkpoint."""

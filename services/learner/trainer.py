@@ -20,9 +20,10 @@ import numpy as np
 import torch
 from torch.utils.tensorboard import SummaryWriter
 
-from common.config import STUDENT, TEACHER, TRAIN_TASKS, RunConfig
+from common.config import TRAIN_TASKS, RunConfig
 from common.models.cts_policy import CTSPolicy
 from common.rollout import RolloutBatch
+from services.actor.assignments import fixed_assignments
 from services.actor.collector import RolloutCollector, RolloutInfo
 from services.actor.sim.env import Go1VecEnv
 from services.learner.checkpoint import (
@@ -32,19 +33,6 @@ from services.learner.checkpoint import (
     save_checkpoint,
 )
 from services.learner.cts_ppo import CTSPPO, UpdateStats
-
-
-def fixed_assignments(cfg: RunConfig, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
-    """(task [N], level [N], group [N]) for the in-process trainer: tasks cycle over the
-    envs and the first ``round(student_fraction * N)`` envs are students, so the student
-    group covers every task once it has at least as many envs as there are tasks."""
-    n = cfg.env.num_envs
-    ids = np.array([TRAIN_TASKS.index(t) for t in cfg.trainer.tasks])
-    task = ids[np.arange(n) % len(ids)]
-    level = rng.integers(0, cfg.trainer.max_initial_level + 1, n)
-    group = np.full(n, TEACHER, np.int8)
-    group[: round(cfg.student_fraction * n)] = STUDENT
-    return task, level, group
 
 
 class Trainer:

@@ -1,0 +1,384 @@
+"""Actor service: a batched Go1 env stepped with the latest policy, rollouts out over Zenoh.
+
+Stateless: at start it asks the learner for the run's config and the latest weights and the
+curriculum service for env slots; nothing about an actor is configured anywhere else.
+
+- Each env of the actor runs one global slot's assignment (task, level, group). New levels
+  pushed by the curriculum apply at that env's next reset (``Go1VecEnv.assign``).
+- Rollout chunks of T steps are published on ``rollout/<actor>``, tagged with the actor id
+  and the oldest weights version used in the chunk.
+- New weights are swapped in as soon as they arrive, between two env steps.
+- Finished episodes go to the curriculum (``outcomes/<actor>``) with their global slot. While
+  the curriculum service is down (its liveliness token gone) the actor keeps its current
+  assignments and drops the outcomes, counting them: the curriculum's rule is applied to a
+  slot's state as it is now, so replaying old outcomes after a restart would apply them to
+  levels they were not produced at. It asks for slots again when the service comes back.
+- SIGTERM/SIGINT: the chunk in progress is dropped (the learner only takes whole T-step
+  chunks), the liveliness token is withdrawn and the session closed.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+import zlib
+
+import numpy as np
+import torch
+import zenoh
+from prometheus_client import CollectorRegistry, Counter, Gauge
+
+from common.config import NUM_LEVELS, TRAIN_TASKS, RunConfig
+from common.keys import Keys
+from common.messages import (
+    ASSIGN_REQUEST,
+    ASSIGNMENTS,
+    CONFIG,
+    OUTCOMES,
+    ROLLOUT,
+    WEIGHTS,
+    Assignments,
+    AssignRequest,
+    ConfigReply,
+    EpisodeSummary,
+    Outcome,
+    Outcomes,
+    RolloutHeader,
+    SlotAssignment,
+    WeightsHeader,
+)
+from common.metrics import DropCounter, serve_metrics
+from common.models.cts_policy import CTSPolicy
+from common.transport import open_client, query, wait_for
+from common.wire import DecodeError, decode, encode
+from services.actor.assignments import fixed_assignments
+from services.actor.collector import RolloutCollector
+from services.actor.sim.env import EpisodeOutcome, Go1VecEnv
+
+log = logging.getLogger("actor")
+MAX_CONFIG_BYTES = 1 << 20
+
+
+class ActorStopped(Exception):  # noqa: N818 (a signal, not an error)
+    """Raised between env steps to end the actor's loop."""
+
+
+class ActorMetrics:
+    def __init__(self, run: str, actor: str) -> None:
+        r = self.registry = CollectorRegistry()
+        lab = ["run", "actor"]
+        self.rate = Gauge(
+            "actor_env_steps_per_second", "Env-steps/s of the last chunk", lab, registry=r
+        )
+        self.steps = Counter("actor_env_steps", "Env-steps simulated", lab, registry=r)
+        self.published = Counter(
+            "actor_rollouts_published", "Rollout chunks published", lab, registry=r
+        )
+        self.bytes = Counter(
+            "actor_rollout_bytes", "Bytes of rollout chunks published", lab, registry=r
+        )
+        self.publish_s = Counter(
+            "actor_publish_seconds", "Time spent encoding and publishing", lab, registry=r
+        )
+        self.version = Gauge("actor_policy_version", "Weights version in use", lab, registry=r)
+        self.swaps = Counter("actor_weight_swaps", "Weights swapped in", lab, registry=r)
+        self.curriculum_up = Gauge(
+            "actor_curriculum_connected",
+            "1 while the curriculum service is reachable",
+            lab,
+            registry=r,
+        )
+        self.level = Gauge(
+            "actor_curriculum_level_mean",
+            "Mean level of this actor's envs",
+            ["run", "actor", "terrain"],
+            registry=r,
+        )
+        self.episodes = Counter(
+            "actor_episodes",
+            "Finished episodes",
+            ["run", "actor", "terrain", "outcome"],
+            registry=r,
+        )
+        self.dropped = DropCounter(r, "actor", run)
+        self.labels = (run, actor)
+
+
+class ActorService:
+    def __init__(
+        self, actor: str, run: str, router: str, metrics_port: int = 0, start_timeout_s: float = 120
+    ) -> None:
+        self.actor, self.router = actor, router
+        self.keys = Keys(run)
+        self.metrics = ActorMetrics(run, actor)
+        self.metrics_port = metrics_port
+        self.start_timeout_s = start_timeout_s
+        self.stop = threading.Event()
+        self._lock = threading.Lock()
+        self._pending_weights: tuple[int, dict[str, torch.Tensor]] | None = None
+        self._pending_levels: list[SlotAssignment] = []
+        self._curriculum_alive = False
+        self._need_slots = True
+        self.version = -1
+        self.chunk = 0
+
+    # ------------------------------------------------------------------ start
+    def start(self) -> None:
+        s = self.session = open_client(self.router)
+        k = self.keys
+        self._token = s.liveliness().declare_token(k.alive("actor", self.actor))
+        self.cfg = self._fetch_config()
+        cfg = self.cfg
+        self.policy = CTSPolicy(cfg.policy, cfg.env).eval()
+        self._shapes = {n: (t.dtype, tuple(t.shape)) for n, t in self.policy.state_dict().items()}
+        self._decls = [
+            s.declare_subscriber(k.weights, self._on_weights),
+            s.declare_subscriber(k.assignments(self.actor), self._on_assignments),
+            s.liveliness().declare_subscriber(
+                f"{k.root}/alive/curriculum/*", self._on_curriculum, history=True
+            ),
+        ]
+        got = wait_for(s, k.weights_latest, None, self.start_timeout_s)
+        if got is None:
+            raise RuntimeError(f"no weights from the learner within {self.start_timeout_s} s")
+        self._take_weights(got)
+        self._swap_weights()
+        if self.version < 0:
+            raise RuntimeError("the learner's weights do not fit the run's config (see above)")
+        seed = cfg.seed + zlib.crc32(self.actor.encode())
+        self.env = Go1VecEnv(cfg.env, seed=seed)
+        n = self.env.num_envs
+        # until the curriculum answers: the trainer's default assignments, no global slots
+        self.env.assign(np.arange(n), *fixed_assignments(cfg, self.env.rng))
+        self.slot = np.full(n, -1)  # global slot of each env's current episode
+        self.pending_slot = np.full(n, -1)  # ... and of its next one
+        self._request_slots(timeout_s=5.0)
+        self.collector = RolloutCollector(self.env, self.policy, cfg.trainer.steps_per_env, "cpu")
+        self.slot[:] = self.pending_slot  # the collector's reset applied the assignments
+        self._pub_rollout = s.declare_publisher(k.rollout(self.actor))
+        serve_metrics(self.metrics.registry, self.metrics_port)
+        log.info(
+            "actor %s: %d envs, run %s, weights v%d, %s",
+            self.actor,
+            n,
+            cfg.name,
+            self.version,
+            "slots leased" if not self._need_slots else "no curriculum yet: default assignments",
+        )
+
+    def _fetch_config(self) -> RunConfig:
+        got = wait_for(self.session, self.keys.config, None, self.start_timeout_s)
+        if got is None:
+            raise RuntimeError(f"no config from the learner within {self.start_timeout_s} s")
+        reply, _ = decode(got, CONFIG, ConfigReply, MAX_CONFIG_BYTES)
+        return RunConfig.model_validate(reply.config)
+
+    # ------------------------------------------------------------------ callbacks (zenoh threads)
+    def _on_weights(self, sample: zenoh.Sample) -> None:
+        try:
+            self._take_weights(sample.payload.to_bytes())
+        except Exception as err:  # never let a message take the actor down
+            self.metrics.dropped.drop("weights", "handler_error", repr(err))
+
+    def _take_weights(self, payload: bytes) -> None:
+        try:
+            header, arrays = decode(
+                payload, WEIGHTS, WeightsHeader, self.cfg.cluster.max_message_bytes
+            )
+            if arrays.keys() != self._shapes.keys():
+                raise DecodeError("weights_mismatch", "parameter names differ from the config's")
+            state = {}
+            for name, a in arrays.items():
+                dtype, shape = self._shapes[name]
+                t = torch.from_numpy(np.array(a))
+                if t.dtype != dtype or tuple(t.shape) != shape:
+                    raise DecodeError("weights_mismatch", f"{name}: {t.dtype} {tuple(t.shape)}")
+                if t.is_floating_point() and not torch.isfinite(t).all():
+                    raise DecodeError("non_finite", name)
+                state[name] = t
+        except DecodeError as err:
+            self.metrics.dropped.drop("weights", err.reason, err.detail)
+            return
+        with self._lock:
+            self._pending_weights = (header.version, state)
+
+    def _on_assignments(self, sample: zenoh.Sample) -> None:
+        try:
+            msg, _ = decode(
+                sample.payload.to_bytes(),
+                ASSIGNMENTS,
+                Assignments,
+                self.cfg.cluster.max_message_bytes,
+            )
+        except DecodeError as err:
+            self.metrics.dropped.drop("assignments", err.reason, err.detail)
+            return
+        with self._lock:
+            self._pending_levels.extend(msg.slots)
+
+    def _on_curriculum(self, sample: zenoh.Sample) -> None:
+        alive = sample.kind == zenoh.SampleKind.PUT
+        with self._lock:
+            if alive and not self._curriculum_alive:
+                self._need_slots = True  # a (re)started service: ask for our slots again
+            self._curriculum_alive = alive
+        log.info(
+            "curriculum service %s",
+            "up" if alive else "down: keeping assignments, dropping outcomes until it is back",
+        )
+
+    # ------------------------------------------------------------------ between steps
+    def _between_steps(self) -> None:
+        if self.stop.is_set():
+            raise ActorStopped
+        self._swap_weights()
+
+    def _swap_weights(self) -> None:
+        with self._lock:
+            pending, self._pending_weights = self._pending_weights, None
+        if pending is None:
+            return
+        version, state = pending
+        self.policy.load_state_dict(state)
+        self.version = version
+        self._chunk_version = min(getattr(self, "_chunk_version", version), version)
+        self.metrics.version.labels(*self.metrics.labels).set(version)
+        self.metrics.swaps.labels(*self.metrics.labels).inc()
+
+    # ------------------------------------------------------------------ curriculum
+    def _request_slots(self, timeout_s: float) -> None:
+        """Lease one global slot per env; on success the slots apply at each env's next
+        reset. Without an answer the actor keeps what it runs."""
+        req = encode(ASSIGN_REQUEST, AssignRequest(actor=self.actor, num_slots=self.env.num_envs))
+        got = query(self.session, self.keys.assign, req, timeout_s)
+        if got is None:
+            self.metrics.curriculum_up.labels(*self.metrics.labels).set(0)
+            return
+        try:
+            msg, _ = decode(got, ASSIGNMENTS, Assignments, self.cfg.cluster.max_message_bytes)
+            if len(msg.slots) != self.env.num_envs:
+                raise DecodeError(
+                    "assignments", f"{len(msg.slots)} slots for {self.env.num_envs} envs"
+                )
+        except DecodeError as err:
+            self.metrics.dropped.drop("assignments", err.reason, err.detail)
+            return
+        self._assign(np.arange(self.env.num_envs), msg.slots)
+        with self._lock:
+            self._need_slots = False
+            self._curriculum_alive = True
+        self.metrics.curriculum_up.labels(*self.metrics.labels).set(1)
+
+    def _assign(self, envs: np.ndarray, slots: list[SlotAssignment]) -> None:
+        self.env.assign(
+            envs,
+            np.array([a.task for a in slots]),
+            np.array([a.level for a in slots]),
+            np.array([a.group for a in slots], np.int8),
+        )
+        self.pending_slot[envs] = [a.slot for a in slots]
+
+    def _apply_levels(self) -> None:
+        with self._lock:
+            updates, self._pending_levels = self._pending_levels, []
+        where = {int(s): i for i, s in enumerate(self.pending_slot) if s >= 0}
+        mine = [(where[a.slot], a) for a in updates if a.slot in where]
+        if mine:
+            self._assign(np.array([i for i, _ in mine]), [a for _, a in mine])
+
+    def _report(self, outcomes: list[EpisodeOutcome]) -> None:
+        run, actor = self.metrics.labels
+        records = []
+        for o in outcomes:
+            name = TRAIN_TASKS[o.task] if o.task < len(TRAIN_TASKS) else str(o.task)
+            kind = "success" if o.success else "failure" if o.failure else "neither"
+            self.metrics.episodes.labels(run, actor, name, kind).inc()
+            slot = int(self.slot[o.slot])
+            self.slot[o.slot] = self.pending_slot[o.slot]  # its next episode has started
+            if slot >= 0 and o.task < len(TRAIN_TASKS) and o.level < NUM_LEVELS:
+                records.append(
+                    Outcome(
+                        slot=slot,
+                        task=o.task,
+                        level=o.level,
+                        group=o.group,
+                        success=o.success,
+                        failure=o.failure,
+                        length=o.length,
+                    )
+                )
+        if not records:
+            return
+        with self._lock:
+            alive = self._curriculum_alive
+        if not alive:
+            for _ in records:
+                self.metrics.dropped.drop("outcomes", "curriculum_down", "service unreachable")
+            return
+        self.session.put(
+            self.keys.outcome(self.actor),
+            encode(OUTCOMES, Outcomes(actor=self.actor, outcomes=records)),
+        )
+
+    # ------------------------------------------------------------------ loop
+    def run_one_chunk(self) -> None:
+        self._chunk_version = self.version
+        batch, info = self.collector.collect(self._between_steps)
+        t0 = time.perf_counter()
+        episodes = [
+            EpisodeSummary(task=o.task, length=o.length, ret=sum(o.returns.values()))
+            for o in info.outcomes
+            if o.task < len(TRAIN_TASKS)
+        ]
+        header = RolloutHeader(
+            actor=self.actor,
+            chunk=self.chunk,
+            policy_version=self._chunk_version,
+            num_steps=batch.num_steps,
+            num_envs=batch.num_envs,
+            num_students=int(batch.student_ids.numel()),
+            seconds=info.seconds,
+            episodes=episodes,
+        )
+        arrays = {f: getattr(batch, f).numpy() for f in batch.__dataclass_fields__}
+        payload = encode(ROLLOUT, header, arrays)
+        self._pub_rollout.put(payload)
+        m, lab = self.metrics, self.metrics.labels
+        m.publish_s.labels(*lab).inc(time.perf_counter() - t0)
+        m.published.labels(*lab).inc()
+        m.bytes.labels(*lab).inc(len(payload))
+        m.steps.labels(*lab).inc(batch.num_steps * batch.num_envs)
+        m.rate.labels(*lab).set(batch.num_steps * batch.num_envs / max(info.seconds, 1e-9))
+        self.chunk += 1
+        self._report(info.outcomes)
+        self._apply_levels()
+        with self._lock:
+            need = self._need_slots and self._curriculum_alive
+        if need:
+            self._request_slots(timeout_s=2.0)
+        self._export_levels()
+
+    def _export_levels(self) -> None:
+        run, actor = self.metrics.labels
+        for k, name in enumerate(TRAIN_TASKS):
+            sel = self.env.task == k
+            if sel.any():
+                self.metrics.level.labels(run, actor, name).set(float(self.env.level[sel].mean()))
+
+    def run_forever(self) -> None:
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: self.stop.set())
+        try:
+            while not self.stop.is_set():
+                self.run_one_chunk()
+        except ActorStopped:
+            log.info("actor %s stopping: dropped the chunk in progress", self.actor)
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        self._token.undeclare()
+        self.session.close()
+        log.info("actor %s stopped after %d chunks", self.actor, self.chunk)

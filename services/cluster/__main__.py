@@ -1,0 +1,172 @@
+"""A whole local cluster in one command: ``python -m services.cluster --actors 2``.
+
+Starts a Zenoh router, the learner, the curriculum service and N actors as separate
+processes on this machine (their logs go to ``<run-dir>/logs/``), prints one line per
+learner iteration (iteration, samples/s, mean reward, actors, curriculum level per
+terrain) and stops everything on Ctrl-C: actors first, then the learner (which writes a
+checkpoint), the curriculum service (which saves its state) and the router. Run it again
+with the same run folder and training continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from common.config import load_config, make_config
+from common.keys import Keys
+from common.messages import CURRICULUM_SUMMARY, PROGRESS, CurriculumSummary, Progress
+from common.transport import open_client
+from common.wire import DecodeError, decode
+
+STOP_TIMEOUT_S = 20.0
+
+
+class Cluster:
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.cfg = load_config(args.config) if args.config else make_config()
+        self.run_dir = Path(args.run_dir or Path(self.cfg.trainer.log_dir) / self.cfg.name)
+        self.logs = self.run_dir / "logs"
+        self.router = f"tcp/127.0.0.1:{args.port}"
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.summary: CurriculumSummary | None = None
+        self.stop = threading.Event()
+
+    def _spawn(self, name: str, module: str, *extra: str) -> None:
+        self.logs.mkdir(parents=True, exist_ok=True)
+        log = open(self.logs / f"{name}.log", "ab")
+        cmd = [sys.executable, "-m", module, *extra]
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+
+    def start(self) -> None:
+        a, cfg, base = self.args, self.args.config, self.args.metrics_base
+        config = ["--config", str(cfg)] if cfg else []
+        self._spawn("router", "services.router", "--listen", self.router)
+        time.sleep(0.5)
+        common = [*config, "--run-dir", str(self.run_dir), "--router", self.router]
+        self._spawn("learner", "services.learner", *common, "--metrics-port", str(base))
+        self._spawn("curriculum", "services.curriculum", *common, "--metrics-port", str(base + 1))
+        for i in range(a.actors):
+            self._spawn(
+                f"actor-{i}",
+                "services.actor",
+                "--run",
+                self.cfg.name,
+                "--id",
+                f"actor-{i}",
+                "--router",
+                self.router,
+                "--metrics-port",
+                str(base + 2 + i),
+            )
+        print(
+            f"cluster {self.cfg.name}: router {self.router}, learner, curriculum, "
+            f"{a.actors} actors; logs in {self.logs}; metrics on ports {base}-"
+            f"{base + 1 + a.actors}; Ctrl-C stops",
+            flush=True,
+        )
+
+    def watch(self) -> None:
+        keys = Keys(self.cfg.name)
+        session = open_client(self.router)
+        limit = self.cfg.cluster.max_message_bytes
+
+        def on_progress(sample) -> None:
+            try:
+                p, _ = decode(sample.payload.to_bytes(), PROGRESS, Progress, limit)
+            except DecodeError:
+                return
+            print(self._line(p), flush=True)
+
+        def on_summary(sample) -> None:
+            try:
+                self.summary, _ = decode(
+                    sample.payload.to_bytes(), CURRICULUM_SUMMARY, CurriculumSummary, limit
+                )
+            except DecodeError:
+                return
+
+        subs = [
+            session.declare_subscriber(keys.progress, on_progress),
+            session.declare_subscriber(keys.curriculum_summary, on_summary),
+        ]
+        try:
+            while not self.stop.wait(1.0):
+                self._check_children()
+        finally:
+            for s in subs:
+                s.undeclare()
+            session.close()
+
+    def _line(self, p: Progress) -> str:
+        levels = ""
+        if self.summary is not None:
+            levels = " | level " + " ".join(
+                f"{t} {v:.1f}" for t, v in self.summary.mean_level.items()
+            )
+        return (
+            f"it {p.iteration:5d} | {p.samples_per_s:7,.0f} samples/s | reward/step "
+            f"{p.mean_reward:+.4f} | episodes {p.episodes:3d} | actors "
+            f"{len(p.actors)}{levels}"
+        )
+
+    def _check_children(self) -> None:
+        for name, proc in list(self.procs.items()):
+            code = proc.poll()
+            if code is None:
+                continue
+            del self.procs[name]
+            print(
+                f"{name} exited with code {code} (log: {self.logs / (name + '.log')})", flush=True
+            )
+            if not name.startswith("actor"):
+                self.stop.set()  # the cluster cannot go on without it
+
+    def shutdown(self) -> None:
+        actors = [n for n in self.procs if n.startswith("actor")]
+        for group in (actors, ["learner"], ["curriculum"], ["router"]):
+            group = [n for n in group if n in self.procs]
+            for name in group:
+                self.procs[name].send_signal(signal.SIGTERM)
+            for name in group:
+                try:
+                    self.procs[name].wait(STOP_TIMEOUT_S)
+                except subprocess.TimeoutExpired:
+                    self.procs[name].kill()
+                    self.procs[name].wait()
+        print("cluster stopped", flush=True)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", type=Path, help="YAML overrides (default: the paper's run)")
+    parser.add_argument("--actors", type=int, default=2)
+    parser.add_argument("--run-dir", type=Path, help="default: <trainer.log_dir>/<name>")
+    parser.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1")
+    parser.add_argument(
+        "--metrics-base",
+        type=int,
+        default=9100,
+        help="learner's Prometheus port; curriculum +1, actor i +2+i",
+    )
+    args = parser.parse_args(argv)
+    cluster = Cluster(args)
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: cluster.stop.set())
+    cluster.start()
+    try:
+        cluster.watch()
+    finally:
+        cluster.shutdown()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,45 @@
+"""The learner service: ``python -m services.learner --config FILE --run-dir DIR``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from common.cli import add_router_flag, env_default, setup_logging
+from common.config import load_config, make_config
+from services.learner.service import LearnerService
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--config",
+        type=Path,
+        default=env_default("config"),
+        help="YAML overrides (env CTS_CONFIG; default: the paper's run)",
+    )
+    parser.add_argument(
+        "--run-dir",
+        type=Path,
+        default=env_default("run_dir"),
+        help="checkpoints go here (env CTS_RUN_DIR; default runs/<name>)",
+    )
+    parser.add_argument(
+        "--metrics-port",
+        type=int,
+        default=env_default("metrics_port"),
+        help="Prometheus port (env CTS_METRICS_PORT; default from config)",
+    )
+    add_router_flag(parser)
+    args = parser.parse_args(argv)
+    setup_logging("learner")
+    cfg = load_config(args.config) if args.config else make_config()
+    run_dir = args.run_dir or Path(cfg.trainer.log_dir) / cfg.name
+    port = None if args.metrics_port is None else int(args.metrics_port)
+    service = LearnerService(cfg, run_dir, args.router, port)
+    service.start()
+    service.run_forever()
+
+
+if __name__ == "__main__":
+    main()
