@@ -42,7 +42,8 @@ def encode(kind: str, header: BaseModel, arrays: dict[str, np.ndarray] | None = 
             a = a.copy(order="C")
         if a.dtype.name not in DTYPES:
             raise TypeError(f"array {name}: dtype {a.dtype} cannot be sent")
-        packed[name] = [a.dtype.name, list(a.shape), memoryview(a).cast("B")]
+        data = memoryview(a).cast("B") if a.size else b""
+        packed[name] = [a.dtype.name, list(a.shape), data]
     msg = {"schema": SCHEMA_VERSION, "kind": kind, "header": header.model_dump(mode="json")}
     msg["arrays"] = packed
     return msgpack.packb(msg, use_bin_type=True)
