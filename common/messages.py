@@ -78,6 +78,7 @@ class ConfigReply(_Msg):
 
 class WeightsHeader(_Msg):
     version: int = Field(ge=0, description="policy version = learner iteration")
+    published_at: float = Field(0.0, description="sender's wall clock at publishing, s")
 
 
 class Progress(_Msg):

@@ -47,6 +47,11 @@ def open_client(router: str) -> zenoh.Session:
     return zenoh.open(client_config(router))
 
 
+# Data a receiver must not lose (rollouts, weights, outcomes, assignments) waits for room in
+# Zenoh's queues instead of being dropped when they are full; status messages use the default.
+RELIABLE = {"congestion_control": zenoh.CongestionControl.BLOCK}
+
+
 def query(
     session: zenoh.Session, key: str, payload: bytes | None, timeout_s: float
 ) -> bytes | None:

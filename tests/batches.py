@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from common.config import RunConfig, make_config
-from services.learner.rollout import RolloutBatch
+from common.rollout import RolloutBatch
 
 SMALL_POLICY = {
     "privileged_hidden": [32, 32],

@@ -7,6 +7,7 @@ gets a new one, and has its learner and its curriculum service restarted.
 
 from __future__ import annotations
 
+import functools
 import os
 import signal
 import socket
@@ -22,11 +23,12 @@ import numpy as np
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
+from common.config import load_config
 from common.keys import Keys
 from common.messages import CURRICULUM_STATE, OUTCOMES, ROLLOUT, RolloutHeader
-from common.transport import open_client, query
+from common.transport import RELIABLE, open_client, query
 from common.wire import SCHEMA_VERSION, decode, encode
-from services.curriculum.state import CurriculumStateMsg
+from services.curriculum.state import CurriculumState, CurriculumStateMsg
 
 RUN = "cluster-test"
 CONFIG = """
@@ -192,7 +194,10 @@ def test_cluster_trains_and_every_service_serves_curriculum_levels(cluster, sess
         return {s.slot: s.level for s in cluster.state(session).slots if s.actor}
 
     wait_until(lambda: len(leased()) == 12, 120, "both actors to lease their slots")
-    start = leased()  # new slots start at random levels (trainer.max_initial_level)
+    # a new slot's level is drawn from 0..trainer.max_initial_level, seeded by its id
+    fresh = CurriculumState(load_config(cluster.cfg))
+    start = {a.slot: a.level for a in fresh.lease("probe", 12)}
+    assert len(set(start.values())) > 1
     wait_until(lambda: cluster.iteration() >= 3, 240, "3 learner iterations")
     lp = cluster.ports["learner"]
     for actor in ("a1", "a2"):  # both actors' data was used
@@ -233,10 +238,11 @@ def test_malformed_messages_are_dropped_and_counted(cluster, session) -> None:
         seconds=0.0,
     )
     nan = {"rewards": np.full((8, 1), np.nan, np.float32)}
-    session.put(rollout_key, b"\x00garbage")
-    session.put(rollout_key, bad_version)
-    session.put(rollout_key, b"x" * 9_000_000)  # over cluster.max_message_bytes
-    session.put(rollout_key, encode(ROLLOUT, header, nan))
+    put = functools.partial(session.put, **RELIABLE)
+    put(rollout_key, b"\x00garbage")
+    put(rollout_key, bad_version)
+    put(rollout_key, b"x" * 9_000_000)  # over cluster.max_message_bytes
+    put(rollout_key, encode(ROLLOUT, header, nan))
     outcome = {
         "slot": 0,
         "task": 9,
@@ -254,8 +260,8 @@ def test_malformed_messages_are_dropped_and_counted(cluster, session) -> None:
             "header": {"actor": "a1", "outcomes": [outcome]},
         }
     )
-    session.put(outcome_key, b"\x01\x02")
-    session.put(outcome_key, unknown_task)
+    put(outcome_key, b"\x01\x02")
+    put(outcome_key, unknown_task)
     lp, cp = cluster.ports["learner"], cluster.ports["curriculum"]
     for reason in ("not_msgpack", "schema_version", "too_large", "arrays"):
         wait_until(
@@ -265,7 +271,7 @@ def test_malformed_messages_are_dropped_and_counted(cluster, session) -> None:
             20,
             f"learner drop {reason}",
         )
-    wait_until(lambda: metric(cp, "curriculum_messages_dropped_total") >= 2, 20, "curriculum drops")
+    wait_until(lambda: metric(cp, "curriculum_messages_dropped_total") >= 2, 60, "curriculum drops")
     before = cluster.iteration()
     wait_until(lambda: cluster.iteration() > before, 120, "training to go on")
     assert all(cluster.alive(n) for n in ("learner", "curriculum", "a1", "a2"))
@@ -343,3 +349,12 @@ def test_a_restarted_curriculum_keeps_every_level(cluster, session) -> None:
         120,
         "outcomes reaching the restarted service",
     )
+
+
+def test_services_reconnect_to_a_restarted_router(cluster) -> None:
+    before = cluster.iteration()
+    assert cluster.stop("router") == 0
+    time.sleep(2.0)
+    cluster.spawn("router")
+    wait_until(lambda: cluster.iteration() >= before + 2, 180, "training after the restart")
+    assert all(cluster.alive(n) for n in ("learner", "curriculum", "a1", "a3"))

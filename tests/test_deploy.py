@@ -1,22 +1,27 @@
-"""The compose file (no Docker engine here: validated, not run)."""
+"""The compose cluster (no Docker engine here: validated, not run)."""
+
+from __future__ import annotations
 
 import importlib.util
+import json
+import re
 from pathlib import Path
 
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "deploy" / "compose" / "compose.yaml"
+SPEC = yaml.safe_load(COMPOSE.read_text())
+SERVICES = SPEC["services"]
 
 
-def test_compose_services_point_at_real_modules_and_files() -> None:
-    spec = yaml.safe_load(COMPOSE.read_text())
-    assert spec["services"], "no services"
-    for name, svc in spec["services"].items():
-        build = svc["build"]
-        context = (COMPOSE.parent / build["context"]).resolve()
+def test_project_services_point_at_real_modules_and_files() -> None:
+    built = {n: s for n, s in SERVICES.items() if "build" in s}
+    assert set(built) == {"router", "learner", "curriculum", "actor"}
+    for name, svc in built.items():
+        context = (COMPOSE.parent / svc["build"]["context"]).resolve()
         assert context == ROOT, name
-        dockerfile = context / build["dockerfile"]
+        dockerfile = context / svc["build"]["dockerfile"]
         assert dockerfile.is_file(), f"{name}: missing {dockerfile}"
         for line in dockerfile.read_text().splitlines():
             if line.startswith("COPY "):
@@ -25,3 +30,35 @@ def test_compose_services_point_at_real_modules_and_files() -> None:
         cmd = svc["command"]
         assert cmd[:2] == ["python", "-m"], name
         assert importlib.util.find_spec(cmd[2]) is not None, f"{name}: no module {cmd[2]}"
+        assert (ROOT / svc["environment"]["CTS_CONFIG"]).is_file()
+        assert svc["environment"]["CTS_ROUTER"] == "tcp/router:7447"
+
+
+def test_prometheus_scrapes_the_ports_the_services_serve() -> None:
+    prom = SERVICES["prometheus"]["volumes"][0].split(":")[0]
+    conf = yaml.safe_load((COMPOSE.parent / prom).read_text())
+    targets = {}
+    for job in conf["scrape_configs"]:
+        for sc in job.get("static_configs", []):
+            for t in sc["targets"]:
+                host, port = t.split(":")
+                targets[host] = int(port)
+        for sd in job.get("dns_sd_configs", []):
+            for host in sd["names"]:
+                targets[host] = sd["port"]
+    for name in ("learner", "curriculum", "actor"):
+        cmd = SERVICES[name]["command"]
+        assert int(cmd[cmd.index("--metrics-port") + 1]) == targets[name], name
+
+
+def test_dashboard_queries_metrics_the_services_export() -> None:
+    board = COMPOSE.parent / "grafana" / "dashboards" / "cts-moe.json"
+    panels = json.loads(board.read_text())["panels"]
+    source = "\n".join(p.read_text() for p in (ROOT / "services").rglob("*.py"))
+    source += (ROOT / "common" / "metrics.py").read_text()
+    for panel in panels:
+        expr = panel["targets"][0]["expr"]
+        for name in re.findall(r"\b((?:curriculum|learner|actor)_[a-z_]+)", expr):
+            base = re.sub(r"_(total|bucket|count|sum)$", "", name)
+            assert f'"{base}"' in source, f"{panel['title']}: no metric {base}"
+    assert any("curriculum_level_mean" in p["targets"][0]["expr"] for p in panels)

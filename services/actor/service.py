@@ -51,7 +51,7 @@ from common.messages import (
 )
 from common.metrics import DropCounter, serve_metrics
 from common.models.cts_policy import CTSPolicy
-from common.transport import open_client, query, wait_for
+from common.transport import RELIABLE, open_client, query, wait_for
 from common.wire import DecodeError, decode, encode
 from services.actor.assignments import fixed_assignments
 from services.actor.collector import RolloutCollector
@@ -84,6 +84,12 @@ class ActorMetrics:
         )
         self.version = Gauge("actor_policy_version", "Weights version in use", lab, registry=r)
         self.swaps = Counter("actor_weight_swaps", "Weights swapped in", lab, registry=r)
+        self.weights_delay = Gauge(
+            "actor_weights_delay_seconds",
+            "From the learner publishing weights to their first use here (last swap)",
+            lab,
+            registry=r,
+        )
         self.curriculum_up = Gauge(
             "actor_curriculum_connected",
             "1 while the curriculum service is reachable",
@@ -117,7 +123,7 @@ class ActorService:
         self.start_timeout_s = start_timeout_s
         self.stop = threading.Event()
         self._lock = threading.Lock()
-        self._pending_weights: tuple[int, dict[str, torch.Tensor]] | None = None
+        self._pending_weights: tuple[int, dict[str, torch.Tensor], float] | None = None
         self._pending_levels: list[SlotAssignment] = []
         self._curriculum_alive = False
         self._need_slots = True
@@ -157,7 +163,7 @@ class ActorService:
         self._request_slots(timeout_s=5.0)
         self.collector = RolloutCollector(self.env, self.policy, cfg.trainer.steps_per_env, "cpu")
         self.slot[:] = self.pending_slot  # the collector's reset applied the assignments
-        self._pub_rollout = s.declare_publisher(k.rollout(self.actor))
+        self._pub_rollout = s.declare_publisher(k.rollout(self.actor), **RELIABLE)
         serve_metrics(self.metrics.registry, self.metrics_port)
         log.info(
             "actor %s: %d envs, run %s, weights v%d, %s",
@@ -202,7 +208,7 @@ class ActorService:
             self.metrics.dropped.drop("weights", err.reason, err.detail)
             return
         with self._lock:
-            self._pending_weights = (header.version, state)
+            self._pending_weights = (header.version, state, header.published_at)
 
     def _on_assignments(self, sample: zenoh.Sample) -> None:
         try:
@@ -240,8 +246,11 @@ class ActorService:
             pending, self._pending_weights = self._pending_weights, None
         if pending is None:
             return
-        version, state = pending
+        version, state, published_at = pending
         self.policy.load_state_dict(state)
+        if published_at > 0:
+            delay = time.time() - published_at
+            self.metrics.weights_delay.labels(*self.metrics.labels).set(delay)
         self.version = version
         self._chunk_version = min(getattr(self, "_chunk_version", version), version)
         self.metrics.version.labels(*self.metrics.labels).set(version)
@@ -320,6 +329,7 @@ class ActorService:
         self.session.put(
             self.keys.outcome(self.actor),
             encode(OUTCOMES, Outcomes(actor=self.actor, outcomes=records)),
+            **RELIABLE,
         )
 
     # ------------------------------------------------------------------ loop

@@ -48,7 +48,7 @@ from common.messages import (
 )
 from common.metrics import DropCounter, serve_metrics
 from common.rollout import BatchError, RolloutBatch
-from common.transport import open_client
+from common.transport import RELIABLE, open_client
 from common.wire import DecodeError, check_arrays, decode, encode
 from services.learner.checkpoint import (
     latest_checkpoint,
@@ -70,7 +70,8 @@ class Chunk:
 def weights_message(policy: torch.nn.Module, version: int) -> bytes:
     """The policy's state dict as a weights message (float and int arrays, no pickle)."""
     arrays = {k: v.detach().cpu().numpy() for k, v in policy.state_dict().items()}
-    return encode(WEIGHTS, WeightsHeader(version=version), arrays)
+    header = WeightsHeader(version=version, published_at=time.time())
+    return encode(WEIGHTS, header, arrays)
 
 
 def chunk_from_message(payload: bytes, cfg: RunConfig) -> Chunk:
@@ -210,7 +211,7 @@ class LearnerService:
             s.declare_subscriber(k.rollouts, self._on_rollout),
             s.declare_subscriber(k.curriculum_summary, self._on_summary),
         ]
-        self._pub_weights = s.declare_publisher(k.weights)
+        self._pub_weights = s.declare_publisher(k.weights, **RELIABLE)
         self._pub_weights.put(self._weights)
         log.info(
             "learner of run %s at iteration %d, router %s",

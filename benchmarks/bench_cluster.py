@@ -1,0 +1,184 @@
+"""The local cluster (1 actor + learner over Zenoh) against the in-process trainer, one run.
+
+    python benchmarks/bench_cluster.py [--config configs/compact_cpu.yaml] [--iterations 6]
+
+Both run the same config: the actor has the in-process trainer's envs, and the learner's
+batch is one actor chunk (``envs x steps_per_env`` env-steps), so both do the same work per
+iteration.
+  (a) in-process: ``Trainer.train`` (collect, then update, in one process);
+  (b) cluster:    router, learner, curriculum service and one actor as separate processes;
+      env-steps/s delivered into the learner's updates over ``--iterations`` iterations
+      after two warm-up iterations, read from the services' Prometheus endpoints.
+Also from the actor's endpoint: the share of its wall time spent encoding and publishing
+rollouts, message bytes per env-step, and the time from the learner publishing weights to
+the actor's first step with them (the last swap, sampled once per second).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+import yaml
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def scrape(port: int, name: str) -> float:
+    """Sum of a metric's samples on a local endpoint (nan when unreachable)."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as r:
+            text = r.read().decode()
+    except OSError:
+        return float("nan")
+    return sum(
+        s.value for f in text_string_to_metric_families(text) for s in f.samples if s.name == name
+    )
+
+
+def run_in_process(cfg, iterations: int) -> float:
+    from services.learner.trainer import Trainer
+
+    with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):
+        tr = Trainer(cfg, Path(tmp), resume=False)
+        tr.train(2)  # warm-up
+        t0 = time.perf_counter()
+        tr.train(iterations)
+        wall = time.perf_counter() - t0
+    return iterations * cfg.env.num_envs * cfg.trainer.steps_per_env / wall
+
+
+def run_cluster(config: Path, iterations: int) -> dict:
+    router = f"tcp/127.0.0.1:{free_port()}"
+    ports = {"learner": free_port(), "curriculum": free_port(), "actor": free_port()}
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    procs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        common = ["--config", str(config), "--run-dir", tmp, "--router", router]
+        cmds = [
+            ["services.router", "--listen", router],
+            ["services.learner", *common, "--metrics-port", str(ports["learner"])],
+            ["services.curriculum", *common, "--metrics-port", str(ports["curriculum"])],
+            [
+                "services.actor",
+                "--run",
+                yaml.safe_load(config.read_text())["name"],
+                "--id",
+                "bench",
+                "--router",
+                router,
+                "--metrics-port",
+                str(ports["actor"]),
+            ],
+        ]
+        try:
+            for cmd in cmds:
+                procs.append(
+                    subprocess.Popen(
+                        [sys.executable, "-m", *cmd],
+                        env=env,
+                        stdout=subprocess.DEVNULL,
+                        stderr=subprocess.DEVNULL,
+                    )
+                )
+                time.sleep(0.3)
+            lp, ap = ports["learner"], ports["actor"]
+
+            def wait_iteration(n: int) -> None:
+                while not scrape(lp, "learner_iteration") >= n:
+                    if any(p.poll() is not None for p in procs):
+                        raise RuntimeError("a cluster process exited")
+                    time.sleep(0.05)
+
+            wait_iteration(2)
+            names = (
+                "learner_env_steps_total",
+                "actor_publish_seconds_total",
+                "actor_rollout_bytes_total",
+                "actor_env_steps_total",
+            )
+            t0 = time.perf_counter()
+            start = {n: scrape(lp if n.startswith("learner") else ap, n) for n in names}
+            delays = []
+            while scrape(lp, "learner_iteration") < 2 + iterations:
+                delays.append(scrape(ap, "actor_weights_delay_seconds"))
+                time.sleep(1.0)
+            wait_iteration(2 + iterations)
+            wall = time.perf_counter() - t0
+            end = {n: scrape(lp if n.startswith("learner") else ap, n) for n in names}
+        finally:
+            for p in reversed(procs):
+                p.terminate()
+            for p in procs:
+                try:
+                    p.wait(30)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+    d = {n: end[n] - start[n] for n in names}
+    return {
+        "rate": d["learner_env_steps_total"] / wall,
+        "publish_share": d["actor_publish_seconds_total"] / wall,
+        "bytes_per_step": d["actor_rollout_bytes_total"] / max(d["actor_env_steps_total"], 1),
+        "weights_delay": [x for x in delays if x == x],
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", type=Path, default=Path("configs/compact_cpu.yaml"))
+    parser.add_argument("--iterations", type=int, default=6)
+    args = parser.parse_args()
+    from common.config import load_config
+
+    cfg = load_config(args.config)
+    chunk = cfg.env.num_envs * cfg.trainer.steps_per_env
+    data = yaml.safe_load(args.config.read_text()) or {}
+    data.setdefault("cluster", {})["learner_batch_env_steps"] = chunk  # one chunk a batch
+    in_process = run_in_process(cfg, args.iterations)
+    with tempfile.TemporaryDirectory() as tmp:
+        bench_cfg = Path(tmp) / "bench.yaml"
+        bench_cfg.write_text(yaml.safe_dump(data))
+        cluster = run_cluster(bench_cfg, args.iterations)
+    print(
+        f"{args.config}: {cfg.env.num_envs} envs x {cfg.trainer.steps_per_env} steps per "
+        f"iteration, {args.iterations} timed iterations, {os.cpu_count()} cores"
+    )
+    print(f"{'run':<36}{'env-steps/s':>12}{'vs in-process':>15}")
+    print(f"{'(a) in-process trainer':<36}{in_process:>12,.0f}{1.0:>15.2f}")
+    print(
+        f"{'(b) cluster: 1 actor + learner':<36}{cluster['rate']:>12,.0f}"
+        f"{cluster['rate'] / in_process:>15.2f}"
+    )
+    delays = cluster["weights_delay"]
+    delay = (
+        f"median {statistics.median(delays) * 1e3:.0f} ms, max {max(delays) * 1e3:.0f} ms"
+        if delays
+        else "not sampled"
+    )
+    print(
+        f"actor: encoding + publishing {cluster['publish_share']:.1%} of its wall time; "
+        f"{cluster['bytes_per_step']:,.0f} bytes per env-step; weights published -> in use: "
+        f"{delay}"
+    )
+
+
+if __name__ == "__main__":
+    main()

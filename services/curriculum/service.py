@@ -1,0 +1,440 @@
+"""The curriculum service: owns the slot pool, leases slots to actors and applies the
+curriculum rule to their episode outcomes, over Zenoh.
+
+    cts/<run>/curriculum/assign               queryable: AssignRequest -> Assignments
+    cts/<run>/outcomes/*                      subscriber: Outcomes -> rule -> pushes
+    cts/<run>/curriculum/assignments/<actor>  pub: Assignments with the slots whose level changed
+    cts/<run>/alive/actor/*                   liveliness (history): DELETE releases the slots
+    cts/<run>/curriculum/state                queryable: CurriculumStateMsg (kind CURRICULUM_STATE)
+    cts/<run>/curriculum/summary              pub: CurriculumSummary, every ~2 s and after changes
+    cts/<run>/alive/curriculum/0              liveliness token of this service
+
+The state (``state.CurriculumState``) is persisted to ``run_dir / cluster.curriculum_state``
+at most every 0.5 s while it changes, and on exit; it is restored at start, with restored
+leases unconfirmed until the actor shows its liveliness token, asks again or sends outcomes
+(see ``state``'s docstring), and released after ``lease_grace_s`` otherwise.
+
+Zenoh runs the handlers on its own threads; one lock guards the state. Pushes are published
+while the lock is held, so an actor receives the level changes of a slot in order. No
+message can stop the service: decode errors are dropped and counted by reason, and any other
+exception in a handler is logged and counted as ``handler_error``.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+import zenoh
+from prometheus_client import CollectorRegistry
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
+from prometheus_client.registry import Collector
+from pydantic import BaseModel
+
+from common.config import TRAIN_TASKS, RunConfig
+from common.keys import Keys
+from common.messages import (
+    ASSIGN_REQUEST,
+    ASSIGNMENTS,
+    CURRICULUM_STATE,
+    CURRICULUM_SUMMARY,
+    OUTCOMES,
+    Assignments,
+    AssignRequest,
+    Outcomes,
+)
+from common.metrics import DropCounter, serve_metrics
+from common.transport import RELIABLE, open_client
+from common.wire import DecodeError, decode, encode
+from services.curriculum.state import (
+    CurriculumState,
+    PoolFullError,
+    StateError,
+    TaskCounters,
+    save_json_atomic,
+)
+
+log = logging.getLogger(__name__)
+
+M = TypeVar("M", bound=BaseModel)
+
+SUMMARY_INTERVAL_S = 2.0  # a summary at least this often
+SUMMARY_MIN_INTERVAL_S = 0.25  # and after changes, at most this often
+SAVE_INTERVAL_S = 0.5  # the state file is rewritten at most this often
+TICK_S = 0.05
+ERROR_LOG_INTERVAL_S = 60.0  # a handler's traceback is logged at most this often
+
+
+class CurriculumService:
+    def __init__(
+        self,
+        cfg: RunConfig,
+        run_dir: Path,
+        router: str,
+        metrics_port: int | None = None,
+        lease_grace_s: float = 10.0,
+    ) -> None:
+        self.cfg = cfg
+        self.keys = Keys(cfg.name)
+        self.run_dir = Path(run_dir)
+        self.state_path = self.run_dir / cfg.cluster.curriculum_state
+        self.router = router
+        port = cfg.cluster.metrics_port_curriculum if metrics_port is None else metrics_port
+        self.metrics_port = port
+        self.lease_grace_s = lease_grace_s
+        self.max_bytes = cfg.cluster.max_message_bytes
+
+        self.registry = CollectorRegistry()
+        self.drops = DropCounter(self.registry, "curriculum", cfg.name, cfg.cluster.outcome_log_s)
+
+        self._lock = threading.Lock()
+        self.state, self.restored = self._restore()
+        episodes = sum(c.episodes for c in self.state.counters.values())
+        self.rng = np.random.default_rng([cfg.seed % 2**32, episodes])
+        # the Prometheus counters count this process's episodes (a restart resets them)
+        self._base_episodes = self._episode_counts()
+        self._base_ignored = dict(self.state.ignored)
+
+        self._dirty = False  # state changed since the last save
+        self._summary_due = True  # state changed since the last summary
+        self._last_save = self._last_summary = -1e18
+        self._grace_deadline: float | None = None
+        self._error_logged: dict[str, float] = {}
+
+        self._session: zenoh.Session | None = None
+        self._entities: list[Any] = []
+        self._token: Any = None
+        self._ticker: threading.Thread | None = None
+        self._stop = threading.Event()  # stops the ticker
+        self._shutdown = threading.Event()  # ends run_forever
+        self._closed = False
+        self._make_metrics()
+
+    # ------------------------------------------------------------------ setup
+    def _make_metrics(self) -> None:
+        """The state's metrics are computed from the state at scrape time (a collector), so
+        a scrape always shows the current pool; the drop counter counts as drops happen."""
+        self.registry.register(_StateCollector(self))
+
+    def _restore(self) -> tuple[CurriculumState, int]:
+        path = self.state_path
+        if not path.exists():
+            return CurriculumState(self.cfg), 0
+        try:
+            state = CurriculumState.load(path, self.cfg)
+        except (StateError, OSError, UnicodeDecodeError) as err:
+            aside = path.with_name(f"{path.name}.corrupt-{time.strftime('%Y%m%d-%H%M%S')}")
+            log.error("cannot restore the curriculum (%s); moved to %s, starting fresh", err, aside)
+            try:
+                path.replace(aside)
+            except OSError:
+                log.exception("cannot move %s aside", path)
+            return CurriculumState(self.cfg), 0
+        if state.run != self.cfg.name:
+            log.warning("state file %s belongs to run %r, not %r", path, state.run, self.cfg.name)
+        return state, len(state.slots)
+
+    def start(self) -> None:
+        with self._lock:
+            actors = len({slot.actor for slot in self.state.slots if slot.actor is not None})
+        log.info(
+            "curriculum service for run %r: router %s, state file %s, restored %d slots "
+            "(leases of %d actors, kept for those that show up within %.0f s), metrics port %s",
+            self.cfg.name, self.router, self.state_path, self.restored, actors,
+            self.lease_grace_s, self.metrics_port or "off",
+        )  # fmt: skip
+        serve_metrics(self.registry, self.metrics_port)
+        self._session = s = open_client(self.router)
+        k = self.keys
+        self._entities = [
+            s.declare_queryable(k.assign, self._guard("assign", self._on_assign)),
+            s.declare_queryable(k.curriculum_state, self._guard("state", self._on_state)),
+            s.declare_subscriber(k.outcomes, self._guard("outcomes", self._on_outcomes)),
+            s.liveliness().declare_subscriber(
+                k.actors_alive, self._guard("liveliness", self._on_alive), history=True
+            ),
+        ]
+        self._token = s.liveliness().declare_token(k.alive("curriculum", "0"))
+        self._ticker = threading.Thread(target=self._tick_loop, name="curriculum-tick", daemon=True)
+        self._ticker.start()
+
+    def run_forever(self) -> None:
+        """Serve until SIGTERM or SIGINT (or ``stop``), then save the state and close."""
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                signal.signal(sig, self._on_signal)
+        try:
+            if self._session is None:
+                self.start()
+            while not self._shutdown.wait(0.5):
+                pass
+        finally:
+            self.close()
+
+    def stop(self) -> None:
+        """Make ``run_forever`` return (thread-safe)."""
+        self._shutdown.set()
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        log.info("received %s, shutting down", signal.Signals(signum).name)
+        self._shutdown.set()
+
+    def close(self) -> None:
+        """Stop serving, save the state and close the session (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._shutdown.set()
+        self._stop.set()
+        if self._ticker is not None:
+            self._ticker.join(timeout=5.0)
+        for e in self._entities:
+            try:
+                e.undeclare()
+            except Exception:  # a session already gone
+                log.debug("undeclare failed", exc_info=True)
+        self._entities = []
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except Exception:
+                log.debug("token undeclare failed", exc_info=True)
+            self._token = None
+        with self._lock:
+            data = self.state.to_dict()
+            self._dirty = False
+            n = len(self.state.slots)
+        self._write(data)
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+        log.info("curriculum service closed; %d slots saved to %s", n, self.state_path)
+
+    # ------------------------------------------------------------------ handlers
+    def _guard(self, channel: str, fn: Callable[[Any], None]) -> Callable[[Any], None]:
+        def handler(arg: Any) -> None:
+            try:
+                fn(arg)
+            except Exception as err:
+                self.drops.drop(channel, "handler_error", repr(err)[:200])
+                now = time.monotonic()
+                if now - self._error_logged.get(channel, -1e18) >= ERROR_LOG_INTERVAL_S:
+                    self._error_logged[channel] = now
+                    log.exception("error in the %s handler", channel)
+
+        return handler
+
+    def _decode(self, payload: bytes, kind: str, model: type[M]) -> M:
+        header, arrays = decode(payload, kind, model, self.max_bytes)
+        if arrays:
+            raise DecodeError("arrays", f"unexpected arrays {sorted(arrays)}")
+        return header
+
+    def _on_assign(self, query: zenoh.Query) -> None:
+        if query.payload is None:
+            self.drops.drop("assign", "empty", "query without payload")
+            query.reply_err(b"empty")
+            return
+        try:
+            req = self._decode(query.payload.to_bytes(), ASSIGN_REQUEST, AssignRequest)
+        except DecodeError as err:
+            self.drops.drop("assign", err.reason, err.detail)
+            query.reply_err(err.reason.encode())
+            return
+        with self._lock:
+            try:
+                slots = self.state.lease(req.actor, req.num_slots)
+            except PoolFullError as err:
+                self.drops.drop("assign", "pool_full", str(err))
+                query.reply_err(b"pool_full")
+                return
+            self._changed()
+        query.reply(query.key_expr, encode(ASSIGNMENTS, Assignments(actor=req.actor, slots=slots)))
+        log.info("leased %d slots to %s: %s", len(slots), req.actor, _ranges(slots))
+
+    def _on_state(self, query: zenoh.Query) -> None:
+        with self._lock:
+            msg = self.state.to_msg()
+        query.reply(query.key_expr, encode(CURRICULUM_STATE, msg))
+
+    def _on_outcomes(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = self._decode(sample.payload.to_bytes(), OUTCOMES, Outcomes)
+        except DecodeError as err:
+            self.drops.drop("outcomes", err.reason, err.detail)
+            return
+        sender = Keys.last_chunk(str(sample.key_expr))
+        if sender != msg.actor:
+            self.drops.drop("outcomes", "actor_mismatch", f"key {sender!r}, header {msg.actor!r}")
+            return
+        if not msg.outcomes:
+            return
+        with self._lock:
+            changed = self.state.apply(msg, self.rng)
+            self._changed()
+            if changed and self._session is not None:
+                push = encode(ASSIGNMENTS, Assignments(actor=msg.actor, slots=changed))
+                self._session.put(self.keys.assignments(msg.actor), push, **RELIABLE)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        actor = Keys.last_chunk(str(sample.key_expr))
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                if self.state.confirm(actor):
+                    n = len(self.state.leased_to(actor))
+                    log.info("actor %s is alive: its %d restored slots stay leased", actor, n)
+                return
+            released = self.state.release(actor)
+            if released:
+                self._changed()
+        if released:
+            log.info("actor %s is gone: %d slots back to the pool", actor, len(released))
+
+    # ------------------------------------------------------------------ periodic work
+    def _changed(self) -> None:
+        """Called with the lock held after the state changed."""
+        self._dirty = True
+        self._summary_due = True
+
+    def _tick_loop(self) -> None:
+        while not self._stop.wait(TICK_S):
+            try:
+                self._tick()
+            except Exception as err:
+                self.drops.drop("tick", "handler_error", repr(err)[:200])
+                now = time.monotonic()
+                if now - self._error_logged.get("tick", -1e18) >= ERROR_LOG_INTERVAL_S:
+                    self._error_logged["tick"] = now
+                    log.exception("error in the curriculum's periodic work")
+
+    def _tick(self) -> None:
+        now = time.monotonic()
+        # the grace period of restored leases starts once the router is reachable
+        waiting = self._grace_deadline is None and bool(self.state.unconfirmed)  # racy read: ok
+        connected = waiting and self._connected()
+        summary_payload = None
+        save_data = None
+        with self._lock:
+            st = self.state
+            if not st.unconfirmed:
+                self._grace_deadline = None
+            elif self._grace_deadline is None and connected:
+                self._grace_deadline = now + self.lease_grace_s  # counted once connected
+            elif self._grace_deadline is not None and now >= self._grace_deadline:
+                for actor, ids in st.release_unconfirmed().items():
+                    log.info(
+                        "actor %s did not come back: %d slots back to the pool", actor, len(ids)
+                    )
+                self._grace_deadline = None
+                self._changed()
+            if self._dirty and now - self._last_save >= SAVE_INTERVAL_S:
+                save_data = st.to_dict()
+                self._dirty = False
+                self._last_save = now
+            since = now - self._last_summary
+            if since >= SUMMARY_INTERVAL_S or (
+                self._summary_due and since >= SUMMARY_MIN_INTERVAL_S
+            ):
+                summary_payload = encode(CURRICULUM_SUMMARY, st.summary())
+                self._summary_due = False
+                self._last_summary = now
+        if save_data is not None and not self._write(save_data):
+            with self._lock:
+                self._dirty = True  # try again at the next interval
+        if summary_payload is not None and self._session is not None:
+            self._session.put(self.keys.curriculum_summary, summary_payload)
+
+    def _connected(self) -> bool:
+        try:
+            return self._session is not None and bool(self._session.info.routers_zid())
+        except Exception:
+            return False
+
+    def _write(self, data: dict[str, Any]) -> bool:
+        try:
+            save_json_atomic(data, self.state_path)
+            return True
+        except OSError:
+            log.exception("cannot write the curriculum state to %s", self.state_path)
+            return False
+
+    def _episode_counts(self) -> dict[tuple[str, str], int]:
+        """(terrain, outcome) -> episodes, every configured terrain included (lock held)."""
+        out = {}
+        for t in self.state.task_ids():
+            c = self.state.counters.get(t, TaskCounters())
+            name = TRAIN_TASKS[t]
+            out[(name, "success")] = c.successes
+            out[(name, "failure")] = c.failures
+            out[(name, "neither")] = c.episodes - c.successes - c.failures
+        return out
+
+
+class _StateCollector(Collector):
+    """``curriculum_level_mean``, ``curriculum_slots``, ``curriculum_success_rate``,
+    ``curriculum_episodes_total``, ``curriculum_outcomes_ignored_total``,
+    ``curriculum_slots_leased`` and ``curriculum_slots_free``, read from the state."""
+
+    def __init__(self, service: CurriculumService) -> None:
+        self.svc = service
+
+    def collect(self) -> Iterator[Metric]:
+        svc, run = self.svc, self.svc.cfg.name
+        with svc._lock:
+            summary = svc.state.summary()
+            episodes = svc._episode_counts()
+            ignored = dict(svc.state.ignored)
+        mean = GaugeMetricFamily(
+            "curriculum_level_mean", "Mean level over a terrain's slots", labels=["run", "terrain"]
+        )
+        slots = GaugeMetricFamily(
+            "curriculum_slots", "Slots at each level", labels=["run", "terrain", "level"]
+        )
+        rate = GaugeMetricFamily(
+            "curriculum_success_rate",
+            "Successes over the episodes received (whole run, persisted)",
+            labels=["run", "terrain"],
+        )
+        for terrain, m in summary.mean_level.items():
+            mean.add_metric([run, terrain], m)
+            rate.add_metric([run, terrain], summary.success_rate[terrain])
+            for level, n in enumerate(summary.level_counts[terrain]):
+                slots.add_metric([run, terrain, str(level)], n)
+        eps = CounterMetricFamily(
+            "curriculum_episodes",
+            "Episodes applied to the curriculum by this process, by outcome",
+            labels=["run", "terrain", "outcome"],
+        )
+        for key, n in sorted(episodes.items()):
+            eps.add_metric([run, *key], n - svc._base_episodes.get(key, 0))
+        ign = CounterMetricFamily(
+            "curriculum_outcomes_ignored",
+            "Outcomes not applied (slot unknown, not leased to the sender, or not its current "
+            "assignment) by this process, by reason",
+            labels=["run", "reason"],
+        )
+        for reason, n in sorted(ignored.items()):
+            ign.add_metric([run, reason], n - svc._base_ignored.get(reason, 0))
+        leased = GaugeMetricFamily("curriculum_slots_leased", "Slots leased", labels=["run"])
+        leased.add_metric([run], summary.leased_slots)
+        free = GaugeMetricFamily("curriculum_slots_free", "Slots in the pool", labels=["run"])
+        free.add_metric([run], summary.free_slots)
+        yield from (mean, slots, rate, eps, ign, leased, free)
+
+
+def _ranges(slots: list[Any]) -> str:
+    """Slot ids as compact ranges: "0-7, 12"."""
+    ids = sorted(s.slot for s in slots)
+    runs: list[list[int]] = []
+    for i in ids:
+        if runs and i == runs[-1][1] + 1:
+            runs[-1][1] = i
+        else:
+            runs.append([i, i])
+    return ", ".join(f"{a}-{b}" if b > a else f"{a}" for a, b in runs)

@@ -1,0 +1,346 @@
+"""The curriculum's state: a pool of global env slots and per-task episode counters.
+
+A *slot* is one env of one actor, named by a global id the curriculum owns. It carries an
+assignment (task, level, group) and, while an actor uses it, that actor's lease. Slots are
+never deleted: a released slot goes back to the pool with its level, so the curriculum's
+progress survives actors coming and going.
+
+Slot layout (which task and group a new slot gets): with the student fraction
+``f = student_fraction`` (as an exact fraction) slot ``i`` is a student slot iff
+``floor((i + 1) f) > floor(i f)``, so the first ``n`` slots hold exactly ``floor(n f)``
+students for every ``n``, spread evenly. Tasks cycle *within each group*: the ``m``-th
+teacher slot and the ``m``-th student slot both get ``tasks[m % len(tasks)]``. Every
+prefix of the pool therefore has the exact group proportion, and each group covers the
+tasks within one slot of evenly; cycling tasks over the raw slot id instead would put all
+students on one task whenever the two periods line up (``f = 1/6`` with six tasks).
+A new slot starts at level 0, or at a level drawn from ``0..trainer.max_initial_level``
+by a generator seeded with ``(seed, slot id)`` (so the same slot always gets the same).
+
+Leases and restarts: ``to_dict``/``save`` keep levels, counters *and* leases.
+``from_dict``/``load`` (a restart) restore every lease as *unconfirmed*; the service
+confirms an actor's leases when its liveliness token shows up (liveliness history), when it
+asks for slots or when its outcomes arrive, and releases the leases still unconfirmed after
+a grace period. A restarted curriculum therefore hands a re-requesting actor the very slots
+it had, and a dead actor's slots return to the pool. Released slots remember their last
+holder, and ``lease`` prefers an actor's own former slots, so an actor that comes back
+after its lease was released usually gets its old slots again too.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from common.config import NUM_LEVELS, STUDENT, TEACHER, TRAIN_TASKS, RunConfig
+from common.messages import CurriculumSummary, Outcome, Outcomes, SlotAssignment
+from services.curriculum.curriculum_rule import next_level
+
+STATE_FORMAT = 1
+MAX_SLOTS = 1 << 16  # the pool never grows beyond this (a guard against runaway requests)
+
+_ActorName = Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]+$")]
+
+# reasons an outcome is ignored (counted in ``CurriculumState.ignored``)
+UNKNOWN_SLOT, NOT_LEASED, STALE, CONTRADICTORY = (
+    "unknown_slot", "not_leased", "stale_assignment", "contradictory",
+)  # fmt: skip
+
+
+class StateError(ValueError):
+    """A state file or state dict is not a valid curriculum state."""
+
+
+class PoolFullError(RuntimeError):
+    """A lease would grow the pool beyond its limit."""
+
+
+# ---------------------------------------------------------------------- wire / file models
+class _Msg(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class SlotState(_Msg):
+    slot: int = Field(ge=0)
+    task: int = Field(ge=0, lt=len(TRAIN_TASKS))
+    level: int = Field(ge=0, lt=NUM_LEVELS)
+    group: int = Field(ge=0, le=1)
+    actor: _ActorName | None = Field(None, description="the actor holding the lease")
+    last_actor: _ActorName | None = Field(None, description="the last actor that held it")
+
+
+class TaskCounters(_Msg):
+    episodes: int = Field(0, ge=0)
+    successes: int = Field(0, ge=0)
+    failures: int = Field(0, ge=0)
+
+
+class CurriculumStateMsg(_Msg):
+    """The full state: the reply of the ``curriculum_state`` queryable (kind
+    ``CURRICULUM_STATE``) and, as JSON, the state file."""
+
+    format: int = STATE_FORMAT
+    run: str
+    slots: list[SlotState]
+    counters: dict[str, TaskCounters] = Field(description="by training-task name")
+    ignored: dict[str, int] = Field(default_factory=dict, description="outcomes, by reason")
+    unconfirmed: list[_ActorName] = Field(
+        default_factory=list, description="actors whose restored leases await confirmation"
+    )
+
+
+# ---------------------------------------------------------------------- the state
+@dataclass
+class Slot:
+    slot: int
+    task: int
+    level: int
+    group: int
+    actor: str | None = None
+    last_actor: str | None = None
+
+    def assignment(self) -> SlotAssignment:
+        return SlotAssignment(slot=self.slot, task=self.task, level=self.level, group=self.group)
+
+
+def slot_layout(i: int, tasks: tuple[int, ...], student_fraction: Fraction) -> tuple[int, int]:
+    """(task, group) of slot ``i``: see the module docstring."""
+    p, q = student_fraction.numerator, student_fraction.denominator
+    students_before = i * p // q
+    student = (i + 1) * p // q > students_before
+    rank = students_before if student else i - students_before  # index within its group
+    return tasks[rank % len(tasks)], STUDENT if student else TEACHER
+
+
+class CurriculumState:
+    """Slots, leases and counters. Not thread-safe: the service holds a lock around it."""
+
+    def __init__(self, cfg: RunConfig, max_slots: int = MAX_SLOTS) -> None:
+        self.run = cfg.name
+        self.tasks = tuple(TRAIN_TASKS.index(t) for t in cfg.trainer.tasks)
+        self.student_fraction = Fraction(cfg.student_fraction).limit_denominator(1_000_000)
+        self.max_initial_level = cfg.trainer.max_initial_level
+        self.seed = cfg.seed
+        self.max_slots = max_slots
+        self.slots: list[Slot] = []
+        self.counters: dict[int, TaskCounters] = {}
+        self.ignored: dict[str, int] = {}
+        self.unconfirmed: set[str] = set()
+
+    # ------------------------------------------------------------------ leases
+    def _new_slot(self) -> Slot:
+        i = len(self.slots)
+        task, group = slot_layout(i, self.tasks, self.student_fraction)
+        level = 0
+        if self.max_initial_level > 0:
+            rng = np.random.default_rng([self.seed % 2**32, i])
+            level = int(rng.integers(0, self.max_initial_level + 1))
+        slot = Slot(slot=i, task=task, level=level, group=group)
+        self.slots.append(slot)
+        return slot
+
+    def leased_to(self, actor: str) -> list[Slot]:
+        return [s for s in self.slots if s.actor == actor]
+
+    def lease(self, actor: str, n: int) -> list[SlotAssignment]:
+        """``n`` slots for ``actor``, sorted by slot id. Its current slots come first (so a
+        repeated request returns the same slots; a smaller request keeps the lowest ids and
+        releases the rest), then free slots (its own former slots first, then the lowest
+        ids, each with its level), then new slots. Confirms the actor's leases."""
+        if n < 1:
+            raise ValueError(f"num_slots must be positive, got {n}")
+        mine = self.leased_to(actor)
+        self.unconfirmed.discard(actor)
+        if len(mine) >= n:
+            for s in mine[n:]:
+                s.actor = None
+            return [s.assignment() for s in mine[:n]]
+        need = n - len(mine)
+        free = sorted(
+            (s for s in self.slots if s.actor is None),
+            key=lambda s: (s.last_actor != actor, s.slot),
+        )[:need]
+        new = need - len(free)
+        if len(self.slots) + new > self.max_slots:
+            raise PoolFullError(f"{len(self.slots)} slots + {new} new > limit {self.max_slots}")
+        taken = free + [self._new_slot() for _ in range(new)]
+        for s in taken:
+            s.actor = s.last_actor = actor
+        return [s.assignment() for s in sorted(mine + taken, key=lambda s: s.slot)]
+
+    def release(self, actor: str) -> list[int]:
+        """Return ``actor``'s slots to the pool (levels kept); their ids."""
+        self.unconfirmed.discard(actor)
+        ids = []
+        for s in self.leased_to(actor):
+            s.actor = None
+            ids.append(s.slot)
+        return ids
+
+    def confirm(self, actor: str) -> bool:
+        """Mark a restored lease as confirmed (the actor is alive); True if it was pending."""
+        if actor in self.unconfirmed:
+            self.unconfirmed.discard(actor)
+            return True
+        return False
+
+    def release_unconfirmed(self) -> dict[str, list[int]]:
+        """Release every lease still unconfirmed; {actor: released slot ids}."""
+        return {a: self.release(a) for a in sorted(self.unconfirmed)}
+
+    # ------------------------------------------------------------------ outcomes
+    def _why_ignored(self, actor: str, o: Outcome) -> str | None:
+        if o.slot >= len(self.slots):
+            return UNKNOWN_SLOT
+        s = self.slots[o.slot]
+        if s.actor != actor:
+            return NOT_LEASED
+        if (s.task, s.level, s.group) != (o.task, o.level, o.group):
+            return STALE
+        if o.success and o.failure:
+            return CONTRADICTORY
+        return None
+
+    def apply(self, outcomes: Outcomes, rng: np.random.Generator) -> list[SlotAssignment]:
+        """Apply the curriculum rule to every outcome of a slot leased to the sending actor
+        whose (task, level, group) is the slot's current assignment; count and ignore the
+        others (``ignored``, by reason). Returns the slots whose level changed."""
+        changed: dict[int, Slot] = {}
+        applied = False
+        for o in outcomes.outcomes:
+            reason = self._why_ignored(outcomes.actor, o)
+            if reason is not None:
+                self.ignored[reason] = self.ignored.get(reason, 0) + 1
+                continue
+            applied = True
+            s = self.slots[o.slot]
+            c = self.counters.setdefault(s.task, TaskCounters())
+            c.episodes += 1
+            c.successes += int(o.success)
+            c.failures += int(o.failure)
+            level = next_level(s.level, o.success, o.failure, rng)
+            if level != s.level:
+                s.level = level
+                changed[s.slot] = s
+        if applied:
+            self.unconfirmed.discard(outcomes.actor)
+        return [changed[i].assignment() for i in sorted(changed)]
+
+    # ------------------------------------------------------------------ views
+    def task_ids(self) -> list[int]:
+        """The configured tasks plus any task a (restored) slot carries, in id order."""
+        return sorted(set(self.tasks) | {s.task for s in self.slots})
+
+    def level_counts(self) -> dict[int, list[int]]:
+        counts = {t: [0] * NUM_LEVELS for t in self.task_ids()}
+        for s in self.slots:
+            counts[s.task][s.level] += 1
+        return counts
+
+    def summary(self) -> CurriculumSummary:
+        counts = self.level_counts()
+        mean, rate, episodes = {}, {}, {}
+        for t, c in counts.items():
+            name = TRAIN_TASKS[t]
+            n = sum(c)
+            mean[name] = sum(lv * k for lv, k in enumerate(c)) / n if n else 0.0
+            tc = self.counters.get(t, TaskCounters())
+            rate[name] = tc.successes / tc.episodes if tc.episodes else 0.0
+            episodes[name] = tc.episodes
+        leased = sum(s.actor is not None for s in self.slots)
+        return CurriculumSummary(
+            mean_level=mean,
+            level_counts={TRAIN_TASKS[t]: c for t, c in counts.items()},
+            success_rate=rate,
+            episodes=episodes,
+            free_slots=len(self.slots) - leased,
+            leased_slots=leased,
+        )
+
+    # ------------------------------------------------------------------ persistence
+    def to_msg(self) -> CurriculumStateMsg:
+        return CurriculumStateMsg(
+            run=self.run,
+            slots=[
+                SlotState(
+                    slot=s.slot,
+                    task=s.task,
+                    level=s.level,
+                    group=s.group,
+                    actor=s.actor,
+                    last_actor=s.last_actor,
+                )
+                for s in self.slots
+            ],
+            counters={TRAIN_TASKS[t]: c.model_copy() for t, c in sorted(self.counters.items())},
+            ignored=dict(sorted(self.ignored.items())),
+            unconfirmed=sorted(self.unconfirmed),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return self.to_msg().model_dump(mode="json")
+
+    @classmethod
+    def from_dict(cls, data: Any, cfg: RunConfig, max_slots: int = MAX_SLOTS) -> CurriculumState:
+        """The state in ``data`` (``to_dict``'s output); new slots follow ``cfg``. Every
+        restored lease is unconfirmed (see the module docstring)."""
+        try:
+            msg = CurriculumStateMsg.model_validate(data)
+        except ValidationError as err:
+            raise StateError(f"invalid curriculum state: {err}") from None
+        if msg.format != STATE_FORMAT:
+            raise StateError(f"state format {msg.format}, expected {STATE_FORMAT}")
+        if [s.slot for s in msg.slots] != list(range(len(msg.slots))):
+            raise StateError("slot ids must be 0, 1, ... in order")
+        unknown = set(msg.counters) - set(TRAIN_TASKS)
+        if unknown:
+            raise StateError(f"counters for unknown tasks {sorted(unknown)}")
+        state = cls(cfg, max_slots=max(max_slots, len(msg.slots)))
+        state.slots = [
+            Slot(s.slot, s.task, s.level, s.group, s.actor, s.last_actor) for s in msg.slots
+        ]
+        state.counters = {TRAIN_TASKS.index(k): v.model_copy() for k, v in msg.counters.items()}
+        state.ignored = dict(msg.ignored)
+        state.unconfirmed = {s.actor for s in state.slots if s.actor is not None}
+        return state
+
+    def save(self, path: str | Path) -> None:
+        """Write the state as JSON atomically (``save_json_atomic``)."""
+        save_json_atomic(self.to_dict(), path)
+
+    @classmethod
+    def load(cls, path: str | Path, cfg: RunConfig, max_slots: int = MAX_SLOTS) -> CurriculumState:
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as err:
+            raise StateError(f"{path}: not JSON: {err}") from None
+        try:
+            return cls.from_dict(data, cfg, max_slots)
+        except StateError as err:
+            raise StateError(f"{path}: {err}") from None
+
+
+def save_json_atomic(data: Any, path: str | Path) -> None:
+    """Write ``data`` as JSON to ``path`` atomically: a temp file in the same folder, fsync,
+    ``os.replace`` (a reader sees the old file or the new one, never a partial one)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(data, indent=1)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

@@ -1,0 +1,380 @@
+"""The curriculum service as a real process over real Zenoh on loopback: leases, outcomes
+and pushed levels, liveliness, restart with persisted state, and bad messages."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import msgpack
+import pytest
+import zenoh
+
+from common.keys import Keys
+from common.messages import (
+    ASSIGN_REQUEST,
+    ASSIGNMENTS,
+    CURRICULUM_STATE,
+    CURRICULUM_SUMMARY,
+    OUTCOMES,
+    Assignments,
+    AssignRequest,
+    CurriculumSummary,
+    Outcome,
+    Outcomes,
+    SlotAssignment,
+)
+from common.transport import open_client, query, router_config, wait_for
+from common.wire import SCHEMA_VERSION, decode, encode
+from services.curriculum.state import CurriculumStateMsg
+
+REPO = Path(__file__).resolve().parents[1]
+RUN = "curriculum-test"
+MAX_BYTES = 4096
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _until(pred: Callable[[], object], timeout: float, what: str) -> object:
+    end = time.monotonic() + timeout
+    while True:
+        got = pred()
+        if got:
+            return got
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.05)
+
+
+class Service:
+    """``python -m services.curriculum`` as a child process."""
+
+    def __init__(self, tmp: Path, router: str, grace_s: float = 2.0) -> None:
+        self.config = tmp / "run.yaml"
+        self.config.write_text(
+            f"name: {RUN}\ncluster:\n  max_message_bytes: {MAX_BYTES}\n  outcome_log_s: 1.0\n"
+        )
+        self.run_dir = tmp / "run"
+        self.router = router
+        self.grace_s = grace_s
+        self.log = tmp / "service.log"
+        self.proc: subprocess.Popen | None = None
+        self.metrics_port = 0
+
+    def start(self) -> None:
+        self.metrics_port = _free_port()
+        env = {k: v for k, v in os.environ.items() if not k.startswith("CTS_")}
+        env["PYTHONUNBUFFERED"] = "1"
+        cmd = [
+            sys.executable, "-m", "services.curriculum", "--config", str(self.config),
+            "--run-dir", str(self.run_dir), "--router", self.router,
+            "--metrics-port", str(self.metrics_port), "--lease-grace-s", str(self.grace_s),
+        ]  # fmt: skip
+        with self.log.open("a") as log:
+            self.proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=log)
+
+    def stop(self, timeout: float = 10.0) -> int:
+        assert self.proc is not None
+        self.proc.send_signal(signal.SIGTERM)
+        rc = self.proc.wait(timeout=timeout)
+        self.proc = None
+        return rc
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=5)
+        self.proc = None
+
+    def metrics(self) -> str:
+        url = f"http://127.0.0.1:{self.metrics_port}/metrics"
+        with urllib.request.urlopen(url, timeout=2) as r:
+            return r.read().decode()
+
+
+@dataclass
+class Cluster:
+    client: zenoh.Session
+    keys: Keys
+    service: Service
+
+    def state(self) -> CurriculumStateMsg:
+        raw = query(self.client, self.keys.curriculum_state, None, 3.0)
+        assert raw is not None, "no answer from the state queryable"
+        return decode(raw, CURRICULUM_STATE, CurriculumStateMsg, 1 << 26)[0]
+
+    def state_when(
+        self, pred: Callable[[CurriculumStateMsg], object], what: str, timeout: float = 5.0
+    ) -> CurriculumStateMsg:
+        """The first state (polled) for which ``pred`` holds."""
+        found: list[CurriculumStateMsg] = []
+
+        def check() -> bool:
+            st = self.state()
+            if pred(st):
+                found.append(st)
+                return True
+            return False
+
+        _until(check, timeout, what)
+        return found[0]
+
+    def wait_ready(self) -> None:
+        got = wait_for(self.client, self.keys.curriculum_state, None, 15.0, retry_s=0.1)
+        assert got is not None, "curriculum service did not come up: " + self.service_log()
+
+    def assign(self, actor: str, n: int) -> Assignments:
+        payload = encode(ASSIGN_REQUEST, AssignRequest(actor=actor, num_slots=n))
+        raw = query(self.client, self.keys.assign, payload, 3.0)
+        assert raw is not None, "no answer to the assign request"
+        return decode(raw, ASSIGNMENTS, Assignments, 1 << 26)[0]
+
+    def service_log(self) -> str:
+        log = self.service.log
+        return log.read_text()[-3000:] if log.exists() else ""
+
+
+@pytest.fixture
+def cluster(tmp_path: Path) -> Iterator[Cluster]:
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    router = zenoh.open(router_config(endpoint))
+    client = None
+    service = Service(tmp_path, endpoint)
+    try:
+        client = open_client(endpoint)
+        service.start()
+        c = Cluster(client, Keys(RUN), service)
+        c.wait_ready()
+        yield c
+    finally:
+        service.kill()
+        if client is not None:
+            client.close()
+        router.close()
+
+
+def _levels(slots: list[SlotAssignment]) -> dict[int, int]:
+    return {s.slot: s.level for s in slots}
+
+
+def test_leases_outcomes_liveliness_and_restart(cluster: Cluster) -> None:
+    c, keys = cluster, cluster.keys
+    pushed: list[Assignments] = []
+    lock = threading.Lock()
+
+    def on_push(sample: zenoh.Sample) -> None:
+        msg = decode(sample.payload.to_bytes(), ASSIGNMENTS, Assignments, 1 << 26)[0]
+        with lock:
+            pushed.append(msg)
+
+    sub = c.client.declare_subscriber(keys.assignments("a1"), on_push)
+    try:
+        got = c.assign("a1", 8)
+        assert got.actor == "a1" and [s.slot for s in got.slots] == list(range(8))
+        assert all(s.level == 0 for s in got.slots)
+        assert c.assign("a1", 8) == got  # a repeated request: the same slots
+        time.sleep(0.3)  # let the push subscription reach the router
+
+        # successes -> new levels pushed; the actor's view follows the pushes
+        known = {s.slot: s for s in got.slots}
+        for rnd in range(3):
+            outs = [
+                Outcome(**s.model_dump(), success=True, failure=False, length=50)
+                for s in known.values()
+            ]
+            c.client.put(keys.outcome("a1"), encode(OUTCOMES, Outcomes(actor="a1", outcomes=outs)))
+
+            def synced(rnd: int = rnd) -> bool:
+                st = c.state()
+                if sum(v.episodes for v in st.counters.values()) != 8 * (rnd + 1):
+                    return False
+                with lock:
+                    for msg in pushed:
+                        for s in msg.slots:
+                            known[s.slot] = s
+                    pushed.clear()
+                return {s.slot: s.level for s in st.slots} == _levels(list(known.values()))
+
+            _until(synced, 5.0, f"round {rnd}'s pushes")
+        levels = _levels(list(known.values()))
+        assert any(lv > 0 for lv in levels.values())
+        assert c.assign("a1", 8).slots == sorted(known.values(), key=lambda s: s.slot)
+
+        # a1's liveliness token goes away -> its slots go back to the pool, levels kept
+        token = c.client.liveliness().declare_token(keys.alive("actor", "a1"))
+        time.sleep(0.3)
+        token.undeclare()
+        st = c.state_when(lambda s: all(x.actor is None for x in s.slots), "a1's release")
+        assert {s.slot: s.level for s in st.slots} == levels
+        assert st.unconfirmed == []
+
+        # a2 gets those very slots, with their levels
+        a2 = c.assign("a2", 8)
+        assert _levels(a2.slots) == levels
+        a3 = c.assign("a3", 2)  # an actor without a liveliness token
+        assert [s.slot for s in a3.slots] == [8, 9]
+        summary = _until(
+            lambda: (got := _summary(c)) is not None and got.leased_slots == 10 and got,
+            6.0,
+            "a summary with 10 leased slots",
+        )
+        assert summary.free_slots == 0 and sum(summary.episodes.values()) == 24
+
+        # restart: levels and leases come back; a2 (token present) keeps its slots, a3's
+        # leases are released after the grace period
+        a2_token = c.client.liveliness().declare_token(keys.alive("actor", "a2"))
+        time.sleep(0.3)
+        before = c.state()
+        assert c.service.stop() == 0
+        saved = json.loads((c.service.run_dir / "curriculum_state.json").read_text())
+        assert [s["actor"] for s in saved["slots"]] == ["a2"] * 8 + ["a3"] * 2
+        c.service.start()
+        c.wait_ready()
+        after = c.state()
+        assert [(s.slot, s.level, s.task, s.group) for s in after.slots] == [
+            (s.slot, s.level, s.task, s.group) for s in before.slots
+        ]
+        assert after.counters == before.counters
+        st = c.state_when(lambda s: not s.unconfirmed, "leases to settle", timeout=8.0)
+        assert {s.slot for s in st.slots if s.actor == "a2"} == set(levels)
+        assert [s.actor for s in st.slots if s.slot in (8, 9)] == [None, None]
+        assert c.assign("a2", 8) == a2  # re-requesting after the restart: same slots
+        a2_token.undeclare()
+
+        text = c.service.metrics()
+        for terrain, task in (("flat", 0), ("gap", 3)):
+            lv = [s.level for s in st.slots if s.task == task]
+            mean = _metric(text, "curriculum_level_mean", run=RUN, terrain=terrain)
+            assert mean == pytest.approx(sum(lv) / len(lv))
+    finally:
+        sub.undeclare()
+    log = c.service_log()
+    assert "restored 10 slots" in log and "actor a3 did not come back" in log
+
+
+def _metric(text: str, name: str, **labels: str) -> float | None:
+    """The value of one series in Prometheus text (labels as the client writes them: sorted)."""
+    series = name + "{" + ",".join(f'{k}="{v}"' for k, v in sorted(labels.items())) + "} "
+    for line in text.splitlines():
+        if line.startswith(series):
+            return float(line[len(series) :])
+    return None
+
+
+def _summary(c: Cluster) -> CurriculumSummary | None:
+    """The next summary the service publishes (None if none within 3 s)."""
+    got: list[CurriculumSummary] = []
+
+    def on_summary(sample: zenoh.Sample) -> None:
+        raw = sample.payload.to_bytes()
+        got.append(decode(raw, CURRICULUM_SUMMARY, CurriculumSummary, 1 << 26)[0])
+
+    sub = c.client.declare_subscriber(c.keys.curriculum_summary, on_summary)
+    try:
+        end = time.monotonic() + 3.0
+        while not got and time.monotonic() < end:
+            time.sleep(0.05)
+    finally:
+        sub.undeclare()
+    return got[-1] if got else None
+
+
+def test_bad_messages_are_dropped_and_counted(cluster: Cluster) -> None:
+    c, keys = cluster, cluster.keys
+    slots = c.assign("a1", 4).slots
+    key = keys.outcome("a1")
+
+    def envelope(schema: int, header: object) -> bytes:
+        msg = {"schema": schema, "kind": OUTCOMES, "header": header, "arrays": {}}
+        return msgpack.packb(msg, use_bin_type=True)
+
+    good = Outcome(**slots[0].model_dump(), success=False, failure=True, length=3)
+    bad_task = {**good.model_dump(), "task": 42}
+    c.client.put(key, b"\xc1\xc1 definitely not msgpack")
+    c.client.put(key, envelope(SCHEMA_VERSION + 7, Outcomes(actor="a1", outcomes=[]).model_dump()))
+    c.client.put(key, encode(OUTCOMES, Outcomes(actor="a1", outcomes=[good] * 100)))  # > limit
+    c.client.put(key, envelope(SCHEMA_VERSION, {"actor": "a1", "outcomes": [bad_task]}))
+    c.client.put(key, encode(OUTCOMES, Outcomes(actor="zz", outcomes=[good])))  # key says a1
+    assert query(c.client, keys.assign, b"\x93garbage", 2.0) is None  # error reply
+    assert query(c.client, keys.assign, None, 2.0) is None
+    foreign = Outcome(slot=3000, task=0, level=0, group=0, success=True, failure=False, length=1)
+    c.client.put(key, encode(OUTCOMES, Outcomes(actor="a1", outcomes=[good, foreign])))
+
+    # still serving, and the good outcome was applied
+    st = c.state_when(lambda s: sum(v.episodes for v in s.counters.values()), "the outcome")
+    assert st.ignored == {"unknown_slot": 1}
+    assert c.assign("a1", 4).slots[1:] == slots[1:]
+
+    want = [
+        ("outcomes", "not_msgpack"),
+        ("outcomes", "schema_version"),
+        ("outcomes", "too_large"),
+        ("outcomes", "bad_header"),
+        ("outcomes", "actor_mismatch"),
+        ("assign", "not_msgpack"),
+        ("assign", "empty"),
+    ]
+
+    def all_counted() -> str | None:
+        text = c.service.metrics()
+        lines = [ln for ln in text.splitlines() if ln.startswith("curriculum_messages_dropped")]
+        ok = all(
+            any(f'channel="{ch}"' in ln and f'reason="{r}"' in ln for ln in lines) for ch, r in want
+        )
+        return text if ok else None
+
+    text = _until(all_counted, 5.0, "the drop counters")
+    for terrain in ("flat", "ascend", "descend", "gap", "climb_up", "climb_down"):
+        assert _metric(text, "curriculum_level_mean", run=RUN, terrain=terrain) == 0.0
+    assert _metric(text, "curriculum_slots_leased", run=RUN) == 4.0
+    assert _metric(text, "curriculum_slots", level="0", run=RUN, terrain="flat") == 1.0
+    assert _metric(text, "curriculum_outcomes_ignored_total", reason="unknown_slot", run=RUN) == 1
+    failures = _metric(
+        text, "curriculum_episodes_total", outcome="failure", run=RUN, terrain="flat"
+    )
+    assert failures == 1.0
+    assert c.service.proc is not None and c.service.proc.poll() is None
+
+
+def test_cli_flags_override_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    from services.curriculum.__main__ import parse_args
+
+    monkeypatch.setenv("CTS_ROUTER", "tcp/10.0.0.1:7447")
+    monkeypatch.setenv("CTS_RUN_DIR", "/tmp/env-run")
+    monkeypatch.setenv("CTS_METRICS_PORT", "9200")
+    a = parse_args(["--config", "x.yaml"])
+    assert (a.router, a.run_dir, a.metrics_port) == (
+        "tcp/10.0.0.1:7447",
+        Path("/tmp/env-run"),
+        9200,
+    )
+    a = parse_args(
+        [
+            "--config",
+            "x.yaml",
+            "--router",
+            "tcp/127.0.0.1:1",
+            "--run-dir",
+            "r",
+            "--metrics-port",
+            "0",
+        ]
+    )
+    assert (a.router, a.run_dir, a.metrics_port) == ("tcp/127.0.0.1:1", Path("r"), 0)
+    monkeypatch.setenv("CTS_METRICS_PORT", "nope")
+    with pytest.raises(SystemExit):
+        parse_args(["--config", "x.yaml"])
