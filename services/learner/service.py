@@ -4,7 +4,8 @@ Message flow (keys in ``common/keys.py``):
 - serves the run's config (``config``) and the latest weights (``weights/latest``);
 - subscribes to rollout chunks (``rollout/*``): each is decoded and checked against the
   config (shapes, dtypes, finite values, task ids) and its policy lag; bad or stale
-  chunks are dropped and counted by reason;
+  chunks are dropped and counted by reason, and so are chunks arriving while
+  ``(max_policy_lag + 2)`` batches already wait (they would go stale in the queue);
 - once the queued chunks hold ``cluster.learner_batch_env_steps`` env-steps it assembles
   them into one ``RolloutBatch`` (chunks side by side along the env axis), runs
   ``CTSPPO.update`` and publishes the new weights (``weights``, version = iteration) and a
@@ -194,6 +195,11 @@ class LearnerService:
         port = cfg.cluster.metrics_port_learner if metrics_port is None else metrics_port
         serve_metrics(self.metrics.registry, port)
         self.chunks: queue.Queue[Chunk] = queue.Queue()
+        # at most this many env-steps wait: more would be older than the allowed lag anyway
+        lag = cfg.cluster.max_policy_lag
+        self._queue_limit = (lag + 2) * cfg.cluster.learner_batch_env_steps
+        self._queued_steps = 0
+        self._queue_lock = threading.Lock()
         self.stop = threading.Event()
         self._weights = weights_message(self.alg.policy, self.iteration)
         self._weights_lock = threading.Lock()
@@ -240,6 +246,15 @@ class LearnerService:
             log.exception("rollout handler failed")
             self.metrics.dropped.drop("rollout", "handler_error", repr(err))
             return
+        steps = chunk.header.num_steps * chunk.header.num_envs
+        with self._queue_lock:
+            if self._queued_steps + steps > self._queue_limit:
+                full = True
+            else:
+                full, self._queued_steps = False, self._queued_steps + steps
+        if full:  # actors outpace the learner: what would queue here would go stale
+            self.metrics.dropped.drop("rollout", "queue_full", f"{self._queued_steps} queued")
+            return
         self.chunks.put(chunk)
 
     def _on_summary(self, sample: zenoh.Sample) -> None:
@@ -275,6 +290,8 @@ class LearnerService:
                 chunk = self.chunks.get(timeout=timeout_s)
             except queue.Empty:
                 continue
+            with self._queue_lock:
+                self._queued_steps -= chunk.header.num_steps * chunk.header.num_envs
             reason = self._lag_reason(chunk.header.policy_version)
             if reason:  # went stale while queued
                 self.metrics.dropped.drop("rollout", reason, "while queued")
