@@ -15,8 +15,9 @@ def env_default(name: str, fallback: str | None = None) -> str | None:
 def add_router_flag(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--router",
-        default=env_default("router", "tcp/127.0.0.1:7447"),
-        help="Zenoh router endpoint (env CTS_ROUTER; default tcp/127.0.0.1:7447)",
+        default=env_default("router"),
+        help="Zenoh router endpoint (env CTS_ROUTER; default: the config's cluster.router, "
+        "tcp/127.0.0.1:7447)",
     )
 
 

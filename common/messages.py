@@ -23,7 +23,7 @@ _ID = r"^[A-Za-z0-9_\-]+$"
 
 
 class _Msg(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 # ---------------------------------------------------------------------- learner <-> actors

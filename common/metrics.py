@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import threading
 import time
 
 from prometheus_client import CollectorRegistry, Counter, start_http_server
@@ -33,13 +34,22 @@ class DropCounter:
         self.run = run
         self.interval = log_interval_s
         self._last: dict[tuple[str, str], float] = {}
-        self.counts: dict[tuple[str, str], int] = {}
+        self._counts: dict[tuple[str, str], int] = {}
+        self._lock = threading.Lock()  # drops come from several Zenoh threads
 
     def drop(self, channel: str, reason: str, detail: str = "") -> None:
         self._counter.labels(self.run, channel, reason).inc()
         key = (channel, reason)
-        self.counts[key] = self.counts.get(key, 0) + 1
         now = time.monotonic()
-        if now - self._last.get(key, -1e18) >= self.interval:
-            self._last[key] = now
+        with self._lock:
+            self._counts[key] = self._counts.get(key, 0) + 1
+            due = now - self._last.get(key, -1e18) >= self.interval
+            if due:
+                self._last[key] = now
+        if due:
             log.warning("dropped a %s message (%s): %s", channel, reason, detail)
+
+    def counts(self) -> dict[tuple[str, str], int]:
+        """Drops so far by (channel, reason), a copy."""
+        with self._lock:
+            return dict(self._counts)

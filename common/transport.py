@@ -8,19 +8,21 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 
 import zenoh
 
 
 def client_config(router: str) -> zenoh.Config:
-    """Client mode, connected to ``router`` (e.g. "tcp/127.0.0.1:7447"), retrying forever."""
+    """Client mode, connected to ``router`` (e.g. "tcp/127.0.0.1:7447"); opening gives up
+    after 1 s (``open_client`` tries again), an open session reconnects by itself."""
     return zenoh.Config.from_json5(
         json.dumps(
             {
                 "mode": "client",
                 "connect": {
                     "endpoints": [router],
-                    "timeout_ms": {"client": -1},
+                    "timeout_ms": {"client": 1000},
                     "exit_on_failure": {"client": False},
                     "retry": {"period_init_ms": 200, "period_max_ms": 1000},
                 },
@@ -43,12 +45,21 @@ def router_config(listen: str) -> zenoh.Config:
     )
 
 
-def open_client(router: str) -> zenoh.Session:
-    return zenoh.open(client_config(router))
+def open_client(router: str, stop: Callable[[], bool] = lambda: False) -> zenoh.Session:
+    """A client session, waiting (in 1 s attempts, so signal handlers run in between) until
+    the router answers; raises ``ConnectionError`` once ``stop()`` turns true."""
+    while True:
+        try:
+            return zenoh.open(client_config(router))
+        except zenoh.ZError:
+            if stop():
+                raise ConnectionError(f"no Zenoh router at {router}") from None
+            time.sleep(0.5)
 
 
-# Data a receiver must not lose (rollouts, weights, outcomes, assignments) waits for room in
-# Zenoh's queues instead of being dropped when they are full; status messages use the default.
+# Rollout chunks wait for room in Zenoh's queues instead of being dropped when they are full
+# (the learner's throughput is the cluster's); everything else uses Zenoh's default (drop),
+# because a lost weights, outcome or level message is superseded by the next one.
 RELIABLE = {"congestion_control": zenoh.CongestionControl.BLOCK}
 
 

@@ -76,7 +76,12 @@ def decode(
         raise DecodeError("bad_envelope", "arrays is not a map")
     arrays = {}
     for name, item in raw.items():
-        arrays[name] = _array(name, item)
+        try:
+            arrays[name] = _array(name, item)
+        except DecodeError:
+            raise
+        except Exception as err:  # e.g. an absurd shape: whatever it is, it is a bad array
+            raise DecodeError("bad_array", f"{name}: {err!r}"[:200]) from None
     return header, arrays
 
 
@@ -84,14 +89,17 @@ def _array(name: str, item: Any) -> np.ndarray:
     if not (isinstance(item, list) and len(item) == 3):
         raise DecodeError("bad_array", f"{name}: not [dtype, shape, bytes]")
     dtype, shape, data = item
-    if dtype not in DTYPES:
+    if not isinstance(dtype, str) or dtype not in DTYPES:
         raise DecodeError("dtype", f"{name}: dtype {dtype!r} not allowed")
-    if not (isinstance(shape, list) and all(isinstance(d, int) and d >= 0 for d in shape)):
+    if not (isinstance(shape, list) and all(isinstance(d, int) and 0 <= d < 2**31 for d in shape)):
         raise DecodeError("bad_array", f"{name}: bad shape {shape!r}")
     if not isinstance(data, bytes):
         raise DecodeError("bad_array", f"{name}: data is not bytes")
     dt = np.dtype(dtype)
-    if len(data) != dt.itemsize * int(np.prod(shape, dtype=np.int64)):
+    size = 1
+    for d in shape:
+        size *= d
+    if len(data) != dt.itemsize * size:
         raise DecodeError("bad_array", f"{name}: {len(data)} bytes for shape {shape} {dtype}")
     return np.frombuffer(data, dtype=dt).reshape(shape)
 

@@ -21,6 +21,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
+from batches import random_batch
 from prometheus_client.parser import text_string_to_metric_families
 
 from common.config import load_config
@@ -231,18 +232,20 @@ def test_malformed_messages_are_dropped_and_counted(cluster, session) -> None:
     header = RolloutHeader(
         actor="intruder",
         chunk=0,
-        policy_version=0,
+        policy_version=int(cluster.iteration()),
         num_steps=8,
         num_envs=1,
         num_students=0,
         seconds=0.0,
     )
-    nan = {"rewards": np.full((8, 1), np.nan, np.float32)}
+    batch = random_batch(load_config(cluster.cfg), t=8, n=1, s=0)
+    arrays = {f: getattr(batch, f).numpy() for f in batch.__dataclass_fields__}
+    arrays["rewards"][3, 0] = np.nan  # everything else is a valid chunk
     put = functools.partial(session.put, **RELIABLE)
     put(rollout_key, b"\x00garbage")
     put(rollout_key, bad_version)
     put(rollout_key, b"x" * 9_000_000)  # over cluster.max_message_bytes
-    put(rollout_key, encode(ROLLOUT, header, nan))
+    put(rollout_key, encode(ROLLOUT, header, arrays))
     outcome = {
         "slot": 0,
         "task": 9,
@@ -263,7 +266,7 @@ def test_malformed_messages_are_dropped_and_counted(cluster, session) -> None:
     put(outcome_key, b"\x01\x02")
     put(outcome_key, unknown_task)
     lp, cp = cluster.ports["learner"], cluster.ports["curriculum"]
-    for reason in ("not_msgpack", "schema_version", "too_large", "arrays"):
+    for reason in ("not_msgpack", "schema_version", "too_large", "non_finite"):
         wait_until(
             lambda r=reason: (
                 metric(lp, "learner_messages_dropped_total", channel="rollout", reason=r) >= 1
@@ -271,14 +274,19 @@ def test_malformed_messages_are_dropped_and_counted(cluster, session) -> None:
             20,
             f"learner drop {reason}",
         )
-    wait_until(lambda: metric(cp, "curriculum_messages_dropped_total") >= 2, 60, "curriculum drops")
+    for reason in ("not_msgpack", "bad_header"):  # garbage; an unknown task id
+        wait_until(
+            lambda r=reason: metric(cp, "curriculum_messages_dropped_total", reason=r) >= 1,
+            60,
+            f"curriculum drop {reason}",
+        )
     before = cluster.iteration()
     wait_until(lambda: cluster.iteration() > before, 120, "training to go on")
     assert all(cluster.alive(n) for n in ("learner", "curriculum", "a1", "a2"))
 
 
 def test_a_killed_actor_gives_its_slots_to_a_new_one(cluster, session) -> None:
-    owned = {s.slot: s.level for s in cluster.state(session).slots if s.actor == "a2"}
+    owned = {s.slot for s in cluster.state(session).slots if s.actor == "a2"}
     assert len(owned) == 6
     cluster.stop("a2", signal.SIGKILL)
     wait_until(
@@ -286,19 +294,18 @@ def test_a_killed_actor_gives_its_slots_to_a_new_one(cluster, session) -> None:
         60,
         "a2's slots back in the pool",
     )
+    free = {s.slot: s.level for s in cluster.state(session).slots if s.slot in owned}
     before = cluster.iteration()
     wait_until(lambda: cluster.iteration() >= before + 2, 120, "the learner to go on with a1")
-    owned = {s.slot: s.level for s in cluster.state(session).slots if s.slot in owned}
-    free = {s.slot: s.level for s in cluster.state(session).slots if s.slot in owned}
-    assert free == owned  # back in the pool with their levels
     cluster.spawn("a3")
     wait_until(
-        lambda: {s.slot for s in cluster.state(session).slots if s.actor == "a3"} == set(owned),
+        lambda: {s.slot for s in cluster.state(session).slots if s.actor == "a3"} == owned,
         120,
         "a3 to lease a2's slots",
     )
-    # a3's first outcomes come episodes later (0.4 s episodes, 8-step chunks)
-    assert {s.slot: s.level for s in cluster.state(session).slots if s.slot in owned} == owned
+    # they kept their levels in the pool and came to a3 with them (a3's first outcomes
+    # come episodes later: 0.4 s episodes, 8-step chunks)
+    assert {s.slot: s.level for s in cluster.state(session).slots if s.slot in owned} == free
     lp = cluster.ports["learner"]
     wait_until(
         lambda: metric(lp, "learner_rollouts_received_total", actor="a3") > 0,

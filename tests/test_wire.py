@@ -63,6 +63,9 @@ def _raw(**over) -> bytes:
         (_raw(arrays={"a": ["float32", [2], b"\0" * 4]}), "bad_array"),
         (_raw(arrays={"a": ["float32", [-1], b""]}), "bad_array"),
         (_raw(arrays={"a": "nope"}), "bad_array"),
+        (_raw(arrays={"a": [["float32"], [1], b"\0" * 4]}), "dtype"),
+        (_raw(arrays={"a": ["float32", [2**40, 2**40], b""]}), "bad_array"),
+        (_raw(arrays={"a": ["float32", [2**31 - 1, 2**31 - 1, 8], b""]}), "bad_array"),
         (b"x" * (LIMIT + 1), "too_large"),
     ],
 )

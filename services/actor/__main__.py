@@ -12,6 +12,7 @@ import socket
 import torch
 
 from common.cli import add_router_flag, env_default, setup_logging
+from common.config import RunConfig
 from services.actor.service import ActorService
 
 
@@ -39,7 +40,8 @@ def main(argv: list[str] | None = None) -> None:
     setup_logging("actor")
     torch.set_num_threads(args.threads)
     actor = args.id or f"{socket.gethostname()}-{os.getpid()}".replace(".", "-")
-    service = ActorService(actor, args.run, args.router, args.metrics_port)
+    router = args.router or RunConfig().cluster.router
+    service = ActorService(actor, args.run, router, args.metrics_port)
     service.start()
     service.run_forever()
 

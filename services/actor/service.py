@@ -127,6 +127,7 @@ class ActorService:
         self._pending_levels: list[SlotAssignment] = []
         self._curriculum_alive = False
         self._need_slots = True
+        self._need_weights = False
         self.version = -1
         self.chunk = 0
 
@@ -145,6 +146,7 @@ class ActorService:
             s.liveliness().declare_subscriber(
                 f"{k.root}/alive/curriculum/*", self._on_curriculum, history=True
             ),
+            s.liveliness().declare_subscriber(f"{k.root}/alive/learner/*", self._on_learner),
         ]
         got = wait_for(s, k.weights_latest, None, self.start_timeout_s)
         if got is None:
@@ -212,8 +214,14 @@ class ActorService:
 
     def _on_assignments(self, sample: zenoh.Sample) -> None:
         try:
+            self._take_assignments(sample.payload.to_bytes())
+        except Exception as err:  # never let a message take the actor down
+            self.metrics.dropped.drop("assignments", "handler_error", repr(err))
+
+    def _take_assignments(self, payload: bytes) -> None:
+        try:
             msg, _ = decode(
-                sample.payload.to_bytes(),
+                payload,
                 ASSIGNMENTS,
                 Assignments,
                 self.cfg.cluster.max_message_bytes,
@@ -223,6 +231,13 @@ class ActorService:
             return
         with self._lock:
             self._pending_levels.extend(msg.slots)
+
+    def _on_learner(self, sample: zenoh.Sample) -> None:
+        """A (re)started learner: ask for its weights after this chunk, whatever their
+        version (it may have resumed from a checkpoint behind ours)."""
+        if sample.kind == zenoh.SampleKind.PUT:
+            with self._lock:
+                self._need_weights = True
 
     def _on_curriculum(self, sample: zenoh.Sample) -> None:
         alive = sample.kind == zenoh.SampleKind.PUT
@@ -329,11 +344,11 @@ class ActorService:
         self.session.put(
             self.keys.outcome(self.actor),
             encode(OUTCOMES, Outcomes(actor=self.actor, outcomes=records)),
-            **RELIABLE,
         )
 
     # ------------------------------------------------------------------ loop
     def run_one_chunk(self) -> None:
+        self._swap_weights()  # what arrived since the last chunk
         self._chunk_version = self.version
         batch, info = self.collector.collect(self._between_steps)
         t0 = time.perf_counter()
@@ -366,8 +381,11 @@ class ActorService:
         self._apply_levels()
         with self._lock:
             need = self._need_slots and self._curriculum_alive
+            need_weights, self._need_weights = self._need_weights, False
         if need:
             self._request_slots(timeout_s=2.0)
+        if need_weights and (got := query(self.session, self.keys.weights_latest, None, 2.0)):
+            self._take_weights(got)
         self._export_levels()
 
     def _export_levels(self) -> None:

@@ -41,10 +41,14 @@ class Cluster:
 
     def _spawn(self, name: str, module: str, *extra: str) -> None:
         self.logs.mkdir(parents=True, exist_ok=True)
-        log = open(self.logs / f"{name}.log", "ab")
         cmd = [sys.executable, "-m", module, *extra]
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+        with open(self.logs / f"{name}.log", "ab") as log:  # the child keeps its own handle
+            # a session of its own: Ctrl-C reaches the launcher only, which stops the
+            # services in order
+            self.procs[name] = subprocess.Popen(
+                cmd, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
+            )
 
     def start(self) -> None:
         a, cfg, base = self.args, self.args.config, self.args.metrics_base
@@ -76,7 +80,7 @@ class Cluster:
 
     def watch(self) -> None:
         keys = Keys(self.cfg.name)
-        session = open_client(self.router)
+        session = open_client(self.router, stop=self.stop.is_set)
         limit = self.cfg.cluster.max_message_bytes
 
         def on_progress(sample) -> None:
@@ -161,9 +165,11 @@ def main(argv: list[str] | None = None) -> None:
     cluster = Cluster(args)
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: cluster.stop.set())
-    cluster.start()
     try:
+        cluster.start()
         cluster.watch()
+    except ConnectionError:
+        pass  # stopped before the router answered
     finally:
         cluster.shutdown()
 

@@ -17,7 +17,7 @@ import os
 import sys
 from pathlib import Path
 
-from common.config import ConfigError, load_config
+from common.config import ConfigError, load_config, make_config
 
 
 def _port(text: str) -> int:
@@ -35,7 +35,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         prog="python -m services.curriculum",
         description="CTS-MoE curriculum service: slot leases and the terrain curriculum.",
     )
-    p.add_argument("--config", required=True, type=Path, help="run config YAML")
+    p.add_argument(
+        "--config", type=Path, help="run config YAML (env CTS_CONFIG; default: the paper's run)"
+    )
     p.add_argument("--run-dir", type=Path, help="run folder (env CTS_RUN_DIR)")
     p.add_argument("--router", help="Zenoh router endpoint (env CTS_ROUTER)")
     p.add_argument("--metrics-port", type=_port, help="0: none (env CTS_METRICS_PORT)")
@@ -51,6 +53,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             p.error(f"CTS_METRICS_PORT: {err}")
     if args.router is None:
         args.router = env.get("CTS_ROUTER") or None
+    if args.config is None and env.get("CTS_CONFIG"):
+        args.config = Path(env["CTS_CONFIG"])
     if args.run_dir is None and env.get("CTS_RUN_DIR"):
         args.run_dir = Path(env["CTS_RUN_DIR"])
     return args
@@ -64,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
     try:
-        cfg = load_config(args.config)
+        cfg = load_config(args.config) if args.config else make_config()
     except (ConfigError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -50,7 +50,7 @@ from common.messages import (
     Outcomes,
 )
 from common.metrics import DropCounter, serve_metrics
-from common.transport import RELIABLE, open_client
+from common.transport import open_client
 from common.wire import DecodeError, decode, encode
 from services.curriculum.state import (
     CurriculumState,
@@ -280,7 +280,7 @@ class CurriculumService:
             self._changed()
             if changed and self._session is not None:
                 push = encode(ASSIGNMENTS, Assignments(actor=msg.actor, slots=changed))
-                self._session.put(self.keys.assignments(msg.actor), push, **RELIABLE)
+                self._session.put(self.keys.assignments(msg.actor), push)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         actor = Keys.last_chunk(str(sample.key_expr))

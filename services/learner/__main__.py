@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> None:
     cfg = load_config(args.config) if args.config else make_config()
     run_dir = args.run_dir or Path(cfg.trainer.log_dir) / cfg.name
     port = None if args.metrics_port is None else int(args.metrics_port)
-    service = LearnerService(cfg, run_dir, args.router, port)
+    service = LearnerService(cfg, run_dir, args.router or cfg.cluster.router, port)
     service.start()
     service.run_forever()
 

@@ -8,6 +8,7 @@ normalisers, learning rate) and ``rng`` (torch's RNG state).
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 from pathlib import Path
@@ -17,6 +18,7 @@ import torch
 
 from common.config import RunConfig
 
+log = logging.getLogger(__name__)
 PATTERN = re.compile(r"^model_(\d+)\.pt$")
 
 
@@ -38,7 +40,10 @@ def save_checkpoint(folder: Path, iteration: int, state: dict[str, Any], keep: i
     folder.mkdir(parents=True, exist_ok=True)
     path = checkpoint_path(folder, iteration)
     tmp = path.with_suffix(".pt.tmp")
-    torch.save(state, tmp)
+    with open(tmp, "wb") as f:
+        torch.save(state, f)
+        f.flush()
+        os.fsync(f.fileno())
     os.replace(tmp, path)
     for old in list_checkpoints(folder)[:-keep]:
         old.unlink(missing_ok=True)
@@ -126,3 +131,14 @@ def restore_learner(alg, cfg: RunConfig, path: Path) -> int:
     if state["rng"].get("cuda") and torch.cuda.is_available():
         torch.cuda.set_rng_state_all([r.cpu() for r in state["rng"]["cuda"]])
     return int(state["iteration"])
+
+
+def restore_newest(alg, cfg: RunConfig, folder: Path) -> tuple[int, Path] | None:
+    """Restore the newest readable checkpoint in ``folder`` (an unreadable one is skipped
+    with a warning, an incompatible one refused); (iteration, path), or None if none."""
+    for path in reversed(list_checkpoints(folder)):
+        try:
+            return restore_learner(alg, cfg, path), path
+        except CheckpointError as err:
+            log.warning("skipping checkpoint: %s", err)
+    return None

@@ -49,17 +49,17 @@ from common.messages import (
 )
 from common.metrics import DropCounter, serve_metrics
 from common.rollout import BatchError, RolloutBatch
-from common.transport import RELIABLE, open_client
+from common.transport import open_client
 from common.wire import DecodeError, check_arrays, decode, encode
 from services.learner.checkpoint import (
-    latest_checkpoint,
     learner_state,
-    restore_learner,
+    restore_newest,
     save_checkpoint,
 )
 from services.learner.cts_ppo import CTSPPO, UpdateStats
 
 log = logging.getLogger("learner")
+REPUBLISH_S = 5.0  # while waiting for a batch, the current weights go out again this often
 
 
 @dataclass
@@ -188,8 +188,8 @@ class LearnerService:
         self.alg = CTSPPO(cfg, cfg.trainer.device)
         self.ckpt_dir = self.run_dir / "checkpoints"
         self.iteration = 0
-        if (path := latest_checkpoint(self.ckpt_dir)) is not None:
-            self.iteration = restore_learner(self.alg, cfg, path)
+        if (restored := restore_newest(self.alg, cfg, self.ckpt_dir)) is not None:
+            self.iteration, path = restored
             log.info("resumed from %s at iteration %d", path, self.iteration)
         self.metrics = LearnerMetrics(cfg.name, cfg.cluster.max_policy_lag)
         port = cfg.cluster.metrics_port_learner if metrics_port is None else metrics_port
@@ -212,12 +212,14 @@ class LearnerService:
         k = self.keys
         self._token = s.liveliness().declare_token(k.alive("learner", "0"))
         self._decls = [
-            s.declare_queryable(k.config, lambda q: q.reply(q.key_expr, self._config_msg)),
-            s.declare_queryable(k.weights_latest, self._on_weights_query),
-            s.declare_subscriber(k.rollouts, self._on_rollout),
-            s.declare_subscriber(k.curriculum_summary, self._on_summary),
+            s.declare_queryable(k.config, self._guard("config", self._on_config_query)),
+            s.declare_queryable(k.weights_latest, self._guard("weights", self._on_weights_query)),
+            s.declare_subscriber(k.rollouts, self._guard("rollout", self._on_rollout)),
+            s.declare_subscriber(
+                k.curriculum_summary, self._guard("curriculum_summary", self._on_summary)
+            ),
         ]
-        self._pub_weights = s.declare_publisher(k.weights, **RELIABLE)
+        self._pub_weights = s.declare_publisher(k.weights)
         self._pub_weights.put(self._weights)
         log.info(
             "learner of run %s at iteration %d, router %s",
@@ -225,6 +227,20 @@ class LearnerService:
             self.iteration,
             self.router,
         )
+
+    def _guard(self, channel: str, handler):
+        """``handler`` for a Zenoh callback: any exception is counted, never raised."""
+
+        def guarded(arg) -> None:
+            try:
+                handler(arg)
+            except Exception as err:  # never let a message take the service down
+                self.metrics.dropped.drop(channel, "handler_error", repr(err))
+
+        return guarded
+
+    def _on_config_query(self, query: zenoh.Query) -> None:
+        query.reply(query.key_expr, self._config_msg)
 
     def _on_weights_query(self, query: zenoh.Query) -> None:
         with self._weights_lock:
@@ -241,10 +257,6 @@ class LearnerService:
                 )
         except DecodeError as err:
             self.metrics.dropped.drop("rollout", err.reason, err.detail)
-            return
-        except Exception as err:  # never let a message take the service down
-            log.exception("rollout handler failed")
-            self.metrics.dropped.drop("rollout", "handler_error", repr(err))
             return
         steps = chunk.header.num_steps * chunk.header.num_envs
         with self._queue_lock:
@@ -269,7 +281,8 @@ class LearnerService:
             self.metrics.dropped.drop("curriculum_summary", err.reason, err.detail)
             return
         for terrain, level in summary.mean_level.items():
-            self.metrics.level.labels(self.cfg.name, terrain).set(level)
+            if terrain in TRAIN_TASKS:  # labels only for known terrains
+                self.metrics.level.labels(self.cfg.name, terrain).set(level)
 
     def _lag_reason(self, version: int) -> str | None:
         if version > self.iteration:
@@ -283,9 +296,14 @@ class LearnerService:
         """Queued chunks until they hold a batch's worth of env-steps; None on stop."""
         want = self.cfg.cluster.learner_batch_env_steps
         taken: list[Chunk] = []
+        last_publish = time.monotonic()
         while sum(c.header.num_steps * c.header.num_envs for c in taken) < want:
             if self.stop.is_set():
                 return None
+            if time.monotonic() - last_publish > REPUBLISH_S:  # e.g. actors that missed it
+                with self._weights_lock:
+                    self._pub_weights.put(self._weights)
+                last_publish = time.monotonic()
             try:
                 chunk = self.chunks.get(timeout=timeout_s)
             except queue.Empty:
@@ -363,7 +381,7 @@ class LearnerService:
         for c in chunks:
             m.received.labels(run, c.header.actor).inc()
             m.lag.labels(run).observe(self.iteration - 1 - c.header.policy_version)
-        stale = sum(v for (ch, r), v in m.dropped.counts.items() if r == "stale")
+        stale = sum(v for (_, r), v in m.dropped.counts().items() if r == "stale")
         progress = Progress(
             iteration=self.iteration,
             samples_per_s=samples / max(wall_s, 1e-9),
@@ -395,9 +413,11 @@ class LearnerService:
         """Iterate until SIGTERM/SIGINT (or ``trainer.iterations``), then checkpoint."""
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: self.stop.set())
-        while not self.stop.is_set() and self.iteration < self.cfg.trainer.iterations:
-            self.step()
-        self.close()
+        try:
+            while not self.stop.is_set() and self.iteration < self.cfg.trainer.iterations:
+                self.step()
+        finally:
+            self.close()
 
     def close(self) -> None:
         self.stop.set()

@@ -27,9 +27,8 @@ from services.actor.assignments import fixed_assignments
 from services.actor.collector import RolloutCollector, RolloutInfo
 from services.actor.sim.env import Go1VecEnv
 from services.learner.checkpoint import (
-    latest_checkpoint,
     learner_state,
-    restore_learner,
+    restore_newest,
     save_checkpoint,
 )
 from services.learner.cts_ppo import CTSPPO, UpdateStats
@@ -50,8 +49,8 @@ class Trainer:
         self.collector = RolloutCollector(self.env, self.alg.policy, steps, self.device)
         self.iteration = 0
         self.ckpt_dir = self.run_dir / "checkpoints"
-        if resume and (path := latest_checkpoint(self.ckpt_dir)) is not None:
-            self.load(path)
+        if resume and (restored := restore_newest(self.alg, cfg, self.ckpt_dir)) is not None:
+            self._resumed(*restored)
         self.writer = SummaryWriter(self.run_dir / "tensorboard")
 
     @property
@@ -134,9 +133,8 @@ class Trainer:
             self.ckpt_dir, self.iteration, state, self.cfg.trainer.keep_checkpoints
         )
 
-    def load(self, path: Path) -> None:
-        """Restore the learner from a checkpoint (refusing one of other network shapes)."""
-        self.iteration = restore_learner(self.alg, self.cfg, path)
+    def _resumed(self, iteration: int, path: Path) -> None:
+        self.iteration = iteration
         # new episodes from a new random stream, not a replay of the first iterations'
         self.env.rng = np.random.default_rng([self.cfg.seed, self.iteration])
         print(f"resumed from {path} at iteration {self.iteration}", flush=True)
