@@ -79,6 +79,9 @@ class ConfigReply(_Msg):
 class WeightsHeader(_Msg):
     version: int = Field(ge=0, description="policy version = learner iteration")
     published_at: float = Field(0.0, description="sender's wall clock at publishing, s")
+    chunks_per_actor: int = Field(
+        0, ge=0, description="chunks an actor should send per version (0: no limit)"
+    )
 
 
 class Progress(_Msg):

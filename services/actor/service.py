@@ -59,6 +59,7 @@ from services.actor.sim.env import EpisodeOutcome, Go1VecEnv
 
 log = logging.getLogger("actor")
 MAX_CONFIG_BYTES = 1 << 20
+MAX_WAIT_S = 10.0  # longest wait for new weights before collecting on the current ones
 
 
 class ActorStopped(Exception):  # noqa: N818 (a signal, not an error)
@@ -128,6 +129,9 @@ class ActorService:
         self._curriculum_alive = False
         self._need_slots = True
         self._need_weights = False
+        self._new_weights = threading.Event()
+        self._chunks_per_version = 0  # the learner's wish; 0: no limit
+        self._chunks_on_version = 0
         self.version = -1
         self.chunk = 0
 
@@ -211,6 +215,8 @@ class ActorService:
             return
         with self._lock:
             self._pending_weights = (header.version, state, header.published_at)
+            self._chunks_per_version = header.chunks_per_actor
+        self._new_weights.set()
 
     def _on_assignments(self, sample: zenoh.Sample) -> None:
         try:
@@ -259,6 +265,8 @@ class ActorService:
     def _swap_weights(self) -> None:
         with self._lock:
             pending, self._pending_weights = self._pending_weights, None
+            if pending is not None:
+                self._new_weights.clear()
         if pending is None:
             return
         version, state, published_at = pending
@@ -267,6 +275,7 @@ class ActorService:
             delay = time.time() - published_at
             self.metrics.weights_delay.labels(*self.metrics.labels).set(delay)
         self.version = version
+        self._chunks_on_version = 0
         self._chunk_version = min(getattr(self, "_chunk_version", version), version)
         self.metrics.version.labels(*self.metrics.labels).set(version)
         self.metrics.swaps.labels(*self.metrics.labels).inc()
@@ -347,7 +356,20 @@ class ActorService:
         )
 
     # ------------------------------------------------------------------ loop
+    def _wait_for_weights(self) -> None:
+        """Once this version has had the chunks the learner asked for, wait for the next
+        version (at most ``MAX_WAIT_S``: without a learner the actor carries on)."""
+        with self._lock:
+            limit = self._chunks_per_version
+        if not limit or self._chunks_on_version < limit:
+            return
+        end = time.monotonic() + MAX_WAIT_S
+        while not self.stop.is_set() and time.monotonic() < end:
+            if self._new_weights.wait(0.2):
+                return
+
     def run_one_chunk(self) -> None:
+        self._wait_for_weights()
         self._swap_weights()  # what arrived since the last chunk
         self._chunk_version = self.version
         batch, info = self.collector.collect(self._between_steps)
@@ -377,6 +399,7 @@ class ActorService:
         m.steps.labels(*lab).inc(batch.num_steps * batch.num_envs)
         m.rate.labels(*lab).set(batch.num_steps * batch.num_envs / max(info.seconds, 1e-9))
         self.chunk += 1
+        self._chunks_on_version += 1
         self._report(info.outcomes)
         self._apply_levels()
         with self._lock:

@@ -20,6 +20,7 @@ is dropped as ``future_version``; actors take whatever version the learner publi
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import signal
 import threading
@@ -68,10 +69,12 @@ class Chunk:
     batch: RolloutBatch
 
 
-def weights_message(policy: torch.nn.Module, version: int) -> bytes:
+def weights_message(policy: torch.nn.Module, version: int, chunks_per_actor: int = 0) -> bytes:
     """The policy's state dict as a weights message (float and int arrays, no pickle)."""
     arrays = {k: v.detach().cpu().numpy() for k, v in policy.state_dict().items()}
-    header = WeightsHeader(version=version, published_at=time.time())
+    header = WeightsHeader(
+        version=version, published_at=time.time(), chunks_per_actor=chunks_per_actor
+    )
     return encode(WEIGHTS, header, arrays)
 
 
@@ -328,7 +331,7 @@ class LearnerService:
         stats = self.alg.update(batch)
         update_s = time.perf_counter() - t0
         self.iteration += 1
-        payload = weights_message(self.alg.policy, self.iteration)
+        payload = weights_message(self.alg.policy, self.iteration, self._chunks_per_actor(chunks))
         with self._weights_lock:
             self._weights = payload
         self._pub_weights.put(payload)
@@ -402,6 +405,15 @@ class LearnerService:
             progress.mean_reward,
             ",".join(progress.actors),
         )
+
+    def _chunks_per_actor(self, chunks: list[Chunk]) -> int:
+        """How many chunks each actor should send for the next version: its share of a
+        batch, plus one to collect while the learner updates. Actors that run further
+        ahead would only compete with the update for CPU and make chunks that go stale."""
+        actors = {c.header.actor for c in chunks}
+        steps = sum(c.header.num_steps * c.header.num_envs for c in chunks) / len(chunks)
+        share = self.cfg.cluster.learner_batch_env_steps / (steps * len(actors))
+        return math.ceil(share) + 1
 
     def save(self) -> Path:
         state = learner_state(self.cfg, self.iteration, self.alg)
