@@ -342,7 +342,7 @@ class ClusterConfig(_Model):
     )
     max_policy_lag: int = Field(4, ge=0, description="older chunks (in versions) are dropped")
     curriculum_state: str = Field("curriculum_state.json", description="under the run folder")
-    outcome_log_s: float = Field(60.0, gt=0, description="a drop reason is logged this often")
+    drop_log_s: float = Field(60.0, gt=0, description="a drop reason is logged this often")
     metrics_port_learner: int = Field(9100, ge=0, le=65535, description="0: no endpoint")
     metrics_port_curriculum: int = Field(9101, ge=0, le=65535)
     metrics_port_actor: int = Field(9102, ge=0, le=65535, description="first actor's port")

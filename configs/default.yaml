@@ -175,7 +175,7 @@ cluster:
   learner_batch_env_steps: 1536
   max_policy_lag: 4
   curriculum_state: curriculum_state.json
-  outcome_log_s: 60.0
+  drop_log_s: 60.0
   metrics_port_learner: 9100
   metrics_port_curriculum: 9101
   metrics_port_actor: 9102

@@ -66,7 +66,7 @@ class Service:
     def __init__(self, tmp: Path, router: str, grace_s: float = 2.0) -> None:
         self.config = tmp / "run.yaml"
         self.config.write_text(
-            f"name: {RUN}\ncluster:\n  max_message_bytes: {MAX_BYTES}\n  outcome_log_s: 1.0\n"
+            f"name: {RUN}\ncluster:\n  max_message_bytes: {MAX_BYTES}\n  drop_log_s: 1.0\n"
         )
         self.run_dir = tmp / "run"
         self.router = router

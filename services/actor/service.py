@@ -142,6 +142,7 @@ class ActorService:
         self._token = s.liveliness().declare_token(k.alive("actor", self.actor))
         self.cfg = self._fetch_config()
         cfg = self.cfg
+        self.metrics.dropped.interval = cfg.cluster.drop_log_s
         self.policy = CTSPolicy(cfg.policy, cfg.env).eval()
         self._shapes = {n: (t.dtype, tuple(t.shape)) for n, t in self.policy.state_dict().items()}
         self._decls = [

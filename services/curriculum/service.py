@@ -91,7 +91,7 @@ class CurriculumService:
         self.max_bytes = cfg.cluster.max_message_bytes
 
         self.registry = CollectorRegistry()
-        self.drops = DropCounter(self.registry, "curriculum", cfg.name, cfg.cluster.outcome_log_s)
+        self.drops = DropCounter(self.registry, "curriculum", cfg.name, cfg.cluster.drop_log_s)
 
         self._lock = threading.Lock()
         self.state, self.restored = self._restore()

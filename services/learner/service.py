@@ -195,6 +195,7 @@ class LearnerService:
             self.iteration, path = restored
             log.info("resumed from %s at iteration %d", path, self.iteration)
         self.metrics = LearnerMetrics(cfg.name, cfg.cluster.max_policy_lag)
+        self.metrics.dropped.interval = cfg.cluster.drop_log_s
         port = cfg.cluster.metrics_port_learner if metrics_port is None else metrics_port
         serve_metrics(self.metrics.registry, port)
         self.chunks: queue.Queue[Chunk] = queue.Queue()
