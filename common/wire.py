@@ -33,11 +33,13 @@ class DecodeError(ValueError):
 
 
 def encode(kind: str, header: BaseModel, arrays: dict[str, np.ndarray] | None = None) -> bytes:
-    """Pack a message; arrays must have one of ``DTYPES`` (little-endian, C-contiguous
-    copies are made only for arrays that are not already)."""
+    """Pack a message; arrays must have one of ``DTYPES`` (a little-endian, C-contiguous
+    copy is made only of an array that is not already)."""
     packed = {}
     for name, a in (arrays or {}).items():
         a = np.asarray(a)
+        if a.dtype.byteorder == ">":  # the wire carries little-endian bytes
+            a = a.astype(a.dtype.newbyteorder("<"))
         if not a.flags.c_contiguous:  # (np.ascontiguousarray would make 0-d arrays 1-d)
             a = a.copy(order="C")
         if a.dtype.name not in DTYPES:

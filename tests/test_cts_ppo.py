@@ -36,7 +36,7 @@ def test_ppo_losses_give_the_student_encoder_no_gradient() -> None:
     alg = CTSPPO(small_config())
     b = random_batch(alg.cfg)
     before = snapshot(alg.policy.student)
-    returns, adv = alg._returns_and_advantages(b, UpdateStats())
+    returns, adv = alg._returns_and_advantages(b)
     stats = UpdateStats()
     alg._ppo_epochs(b, returns, adv, stats)
     assert stats.skipped_steps == 0 and stats.surrogate_student != 0.0
@@ -240,7 +240,7 @@ def test_gae_with_timeouts_and_terminations_matches_a_hand_loop() -> None:
     alg = CTSPPO(small_config())
     b = random_batch(alg.cfg, t=10, n=6, s=2)
     values = alg._values(b)  # [T + 1, N]
-    returns, _ = alg._returns_and_advantages(b, UpdateStats())
+    returns, _ = alg._returns_and_advantages(b)
     gamma, lam = alg.alg.gamma, alg.alg.lam
     for j in range(b.num_envs):
         gae, want = 0.0, [0.0] * b.num_steps

@@ -31,6 +31,15 @@ def test_round_trip_keeps_dtype_shape_and_values() -> None:
         np.testing.assert_array_equal(out[k], a)
 
 
+def test_big_endian_arrays_arrive_as_the_same_values() -> None:
+    a = np.arange(3, dtype=">f4") + 0.5
+    _, out = decode(
+        encode(WEIGHTS, WeightsHeader(version=0), {"a": a}), WEIGHTS, WeightsHeader, LIMIT
+    )
+    assert out["a"].dtype == np.dtype("<f4")
+    np.testing.assert_array_equal(out["a"], a)
+
+
 def test_decoded_arrays_are_views_of_the_message() -> None:
     payload = encode(WEIGHTS, WeightsHeader(version=0), {"w": np.ones(1000, np.float32)})
     _, out = decode(payload, WEIGHTS, WeightsHeader, LIMIT)

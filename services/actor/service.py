@@ -277,7 +277,6 @@ class ActorService:
             self.metrics.weights_delay.labels(*self.metrics.labels).set(delay)
         self.version = version
         self._chunks_on_version = 0
-        self._chunk_version = min(getattr(self, "_chunk_version", version), version)
         self.metrics.version.labels(*self.metrics.labels).set(version)
         self.metrics.swaps.labels(*self.metrics.labels).inc()
 
@@ -372,6 +371,8 @@ class ActorService:
     def run_one_chunk(self) -> None:
         self._wait_for_weights()
         self._swap_weights()  # what arrived since the last chunk
+        # the chunk is tagged with its first step's version: the oldest when versions rise,
+        # and after a learner restart (versions fall) one the learner drops as too new
         self._chunk_version = self.version
         batch, info = self.collector.collect(self._between_steps)
         t0 = time.perf_counter()

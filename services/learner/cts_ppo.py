@@ -67,7 +67,6 @@ class UpdateStats:
     skipped_steps: int = 0  # optimiser steps skipped for a non-finite loss or gradient
     value_loss_per_task: list[float] = field(default_factory=list)
     expert_usage_per_task: list[list[float]] = field(default_factory=list)  # [task][expert]
-    mean_return_per_task: list[float] = field(default_factory=list)
 
 
 def router_losses(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -131,7 +130,7 @@ class CTSPPO:
         batch.validate(self.cfg)
         b = batch.to(self.device)
         stats = UpdateStats()
-        returns, advantages = self._returns_and_advantages(b, stats)
+        returns, advantages = self._returns_and_advantages(b)
         self._ppo_epochs(b, returns, advantages, stats)
         self._distill(b, stats)
         self.policy.update_normalization(b.proprio[:-1], b.privileged[:-1], b.heightmap[:-1])
@@ -153,9 +152,7 @@ class CTSPPO:
         return self.critic.value(z_t, p.proprio_norm(b.proprio), b.task)
 
     @torch.no_grad()
-    def _returns_and_advantages(
-        self, b: RolloutBatch, stats: UpdateStats
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def _returns_and_advantages(self, b: RolloutBatch) -> tuple[torch.Tensor, torch.Tensor]:
         """Returns R [T, N] and normalised advantages A~ [T, N]; updates POPArt."""
         gamma, lam = self.alg.gamma, self.alg.lam
         values = self._values(b)
@@ -171,9 +168,6 @@ class CTSPPO:
         task = b.task[:-1]
         self.critic.update_statistics(returns.flatten(), task.flatten())
         adv = normalize_per_group(advantages.flatten(), b.student.flatten().long(), task.flatten())
-        for k in range(NUM_TASKS):
-            sel = task == k
-            stats.mean_return_per_task.append(float(returns[sel].mean()) if sel.any() else 0.0)
         return returns, adv.view_as(advantages)
 
     # ------------------------------------------------------------------ step 5
