@@ -1,14 +1,19 @@
 """The local cluster (1 actor + learner over Zenoh) against the in-process trainer, one run.
 
-    python benchmarks/bench_cluster.py [--config configs/compact_cpu.yaml] [--iterations 6]
+    python benchmarks/bench_cluster.py [--config configs/compact_cpu.yaml] [--iterations 8]
 
-Both run the same config: the actor has the in-process trainer's envs, and the learner's
-batch is one actor chunk (``envs x steps_per_env`` env-steps), so both do the same work per
+All run the same config: the actor has the in-process trainer's envs, and the learner's
+batch is one actor chunk (``envs x steps_per_env`` env-steps), so all do the same work per
 iteration.
   (a) in-process: ``Trainer.train`` (collect, then update, in one process);
-  (b) cluster:    router, learner, curriculum service and one actor as separate processes;
-      env-steps/s delivered into the learner's updates over ``--iterations`` iterations
-      after two warm-up iterations, read from the services' Prometheus endpoints.
+  (b) cluster, hand-off (``cluster.max_policy_lag: 0``): router, learner, curriculum
+      service and one actor as separate processes; the actor waits while the learner
+      updates, and each uses every core in its turn;
+  (c) cluster, overlapped (``max_policy_lag: 4``): the same, but the actor collects its
+      next chunk while the learner updates, each on its own half of the cores.
+Torch threads per process are the local cluster's (``services/cluster/cores.py``).
+Cluster rates are env-steps/s delivered into the learner's updates over ``--iterations``
+iterations after two warm-up iterations, read from the services' Prometheus endpoints.
 Also from the actor's endpoint: the share of its wall time spent encoding and publishing
 rollouts, message bytes per env-step, and the time from the learner publishing weights to
 the actor's first step with them (the last swap, sampled once per second).
@@ -66,7 +71,7 @@ def run_in_process(cfg, iterations: int) -> float:
     return iterations * cfg.env.num_envs * cfg.trainer.steps_per_env / wall
 
 
-def run_cluster(config: Path, iterations: int) -> dict:
+def run_cluster(config: Path, iterations: int, threads: tuple[int, int]) -> dict:
     router = f"tcp/127.0.0.1:{free_port()}"
     ports = {"learner": free_port(), "curriculum": free_port(), "actor": free_port()}
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -75,7 +80,14 @@ def run_cluster(config: Path, iterations: int) -> dict:
         common = ["--config", str(config), "--run-dir", tmp, "--router", router]
         cmds = [
             ["services.router", "--listen", router],
-            ["services.learner", *common, "--metrics-port", str(ports["learner"])],
+            [
+                "services.learner",
+                *common,
+                "--metrics-port",
+                str(ports["learner"]),
+                "--threads",
+                str(threads[0]),
+            ],
             ["services.curriculum", *common, "--metrics-port", str(ports["curriculum"])],
             [
                 "services.actor",
@@ -87,6 +99,8 @@ def run_cluster(config: Path, iterations: int) -> dict:
                 router,
                 "--metrics-port",
                 str(ports["actor"]),
+                "--threads",
+                str(threads[1]),
             ],
         ]
         try:
@@ -144,40 +158,48 @@ def run_cluster(config: Path, iterations: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, default=Path("configs/compact_cpu.yaml"))
-    parser.add_argument("--iterations", type=int, default=6)
+    parser.add_argument("--iterations", type=int, default=8)
     args = parser.parse_args()
     from common.config import load_config
+    from services.cluster.cores import thread_split
 
     cfg = load_config(args.config)
     chunk = cfg.env.num_envs * cfg.trainer.steps_per_env
-    data = yaml.safe_load(args.config.read_text()) or {}
-    data.setdefault("cluster", {})["learner_batch_env_steps"] = chunk  # one chunk a batch
     in_process = run_in_process(cfg, args.iterations)
-    with tempfile.TemporaryDirectory() as tmp:
-        bench_cfg = Path(tmp) / "bench.yaml"
-        bench_cfg.write_text(yaml.safe_dump(data))
-        cluster = run_cluster(bench_cfg, args.iterations)
+    cores = os.cpu_count() or 1
+    runs = {}
+    for name, lag in (("hand-off", 0), ("overlapped", 4)):
+        threads = thread_split(cores, 1, handoff=lag == 0)
+        data = yaml.safe_load(args.config.read_text()) or {}
+        cluster = data.setdefault("cluster", {})
+        cluster["learner_batch_env_steps"] = chunk  # one chunk a batch
+        cluster["max_policy_lag"] = lag
+        with tempfile.TemporaryDirectory() as tmp:
+            bench_cfg = Path(tmp) / "bench.yaml"
+            bench_cfg.write_text(yaml.safe_dump(data))
+            label = f"{name}, threads learner {threads[0]} actor {threads[1]}"
+            runs[label] = run_cluster(bench_cfg, args.iterations, threads)
     print(
         f"{args.config}: {cfg.env.num_envs} envs x {cfg.trainer.steps_per_env} steps per "
-        f"iteration, {args.iterations} timed iterations, {os.cpu_count()} cores"
+        f"iteration, {args.iterations} timed iterations, {cores} cores"
     )
-    print(f"{'run':<36}{'env-steps/s':>12}{'vs in-process':>15}")
-    print(f"{'(a) in-process trainer':<36}{in_process:>12,.0f}{1.0:>15.2f}")
-    print(
-        f"{'(b) cluster: 1 actor + learner':<36}{cluster['rate']:>12,.0f}"
-        f"{cluster['rate'] / in_process:>15.2f}"
-    )
-    delays = cluster["weights_delay"]
-    delay = (
-        f"median {statistics.median(delays) * 1e3:.0f} ms, max {max(delays) * 1e3:.0f} ms"
-        if delays
-        else "not sampled"
-    )
-    print(
-        f"actor: encoding + publishing {cluster['publish_share']:.1%} of its wall time; "
-        f"{cluster['bytes_per_step']:,.0f} bytes per env-step; weights published -> in use: "
-        f"{delay}"
-    )
+    print(f"{'run':<52}{'env-steps/s':>12}{'vs in-process':>15}")
+    print(f"{'(a) in-process trainer':<52}{in_process:>12,.0f}{1.0:>15.2f}")
+    for letter, (name, r) in zip("bc", runs.items(), strict=True):
+        label = f"({letter}) cluster {name}"
+        print(f"{label:<52}{r['rate']:>12,.0f}{r['rate'] / in_process:>15.2f}")
+    for name, r in runs.items():
+        delays = r["weights_delay"]
+        delay = (
+            f"median {statistics.median(delays) * 1e3:.0f} ms, max {max(delays) * 1e3:.0f} ms"
+            if delays
+            else "not sampled"
+        )
+        print(
+            f"{name}: actor encoding + publishing {r['publish_share']:.1%} of its wall time; "
+            f"{r['bytes_per_step']:,.0f} bytes per env-step; weights published -> in use: "
+            f"{delay}"
+        )
 
 
 if __name__ == "__main__":

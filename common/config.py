@@ -340,7 +340,11 @@ class ClusterConfig(_Model):
     learner_batch_env_steps: int = Field(
         1536, ge=1, description="env-steps (T x envs over chunks) per learner iteration"
     )
-    max_policy_lag: int = Field(4, ge=0, description="older chunks (in versions) are dropped")
+    max_policy_lag: int = Field(
+        4,
+        ge=0,
+        description="older chunks (in versions) are dropped; 0: actors wait during updates",
+    )
     curriculum_state: str = Field("curriculum_state.json", description="under the run folder")
     drop_log_s: float = Field(60.0, gt=0, description="a drop reason is logged this often")
     metrics_port_learner: int = Field(9100, ge=0, le=65535, description="0: no endpoint")

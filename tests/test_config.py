@@ -116,3 +116,10 @@ def test_compact_preset_shrinks_networks_and_envs_only() -> None:
     assert cfg.policy.expert_hidden[0] < base.policy.expert_hidden[0]
     assert cfg.algorithm == base.algorithm
     assert cfg.env.model_dump(exclude={"num_envs"}) == base.env.model_dump(exclude={"num_envs"})
+
+
+def test_local_paper_config_differs_from_the_default_only_in_the_hand_off() -> None:
+    cfg = load_config(CONFIGS / "paper_local.yaml")
+    base = _leaves(RunConfig().model_dump())
+    diff = {k: v for k, v in _leaves(cfg.model_dump()).items() if base[k] != v}
+    assert diff == {("cluster", "max_policy_lag"): 0}

@@ -34,7 +34,12 @@ def main(argv: list[str] | None = None) -> None:
         default=int(env_default("metrics_port", "0")),
         help="Prometheus port (env CTS_METRICS_PORT; 0: none)",
     )
-    parser.add_argument("--threads", type=int, default=1, help="torch threads for inference")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=int(env_default("threads", "1")),
+        help="torch threads for inference (env CTS_THREADS; default 1)",
+    )
     add_router_flag(parser)
     args = parser.parse_args(argv)
     setup_logging("actor")

@@ -113,6 +113,30 @@ class ActorMetrics:
         self.labels = (run, actor)
 
 
+def decode_weights(
+    payload: bytes, shapes: dict[str, tuple[torch.dtype, tuple[int, ...]]], max_bytes: int
+) -> tuple[WeightsHeader, dict[str, torch.Tensor]]:
+    """A weights message as a state dict whose names, dtypes and shapes are ``shapes``'
+    and whose floats are finite; raises ``DecodeError`` naming the reason.
+
+    Runs on Zenoh's threads, so its checks use numpy only: a torch op on a second thread
+    gives that thread an OpenMP team of its own, and more OpenMP threads than cores slow
+    every later torch op on the main thread (``benchmarks/bench_thread_teams.py``)."""
+    header, arrays = decode(payload, WEIGHTS, WeightsHeader, max_bytes)
+    if arrays.keys() != shapes.keys():
+        raise DecodeError("weights_mismatch", "parameter names differ from the config's")
+    state = {}
+    for name, a in arrays.items():
+        dtype, shape = shapes[name]
+        t = torch.from_numpy(np.array(a))
+        if t.dtype != dtype or tuple(t.shape) != shape:
+            raise DecodeError("weights_mismatch", f"{name}: {t.dtype} {tuple(t.shape)}")
+        if a.dtype.kind == "f" and not np.isfinite(a).all():
+            raise DecodeError("non_finite", name)
+        state[name] = t
+    return header, state
+
+
 class ActorService:
     def __init__(
         self, actor: str, run: str, router: str, metrics_port: int = 0, start_timeout_s: float = 120
@@ -189,6 +213,7 @@ class ActorService:
         return RunConfig.model_validate(reply.config)
 
     # ------------------------------------------------------------------ callbacks (zenoh threads)
+    # No torch ops here, numpy only (see ``decode_weights``).
     def _on_weights(self, sample: zenoh.Sample) -> None:
         try:
             self._take_weights(sample.payload.to_bytes())
@@ -197,20 +222,8 @@ class ActorService:
 
     def _take_weights(self, payload: bytes) -> None:
         try:
-            header, arrays = decode(
-                payload, WEIGHTS, WeightsHeader, self.cfg.cluster.max_message_bytes
-            )
-            if arrays.keys() != self._shapes.keys():
-                raise DecodeError("weights_mismatch", "parameter names differ from the config's")
-            state = {}
-            for name, a in arrays.items():
-                dtype, shape = self._shapes[name]
-                t = torch.from_numpy(np.array(a))
-                if t.dtype != dtype or tuple(t.shape) != shape:
-                    raise DecodeError("weights_mismatch", f"{name}: {t.dtype} {tuple(t.shape)}")
-                if t.is_floating_point() and not torch.isfinite(t).all():
-                    raise DecodeError("non_finite", name)
-                state[name] = t
+            limit = self.cfg.cluster.max_message_bytes
+            header, state = decode_weights(payload, self._shapes, limit)
         except DecodeError as err:
             self.metrics.dropped.drop("weights", err.reason, err.detail)
             return

@@ -1,11 +1,12 @@
 """A whole local cluster in one command: ``python -m services.cluster --actors 2``.
 
 Starts a Zenoh router, the learner, the curriculum service and N actors as separate
-processes on this machine (their logs go to ``<run-dir>/logs/``), prints one line per
-learner iteration (iteration, samples/s, mean reward, actors, curriculum level per
-terrain) and stops everything on Ctrl-C: actors first, then the learner (which writes a
-checkpoint), the curriculum service (which saves its state) and the router. Run it again
-with the same run folder and training continues where it stopped.
+processes on this machine (their logs go to ``<run-dir>/logs/``; ``cores.thread_split``
+shares the cores among them), prints one line per learner iteration (iteration,
+samples/s, mean reward, actors, curriculum level per terrain) and stops everything on
+Ctrl-C: actors first, then the learner (which writes a checkpoint), the curriculum service
+(which saves its state) and the router. Run it again with the same run folder and
+training continues where it stopped.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from common.keys import Keys
 from common.messages import CURRICULUM_SUMMARY, PROGRESS, CurriculumSummary, Progress
 from common.transport import open_client
 from common.wire import DecodeError, decode
+from services.cluster.cores import thread_split
 
 STOP_TIMEOUT_S = 20.0
 
@@ -56,12 +58,25 @@ class Cluster:
         self._spawn("router", "services.router", "--listen", self.router)
         time.sleep(0.5)
         common = [*config, "--run-dir", str(self.run_dir), "--router", self.router]
-        self._spawn("learner", "services.learner", *common, "--metrics-port", str(base))
+        learner_threads, threads = thread_split(
+            os.cpu_count() or 1, a.actors, self.cfg.cluster.max_policy_lag == 0
+        )
+        self._spawn(
+            "learner",
+            "services.learner",
+            *common,
+            "--metrics-port",
+            str(base),
+            "--threads",
+            str(learner_threads),
+        )
         self._spawn("curriculum", "services.curriculum", *common, "--metrics-port", str(base + 1))
         for i in range(a.actors):
             self._spawn(
                 f"actor-{i}",
                 "services.actor",
+                "--threads",
+                str(threads),
                 "--run",
                 self.cfg.name,
                 "--id",

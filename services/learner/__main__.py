@@ -30,13 +30,20 @@ def main(argv: list[str] | None = None) -> None:
         default=env_default("metrics_port"),
         help="Prometheus port (env CTS_METRICS_PORT; default from config)",
     )
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=int(env_default("threads", "0")),
+        help="torch threads for the update (env CTS_THREADS; default: trainer.torch_threads)",
+    )
     add_router_flag(parser)
     args = parser.parse_args(argv)
     setup_logging("learner")
     cfg = load_config(args.config) if args.config else make_config()
     run_dir = args.run_dir or Path(cfg.trainer.log_dir) / cfg.name
     port = None if args.metrics_port is None else int(args.metrics_port)
-    service = LearnerService(cfg, run_dir, args.router or cfg.cluster.router, port)
+    router = args.router or cfg.cluster.router
+    service = LearnerService(cfg, run_dir, router, port, int(args.threads))
     service.start()
     service.run_forever()
 

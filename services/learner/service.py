@@ -2,9 +2,10 @@
 
 Message flow (keys in ``common/keys.py``):
 - serves the run's config (``config``) and the latest weights (``weights/latest``);
-- subscribes to rollout chunks (``rollout/*``): each is decoded and checked against the
-  config (shapes, dtypes, finite values, task ids) and its policy lag; bad or stale
-  chunks are dropped and counted by reason, and so are chunks arriving while
+- subscribes to rollout chunks (``rollout/*``): each is decoded on arrival and checked
+  against the config (shapes, dtypes, finite values) and its policy lag, and its task ids
+  and student columns are checked when the learner takes it; bad or stale chunks are
+  dropped and counted by reason, and so are chunks arriving while
   ``(max_policy_lag + 2)`` batches already wait (they would go stale in the queue);
 - once the queued chunks hold ``cluster.learner_batch_env_steps`` env-steps it assembles
   them into one ``RolloutBatch`` (chunks side by side along the env axis), runs
@@ -65,8 +66,10 @@ REPUBLISH_S = 5.0  # while waiting for a batch, the current weights go out again
 
 @dataclass
 class Chunk:
+    """A rollout chunk as decoded on a Zenoh thread: its header and numpy arrays."""
+
     header: RolloutHeader
-    batch: RolloutBatch
+    arrays: dict[str, np.ndarray]
 
 
 def weights_message(policy: torch.nn.Module, version: int, chunks_per_actor: int = 0) -> bytes:
@@ -78,8 +81,13 @@ def weights_message(policy: torch.nn.Module, version: int, chunks_per_actor: int
     return encode(WEIGHTS, header, arrays)
 
 
-def chunk_from_message(payload: bytes, cfg: RunConfig) -> Chunk:
-    """Decode and check a rollout chunk; raises ``DecodeError`` naming the reason."""
+def decode_chunk(payload: bytes, cfg: RunConfig) -> Chunk:
+    """Decode a rollout chunk and check its schema, size, dtypes, shapes and finite values;
+    raises ``DecodeError`` naming the reason.
+
+    Runs on Zenoh's threads, so it uses numpy only: a torch op on a second thread gives
+    that thread an OpenMP team of its own, and with more OpenMP threads than cores every
+    later update on the main thread runs about 1.5x slower (``bench_thread_teams.py``)."""
     header, arrays = decode(payload, ROLLOUT, RolloutHeader, cfg.cluster.max_message_bytes)
     if header.num_steps != cfg.trainer.steps_per_env:
         raise DecodeError(
@@ -92,17 +100,24 @@ def chunk_from_message(payload: bytes, cfg: RunConfig) -> Chunk:
         "S": header.num_students,
     }
     check_arrays(arrays, rollout_specs(cfg), dims)
-    batch = RolloutBatch(**{k: torch.from_numpy(np.array(v)) for k, v in arrays.items()})
+    return Chunk(header, arrays)
+
+
+def chunk_batch(chunk: Chunk, cfg: RunConfig) -> RolloutBatch:
+    """The chunk's arrays as a checked ``RolloutBatch`` (task ids, student columns), on the
+    learner's own thread; raises ``DecodeError`` naming the reason."""
+    batch = RolloutBatch(**{k: torch.from_numpy(np.array(v)) for k, v in chunk.arrays.items()})
     try:
         batch.validate(cfg)
     except BatchError as err:
         reason = "unknown_task" if str(err).startswith("task:") else "invalid"
         raise DecodeError(reason, str(err)) from None
-    return Chunk(header, batch)
+    return batch
 
 
-def assemble(chunks: list[Chunk]) -> RolloutBatch:
-    """Chunks side by side along the env axis (student columns offset accordingly)."""
+def assemble(parts: list[RolloutBatch]) -> RolloutBatch:
+    """Chunks' batches side by side along the env axis (student columns offset
+    accordingly)."""
     env_axis = (
         "proprio",
         "privileged",
@@ -120,7 +135,6 @@ def assemble(chunks: list[Chunk]) -> RolloutBatch:
         "depth",
         "student_latent",
     )
-    parts = [c.batch for c in chunks]
     out = {k: torch.cat([getattr(b, k) for b in parts], dim=1) for k in env_axis}
     offsets = np.cumsum([0] + [b.num_envs for b in parts[:-1]])
     out["student_ids"] = torch.cat(
@@ -181,12 +195,18 @@ class LearnerMetrics:
 
 class LearnerService:
     def __init__(
-        self, cfg: RunConfig, run_dir: Path, router: str, metrics_port: int | None = None
+        self,
+        cfg: RunConfig,
+        run_dir: Path,
+        router: str,
+        metrics_port: int | None = None,
+        threads: int = 0,
     ) -> None:
+        """``threads``: torch threads for the update (0: ``trainer.torch_threads``)."""
         self.cfg, self.run_dir, self.router = cfg, Path(run_dir), router
         self.keys = Keys(cfg.name)
-        if cfg.trainer.torch_threads:
-            torch.set_num_threads(cfg.trainer.torch_threads)
+        if threads := threads or cfg.trainer.torch_threads:
+            torch.set_num_threads(threads)
         torch.manual_seed(cfg.seed)
         self.alg = CTSPPO(cfg, cfg.trainer.device)
         self.ckpt_dir = self.run_dir / "checkpoints"
@@ -253,7 +273,7 @@ class LearnerService:
 
     def _on_rollout(self, sample: zenoh.Sample) -> None:
         try:
-            chunk = chunk_from_message(sample.payload.to_bytes(), self.cfg)
+            chunk = decode_chunk(sample.payload.to_bytes(), self.cfg)
             reason = self._lag_reason(chunk.header.policy_version)
             if reason:
                 raise DecodeError(
@@ -300,6 +320,7 @@ class LearnerService:
         """Queued chunks until they hold a batch's worth of env-steps; None on stop."""
         want = self.cfg.cluster.learner_batch_env_steps
         taken: list[Chunk] = []
+        batches: list[RolloutBatch] = []
         last_publish = time.monotonic()
         while sum(c.header.num_steps * c.header.num_envs for c in taken) < want:
             if self.stop.is_set():
@@ -318,8 +339,13 @@ class LearnerService:
             if reason:  # went stale while queued
                 self.metrics.dropped.drop("rollout", reason, "while queued")
                 continue
+            try:
+                batches.append(chunk_batch(chunk, self.cfg))
+            except DecodeError as err:
+                self.metrics.dropped.drop("rollout", err.reason, err.detail)
+                continue
             taken.append(chunk)
-        return taken, assemble(taken)
+        return taken, assemble(batches)
 
     def step(self) -> UpdateStats | None:
         """One iteration: wait for a batch, update, publish, checkpoint."""
@@ -410,11 +436,16 @@ class LearnerService:
     def _chunks_per_actor(self, chunks: list[Chunk]) -> int:
         """How many chunks each actor should send for the next version: its share of a
         batch, plus one to collect while the learner updates. Actors that run further
-        ahead would only compete with the update for CPU and make chunks that go stale."""
+        ahead would only compete with the update for CPU and make chunks that go stale.
+
+        With ``max_policy_lag`` 0 a chunk collected during an update would be stale, so
+        actors send their share only and wait for the new weights: the hand-off that suits
+        actors sharing the learner's cores (``BENCHMARKS.md``)."""
         actors = {c.header.actor for c in chunks}
         steps = sum(c.header.num_steps * c.header.num_envs for c in chunks) / len(chunks)
         share = self.cfg.cluster.learner_batch_env_steps / (steps * len(actors))
-        return math.ceil(share) + 1
+        ahead = 1 if self.cfg.cluster.max_policy_lag > 0 else 0
+        return math.ceil(share) + ahead
 
     def save(self) -> Path:
         state = learner_state(self.cfg, self.iteration, self.alg)
