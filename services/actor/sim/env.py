@@ -212,6 +212,7 @@ class Go1VecEnv:
         self.actions, self.last_actions, self.last_last_actions = z12(), z12(), z12()
         self.torques, self.dof_acc, self._last_dof_vel = z12(), z12(), z12()
         self.commands = np.zeros((n, 3), np.float32)
+        self.fixed_commands: np.ndarray | None = None  # [N, 3]: evaluation, see fix_commands
         self.episode_step = np.zeros(n, np.int64)
         self.spawn_xy = np.zeros((n, 2), np.float32)
         self._spawn_z = np.zeros(n, np.float32)
@@ -269,6 +270,18 @@ class Go1VecEnv:
             raise ValueError(f"group must be 0 (teacher) or 1 (student), got {bad_group.tolist()}")
         self._next[:, ids] = task, level, group
 
+    def fix_commands(self, commands: np.ndarray | None) -> None:
+        """Evaluation: from each env's next reset on, hold commands [N, 3] (v_x m/s, v_y m/s,
+        w_z rad/s) for the whole episode and spawn every robot facing along its course
+        (+x, as point-tracking tasks do); None returns to sampled commands."""
+        if commands is not None:
+            commands = np.asarray(commands, np.float32)
+            if commands.shape != (self.num_envs, 3) or not np.isfinite(commands).all():
+                raise ValueError(
+                    f"commands must be finite [{self.num_envs}, 3], got {commands.shape}"
+                )
+        self.fixed_commands = commands
+
     # ------------------------------------------------------------------ reset
     def reset(self) -> obs_terms.Observations:
         """Reset every env slot to its assignment; returns the observations."""
@@ -284,7 +297,7 @@ class Go1VecEnv:
         self.task[ids], self.level[ids] = self._next[0, ids], self._next[1, ids]
         self.group[ids] = self._next[2, ids]
         spawn = self.terrain.spawns[self.task[ids], self.level[ids]]  # [k, 3]
-        point = is_point_task(self.task[ids])
+        point = is_point_task(self.task[ids]) | (self.fixed_commands is not None)
         jitter = rng.uniform(-1, 1, (k, 2)) * np.where(point, 0.3, 0.5)[:, None]
         yaw = np.where(point, rng.uniform(-0.1, 0.1, k), rng.uniform(-np.pi, np.pi, k))
         q, v = self.qpos, self.qvel
@@ -306,7 +319,10 @@ class Go1VecEnv:
                 for t, lv in zip(self.task[ids], self.level[ids], strict=True)
             ],
         )
-        self.commands[ids] = sample_commands(self.task[ids], cfg.commands, rng)
+        if self.fixed_commands is None:
+            self.commands[ids] = sample_commands(self.task[ids], cfg.commands, rng)
+        else:
+            self.commands[ids] = self.fixed_commands[ids]
         for buf in (self.actions, self.last_actions, self.last_last_actions, self.torques,
                     self.dof_acc, self._last_dof_vel, self.body_force):  # fmt: skip
             buf[ids] = 0.0
@@ -484,6 +500,8 @@ class Go1VecEnv:
         return out
 
     def _resample_commands(self) -> None:
+        if self.fixed_commands is not None:
+            return
         due = np.flatnonzero(
             (self.episode_step % self._resample_steps == 0) & (self.episode_step > 0)
         )

@@ -1,0 +1,1 @@
+"""Evaluation of checkpoints by the paper's protocol: tables and figures."""

@@ -1,0 +1,200 @@
+"""Evaluate checkpoints the way the paper does: ``python -m evaluation``.
+
+    python -m evaluation --out eval/ \\
+        --checkpoint cts-moe=runs/cts-moe/checkpoints/model_015000.pt \\
+        --checkpoint single=runs/single/model_015000.pt@configs/experiments/cts_single.yaml \\
+        [--episodes 15] [--terrains F A G] [--levels 0 5] [--teacher] [--workers 2]
+
+Each ``NAME=PATH[@CONFIG]`` is one method (a column group of the tables); CONFIG says what
+its networks are (default: ``--config``) and a checkpoint that does not fit it is refused,
+naming every difference. Every method runs the same protocol grid in the env of ``--config``
+with the same seed. Writes Table 2 (tracking error) and Table 3 (success rate) as Markdown
+and CSV, one expert-usage and one expert-similarity heatmap per method, and, where a
+method's run folder holds a curriculum state, the highest level per terrain.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from common.config import NUM_LEVELS, TRAIN_TASKS, RunConfig, load_config, make_config
+from evaluation.episodes import EpisodeRunner, EvaluationResult, load_policy
+from evaluation.figures import expert_similarity_heatmap, expert_usage_heatmap
+from evaluation.protocol import COMMANDS_VX, PROTOCOL_TERRAINS, EpisodeSpec, protocol_grid
+from evaluation.tables import write_tables
+from services.learner.checkpoint import CheckpointError, IncompatibleCheckpointError
+
+
+@dataclass
+class Method:
+    name: str
+    checkpoint: Path
+    cfg: RunConfig  # its networks, with the evaluation's env
+
+
+def parse_method(text: str, eval_cfg: RunConfig) -> Method:
+    """``NAME=PATH[@CONFIG]``; raises ValueError naming what is wrong."""
+    name, sep, rest = text.partition("=")
+    if not sep or not name or not rest:
+        raise ValueError(f"--checkpoint {text!r}: expected NAME=PATH[@CONFIG]")
+    path, _, config = rest.partition("@")
+    cfg = load_config(Path(config)) if config else eval_cfg
+    return Method(name, Path(path), cfg.model_copy(update={"env": eval_cfg.env}))
+
+
+# ---------------------------------------------------------------------- workers
+_progress = None
+
+
+def _init_worker(queue, threads: int) -> None:
+    global _progress
+    _progress = queue
+    torch.set_num_threads(threads)
+
+
+def _run_part(
+    checkpoint: Path, cfg_json: dict, specs: list[EpisodeSpec], envs: int, seed: int, student: bool
+) -> EvaluationResult:
+    cfg = RunConfig.model_validate(cfg_json)
+    policy, _ = load_policy(checkpoint, cfg)
+    runner = EpisodeRunner(cfg, policy, min(envs, len(specs)), seed, student)
+    return runner.run(specs, progress=_progress.put if _progress is not None else None)
+
+
+def merge(parts: list[EvaluationResult]) -> EvaluationResult:
+    out = EvaluationResult()
+    for p in parts:
+        out.records.extend(p.records)
+        for t, s in p.steps.items():
+            out.steps[t] = out.steps.get(t, 0) + s
+            out.usage_sum[t] = out.usage_sum.get(t, 0) + p.usage_sum[t]
+            out.similarity_sum[t] = out.similarity_sum.get(t, 0) + p.similarity_sum[t]
+    return out
+
+
+class ProgressBar:
+    """A one-line bar over episodes on stderr."""
+
+    def __init__(self, total: int, label: str) -> None:
+        self.total, self.done, self.label, self.t0 = total, 0, label, time.monotonic()
+
+    def advance(self, n: int = 1) -> None:
+        self.done += n
+        frac = self.done / max(self.total, 1)
+        bar = "#" * int(30 * frac)
+        rate = self.done / max(time.monotonic() - self.t0, 1e-9)
+        sys.stderr.write(
+            f"\r{self.label}: [{bar:<30}] {self.done}/{self.total} episodes ({rate:.1f}/s)"
+        )
+        if self.done >= self.total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def evaluate(
+    method: Method, specs: list[EpisodeSpec], envs: int, seed: int, student: bool, workers: int
+) -> EvaluationResult:
+    """The method's episodes over ``workers`` processes (1: in this process); the split and
+    each part's env seed (``seed`` + part) are fixed, so a run repeats exactly."""
+    bar = ProgressBar(len(specs), method.name)
+    parts = [specs[i::workers] for i in range(workers) if specs[i::workers]]
+    cfg_json = method.cfg.model_dump(mode="json")
+    if workers == 1:
+        policy, _ = load_policy(method.checkpoint, method.cfg)
+        runner = EpisodeRunner(method.cfg, policy, min(envs, len(specs)), seed, student)
+        return runner.run(specs, progress=bar.advance)
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    threads = max(1, torch.get_num_threads() // workers)
+    pool = ProcessPoolExecutor(workers, ctx, initializer=_init_worker, initargs=(queue, threads))
+    with pool:
+        futures = [
+            pool.submit(_run_part, method.checkpoint, cfg_json, part, envs, seed + i, student)
+            for i, part in enumerate(parts)
+        ]
+        while bar.done < len(specs) and not all(f.done() for f in futures):
+            try:
+                bar.advance(queue.get(timeout=0.5))
+            except Exception:  # queue.Empty; a failed part raises below
+                continue
+        results = [f.result() for f in futures]
+    return merge(results)
+
+
+def max_levels(method: Method) -> dict[str, int] | None:
+    """Highest level any slot holds per training terrain, from the curriculum state in the
+    checkpoint's run folder (``<run>/checkpoints/<file>``); None without one."""
+    import json
+
+    state = method.checkpoint.parent.parent / method.cfg.cluster.curriculum_state
+    if not state.is_file():
+        return None
+    slots = json.loads(state.read_text()).get("slots", [])
+    out: dict[str, int] = {}
+    for s in slots:
+        task, level = int(s["task"]), int(s["level"])
+        if 0 <= task < len(TRAIN_TASKS) and 0 <= level < NUM_LEVELS:
+            name = TRAIN_TASKS[task]
+            out[name] = max(out.get(name, 0), level)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--checkpoint", action="append", required=True, metavar="NAME=PATH[@CONFIG]"
+    )
+    parser.add_argument("--config", type=Path, help="the evaluation env (default: the paper's)")
+    parser.add_argument("--out", type=Path, required=True, help="folder for tables and figures")
+    parser.add_argument("--episodes", type=int, default=15, help="per (terrain, level, command)")
+    parser.add_argument("--terrains", nargs="+", default=list(PROTOCOL_TERRAINS))
+    parser.add_argument("--levels", nargs="+", type=int, default=list(range(NUM_LEVELS)))
+    parser.add_argument("--commands", nargs="+", type=float, default=list(COMMANDS_VX))
+    parser.add_argument("--envs", type=int, default=64, help="env slots per process")
+    parser.add_argument("--workers", type=int, default=1, help="processes per method")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--teacher", action="store_true", help="teacher path, not the student")
+    args = parser.parse_args(argv)
+    eval_cfg = load_config(args.config) if args.config else make_config()
+    try:
+        specs = protocol_grid(args.episodes, tuple(args.terrains), tuple(args.levels),
+                              tuple(args.commands))  # fmt: skip
+        methods = [parse_method(m, eval_cfg) for m in args.checkpoint]
+    except ValueError as err:
+        parser.error(str(err))
+    args.out.mkdir(parents=True, exist_ok=True)
+    results, levels = {}, {}
+    for m in methods:
+        torch.manual_seed(args.seed)
+        try:
+            res = evaluate(m, specs, args.envs, args.seed, not args.teacher, args.workers)
+        except (CheckpointError, IncompatibleCheckpointError) as err:
+            print(f"{m.name}: {err}", file=sys.stderr)
+            return 2
+        results[m.name] = res.records
+        terrains, usage = res.usage()
+        expert_usage_heatmap(usage, terrains, args.out / f"expert_usage_{m.name}.png",
+                             title=f"Expert usage per terrain: {m.name}")  # fmt: skip
+        expert_similarity_heatmap(
+            res.similarity(), args.out / f"expert_similarity_{m.name}.png",
+            title=f"Expert action similarity: {m.name}",
+        )  # fmt: skip
+        if (lv := max_levels(m)) is not None:
+            levels[m.name] = lv
+    for path in write_tables(args.out, results, levels or None):
+        print(path)
+    print((args.out / "table2_tracking_error.md").read_text())
+    print((args.out / "table3_success_rate.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,142 @@
+"""The evaluation protocol: tracking error by hand, the grid, and a short end-to-end run."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from batches import small_config
+from PIL import Image
+
+from common.config import NUM_LEVELS
+from evaluation.__main__ import main
+from evaluation.protocol import (
+    COMMANDS_VX,
+    PROTOCOL_TERRAINS,
+    EpisodeRecord,
+    eta_summary,
+    protocol_grid,
+    success_summary,
+)
+from services.learner.checkpoint import learner_state, save_checkpoint
+from services.learner.cts_ppo import CTSPPO
+
+
+def record(terrain: str, level: int, lin: float, ang: float, term: bool, ok: bool):
+    return EpisodeRecord(terrain, level, 0.5, term, ok, lin, ang, 100)
+
+
+def test_tracking_error_follows_the_papers_equation_with_early_terminations() -> None:
+    full = record("F", 0, lin=0.3, ang=0.6, term=False, ok=True)
+    assert full.eta_v == pytest.approx(0.3)
+    assert full.eta_w == pytest.approx(0.6)
+    assert full.eta == pytest.approx((2 * 0.3 + 0.6) / 3)
+    # an early termination scores 1 whatever it tracked before falling
+    fell = record("F", 1, lin=0.01, ang=0.02, term=True, ok=False)
+    assert (fell.eta_v, fell.eta_w, fell.eta) == (1.0, 1.0, 1.0)
+    summary = eta_summary([full, fell, record("F", 4, 0.0, 0.0, False, True)])
+    mean, std, n = summary[("F", "0-1")]
+    assert n == 2
+    assert mean == pytest.approx((0.4 + 1.0) / 2)
+    assert std == pytest.approx(0.3)
+    assert summary[("F", "4-5")] == (0.0, 0.0, 1)
+    rates = success_summary([full, fell, record("G", 2, 0.1, 0.1, False, False)])
+    assert rates["F"] == (50.0, 2)
+    assert rates["G"] == (0.0, 1)
+
+
+def test_the_protocol_enumerates_exactly_the_terrain_level_command_grid() -> None:
+    grid = protocol_grid(episodes=15)
+    assert len(grid) == len(PROTOCOL_TERRAINS) * NUM_LEVELS * len(COMMANDS_VX) * 15
+    cells = {(s.terrain, s.level, s.vx, s.episode) for s in grid}
+    assert len(cells) == len(grid)
+    assert {s.terrain for s in grid} == {"F", "A", "D", "G", "CU", "CD", "SL*", "R*"}
+    assert {s.level for s in grid} == set(range(6))
+    assert {s.vx for s in grid} == {0.5, 0.75, 1.0}
+    slope = [s.env_terrain for s in grid if s.terrain == "SL*" and s.level == 0 and s.vx == 0.5]
+    assert slope.count("slope_up") == 8 and slope.count("slope_down") == 7
+    assert {s.env_terrain for s in grid if s.terrain == "R*"} == {"rough"}
+    with pytest.raises(ValueError, match="unknown terrain"):
+        protocol_grid(terrains=("F", "stairs"))
+    with pytest.raises(ValueError, match="outside"):
+        protocol_grid(levels=(6,))
+
+
+def _checkpoint(folder: Path, **policy) -> Path:
+    cfg = small_config(policy=policy) if policy else small_config()
+    return save_checkpoint(folder, 0, learner_state(cfg, 0, CTSPPO(cfg, "cpu")), 2)
+
+
+def _eval_config(tmp: Path) -> Path:
+    cfg = small_config(env={"sim": {"episode_length_s": 0.4}})
+    path = tmp / "eval.yaml"
+    path.write_text(yaml.safe_dump(cfg.model_dump(mode="json")))
+    return path
+
+
+def _png(path: Path) -> tuple[int, int]:
+    assert path.stat().st_size > 5_000, path
+    with Image.open(path) as im:
+        assert im.format == "PNG"
+        return im.size
+
+
+def test_an_untrained_checkpoint_evaluates_end_to_end_into_tables_and_figures(
+    tmp_path, capsys
+) -> None:
+    ckpt = _checkpoint(tmp_path / "a")
+    out = tmp_path / "out"
+    args = [
+        "--config", str(_eval_config(tmp_path)), "--out", str(out), "--episodes", "1",
+        "--levels", "0", "5", "--commands", "0.5", "1.0", "--envs", "16",
+        "--checkpoint", f"moe={ckpt}", "--checkpoint", f"again={ckpt}",
+    ]  # fmt: skip
+    assert main(args) == 0
+    table2 = (out / "table2_tracking_error.md").read_text()
+    table3 = (out / "table3_success_rate.md").read_text()
+    assert "moe" in table2 and "again" in table2 and "R*" in table2 and "4-5" in table2
+    assert "SL*" in table3
+    csv = (out / "table2_tracking_error.csv").read_text().splitlines()
+    # 2 methods x 8 terrains x 2 buckets (levels 0 and 5)
+    assert len(csv) == 1 + 2 * 8 * 2
+    etas = [float(row.split(",")[3]) for row in csv[1:]]
+    assert all(math.isfinite(e) and e >= 0.0 for e in etas)
+    for name in ("moe", "again"):
+        _png(out / f"expert_usage_{name}.png")
+        _png(out / f"expert_similarity_{name}.png")
+    # the same checkpoint and seed give the same numbers: the run is deterministic
+    rows = {}
+    for row in csv[1:]:
+        method, bucket, terrain, mean = row.split(",")[:4]
+        rows.setdefault((bucket, terrain), {})[method] = float(mean)
+    assert all(v["moe"] == v["again"] for v in rows.values())
+    assert "episodes" in capsys.readouterr().err  # the progress bar
+
+
+def test_a_checkpoint_of_other_networks_is_refused_naming_the_difference(tmp_path, capsys) -> None:
+    ckpt = _checkpoint(tmp_path / "b", num_experts=3)
+    args = ["--config", str(_eval_config(tmp_path)), "--out", str(tmp_path / "out"),
+            "--episodes", "1", "--terrains", "F", "--checkpoint", f"three={ckpt}"]  # fmt: skip
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "policy.num_experts: checkpoint 3, config 6" in err
+    assert not (tmp_path / "out" / "table2_tracking_error.md").exists()
+
+
+def test_evaluation_runs_are_deterministic_for_a_seed(tmp_path) -> None:
+    from evaluation.episodes import EpisodeRunner, load_policy
+
+    ckpt = _checkpoint(tmp_path / "c")
+    cfg = small_config(env={"sim": {"episode_length_s": 0.4}})
+    specs = protocol_grid(episodes=2, terrains=("F", "CU"), levels=(3,), commands=(0.75,))
+    runs = []
+    for _ in range(2):
+        policy, _ = load_policy(ckpt, cfg)
+        res = EpisodeRunner(cfg, policy, num_envs=3, seed=7).run(specs)
+        runs.append([(r.terrain, r.lin_vel_error, r.ang_vel_error, r.length) for r in res.records])
+    assert runs[0] == runs[1]
+    assert len(runs[0]) == 4
+    assert np.isfinite([x[1] for x in runs[0]]).all()
