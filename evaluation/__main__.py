@@ -9,8 +9,9 @@ Each ``NAME=PATH[@CONFIG]`` is one method (a column group of the tables); CONFIG
 its networks are (default: ``--config``) and a checkpoint that does not fit it is refused,
 naming every difference. Every method runs the same protocol grid in the env of ``--config``
 with the same seed. Writes Table 2 (tracking error) and Table 3 (success rate) as Markdown
-and CSV, one expert-usage and one expert-similarity heatmap per method, and, where a
-method's run folder holds a curriculum state, the highest level per terrain.
+and CSV, per method an expert-usage and an expert-similarity heatmap and the router's
+weights along a long course of seen and unseen terrains (``evaluation/course.py``), and,
+where a method's run folder holds a curriculum state, the highest level per terrain.
 """
 
 from __future__ import annotations
@@ -26,8 +27,13 @@ from pathlib import Path
 import torch
 
 from common.config import NUM_LEVELS, TRAIN_TASKS, RunConfig, load_config, make_config
+from evaluation.course import run_course
 from evaluation.episodes import EpisodeRunner, EvaluationResult, load_policy
-from evaluation.figures import expert_similarity_heatmap, expert_usage_heatmap
+from evaluation.figures import (
+    expert_similarity_heatmap,
+    expert_usage_heatmap,
+    router_along_course,
+)
 from evaluation.protocol import COMMANDS_VX, PROTOCOL_TERRAINS, EpisodeSpec, protocol_grid
 from evaluation.tables import write_tables
 from services.learner.checkpoint import CheckpointError, IncompatibleCheckpointError
@@ -162,6 +168,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=1, help="processes per method")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--teacher", action="store_true", help="teacher path, not the student")
+    parser.add_argument("--course-level", type=int, default=2, help="the long course's level")
+    parser.add_argument("--course-speed", type=float, default=0.75, help="on the course, m/s")
+    parser.add_argument(
+        "--course-seconds", type=float, help="time limit on the course (default: 1.5 x needed)"
+    )
     args = parser.parse_args(argv)
     eval_cfg = load_config(args.config) if args.config else make_config()
     try:
@@ -186,6 +197,15 @@ def main(argv: list[str] | None = None) -> int:
         expert_similarity_heatmap(
             res.similarity(), args.out / f"expert_similarity_{m.name}.png",
             title=f"Expert action similarity: {m.name}",
+        )  # fmt: skip
+        policy, _ = load_policy(m.checkpoint, m.cfg)
+        run = run_course(m.cfg, policy, args.course_level, args.course_speed, seed=args.seed,
+                         max_seconds=args.course_seconds)  # fmt: skip
+        done = "completed" if run.completed else f"stopped at {run.distance[-1]:.1f} m"
+        router_along_course(
+            run.distance, run.weights, run.segments, args.out / f"router_course_{m.name}.png",
+            title=f"Router weights along the course (level {args.course_level}): {m.name}, "
+            f"{done}",
         )  # fmt: skip
         if (lv := max_levels(m)) is not None:
             levels[m.name] = lv

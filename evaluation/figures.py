@@ -137,8 +137,11 @@ def router_along_course(
     ax.set_xlabel("distance along the course (m)")
     ax.set_ylabel("router weight")
     ax.set_ylim(0.0, 1.0)
-    if distance.size:
-        ax.set_xlim(float(distance.min()), float(distance.max()))
+    # the whole course, however far the robot got (labels outside the axis would also
+    # stretch the saved picture)
+    ends = [float(x) for a, b, _ in segments for x in (a, b)] + distance.tolist()
+    if ends:
+        ax.set_xlim(min(ends), max(ends))
     ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
     ax.set_title(title, pad=20)
     return _save(fig, path)

@@ -92,7 +92,7 @@ def test_an_untrained_checkpoint_evaluates_end_to_end_into_tables_and_figures(
     args = [
         "--config", str(_eval_config(tmp_path)), "--out", str(out), "--episodes", "1",
         "--levels", "0", "5", "--commands", "0.5", "1.0", "--envs", "16",
-        "--checkpoint", f"moe={ckpt}", "--checkpoint", f"again={ckpt}",
+        "--checkpoint", f"moe={ckpt}", "--checkpoint", f"again={ckpt}", "--course-seconds", "0.5",
     ]  # fmt: skip
     assert main(args) == 0
     table2 = (out / "table2_tracking_error.md").read_text()
@@ -107,6 +107,7 @@ def test_an_untrained_checkpoint_evaluates_end_to_end_into_tables_and_figures(
     for name in ("moe", "again"):
         _png(out / f"expert_usage_{name}.png")
         _png(out / f"expert_similarity_{name}.png")
+        _png(out / f"router_course_{name}.png")
     # the same checkpoint and seed give the same numbers: the run is deterministic
     rows = {}
     for row in csv[1:]:
@@ -140,3 +141,53 @@ def test_evaluation_runs_are_deterministic_for_a_seed(tmp_path) -> None:
     assert runs[0] == runs[1]
     assert len(runs[0]) == 4
     assert np.isfinite([x[1] for x in runs[0]]).all()
+
+
+def test_pure_pursuit_turns_robots_towards_the_centreline() -> None:
+    from evaluation.course import pure_pursuit_yaw_rate
+
+    xy = np.array([[0.0, 3.0], [0.0, 5.0], [2.0, 4.0], [0.0, 4.0]])
+    yaw = np.array([0.0, 0.0, 0.0, 0.5])
+    w = pure_pursuit_yaw_rate(xy, yaw, line_y=4.0, lookahead=1.0, vx=0.5, max_rate=0.8)
+    assert w[0] > 0 > w[1]  # right of the line turns left, left of it turns right
+    assert w[2] == 0.0  # on the line, heading along it
+    assert w[3] == pytest.approx(0.5 * 2 * np.sin(-0.5))  # on the line, turned: turn back
+    far = pure_pursuit_yaw_rate(np.array([[0.0, -20.0]]), np.zeros(1), 4.0, 1.0, 1.0, 0.8)
+    assert far[0] == pytest.approx(0.8)  # clipped to the command range
+
+
+def test_the_course_chains_its_tiles_with_matching_heights_at_the_joins() -> None:
+    from evaluation.course import course_tiles
+    from services.actor.sim.terrain import build_course_map
+
+    cfg = small_config().env.terrain
+    tiles = course_tiles(2)
+    course, segments = build_course_map(cfg, tiles)
+    tile = course.tile_size
+    assert [s[2] for s in segments] == [t for t, _ in tiles]
+    assert all(a == k * tile and b == (k + 1) * tile for k, (a, b, _) in enumerate(segments))
+    y = tile / 2
+    for k in range(1, len(tiles)):  # either side of each join on the centreline
+        x = np.array([k * tile - 0.05, k * tile + 0.05])
+        before, after = course.grid.sample(x, np.full(2, y))
+        assert abs(before - after) < 0.06, (tiles[k - 1], tiles[k], before, after)
+    spawn = course.spawn_point(3, 4)  # any (terrain, level): the course start
+    assert spawn[0] < tile and spawn[1] == pytest.approx(y)
+    goals = course.waypoints(0, 0)
+    assert np.all(np.diff(goals[:, 0]) > 0) and np.allclose(goals[:, 1], y)
+    with pytest.raises(ValueError, match="distinct"):
+        build_course_map(cfg, [("flat", 0), ("flat", 0)])
+
+
+def test_episodes_spread_over_worker_processes_are_all_recorded(tmp_path) -> None:
+    from evaluation.__main__ import Method, evaluate
+
+    ckpt = _checkpoint(tmp_path / "d")
+    cfg = small_config(env={"sim": {"episode_length_s": 0.3}})
+    specs = protocol_grid(episodes=2, terrains=("F", "G", "R*"), levels=(1,), commands=(1.0,))
+    res = evaluate(Method("m", ckpt, cfg), specs, envs=4, seed=0, student=True, workers=2)
+    got = sorted((r.terrain, r.level, r.vx) for r in res.records)
+    assert got == sorted((s.terrain, s.level, s.vx) for s in specs)
+    terrains, usage = res.usage()
+    assert terrains == ["F", "G", "R*"]
+    assert np.allclose(usage.sum(1), 1.0, atol=1e-5)  # mean router weights sum to one

@@ -27,7 +27,7 @@ from services.actor.sim.commands import WaypointTracker, is_point_task, sample_c
 from services.actor.sim.depth_camera import DepthCamera
 from services.actor.sim.math_utils import quat_to_rot, to_body, yaw_of, yaw_quat
 from services.actor.sim.rewards import RewardManager, RewardState
-from services.actor.sim.terrain import build_terrain_map
+from services.actor.sim.terrain import TerrainMap, build_terrain_map
 
 _log = logging.getLogger(__name__)
 ACTION_CLIP = 100.0
@@ -111,11 +111,19 @@ class StepResult:
 class Go1VecEnv:
     """Steps ``num_envs`` Go1 robots with actions [N, 12] at the policy rate."""
 
-    def __init__(self, cfg: EnvConfig, seed: int = 0, num_envs: int | None = None) -> None:
+    def __init__(
+        self,
+        cfg: EnvConfig,
+        seed: int = 0,
+        num_envs: int | None = None,
+        terrain: TerrainMap | None = None,
+    ) -> None:
+        """``terrain``: the map to run on (default: the curriculum map of ``cfg.terrain``;
+        ``build_course_map`` makes a long evaluation course)."""
         self.cfg = cfg
         self.num_envs = n = num_envs or cfg.num_envs
         self.rng = np.random.default_rng(seed)
-        self.terrain = build_terrain_map(cfg.terrain, seed)
+        self.terrain = terrain or build_terrain_map(cfg.terrain, seed)
         xml = go1.scene_xml(
             self.terrain.geoms_xml,
             n,
@@ -191,6 +199,8 @@ class Go1VecEnv:
 
     def _fall_reference(self) -> np.ndarray:
         """Lowest walkable surface per (terrain, level) [9, 6], m (gap pits excluded)."""
+        if self.terrain.fall_reference is not None:
+            return self.terrain.fall_reference.astype(np.float32)
         ref = np.zeros((len(TERRAINS), NUM_LEVELS), np.float32)
         g, ts = self.terrain.grid, self.terrain.tile_size
         cells = round(ts / g.cell)

@@ -451,6 +451,8 @@ class TerrainMap:
     params: np.ndarray = field(repr=False)  # [num_terrains, num_levels] realised parameters
     spawns: np.ndarray = field(repr=False)  # [num_terrains, num_levels, 3] platform centres
     goals: tuple[tuple[np.ndarray, ...], ...] = field(repr=False)  # [terrain][level] -> [K, 3]
+    # [num_terrains, num_levels] lowest walkable surface, m; None: from each tile (the map)
+    fall_reference: np.ndarray | None = field(default=None, repr=False)
 
     def _check(self, terrain_id: int, level: int) -> tuple[int, int]:
         if isinstance(terrain_id, bool) or not isinstance(terrain_id, (int, np.integer)):
@@ -555,3 +557,57 @@ def build_terrain_map(cfg: TerrainConfig, seed: int = 0) -> TerrainMap:
         spawns=spawns,
         goals=tuple(goals),
     )
+
+
+def build_course_map(
+    cfg: TerrainConfig, tiles: list[tuple[str, int]], seed: int = 0
+) -> tuple[TerrainMap, list[tuple[float, float, str]]]:
+    """A long course: ``tiles`` (terrain, level) laid end to end along +x in one row, its
+    centreline at y = tile_size / 2. Every (terrain, level) of the returned map spawns at
+    the start of the first tile, with the ends of the tiles as waypoints along the
+    centreline, so an env runs the course whatever it is assigned. Each (terrain, level)
+    appears at most once (a height field is named after it). Also returns the
+    segments (x start, x end, terrain), world m. Falling is judged against the lowest
+    walkable surface of the whole course (gap pits excluded)."""
+    _validate(cfg, seed)
+    unknown = [t for t, _ in tiles if t not in TERRAINS]
+    if not tiles or unknown:
+        raise ValueError(f"course tiles must be known terrains {TERRAINS}, got {unknown or tiles}")
+    if len(set(tiles)) != len(tiles):
+        raise ValueError(f"course tiles must be distinct (terrain, level) pairs, got {tiles}")
+    cell = cfg.horizontal_scale
+    n, b = to_cells(cfg.tile_size, cell), to_cells(BORDER, cell)
+    tile = n * cell
+    heights = np.zeros((len(tiles) * n + 2 * b, n + 2 * b), dtype=np.float32)
+    specs = [tile_spec(cfg, name, lv, int(seed)) for name, lv in tiles]
+    for k, spec in enumerate(specs):
+        heights[b + k * n : b + (k + 1) * n, b : b + n] = spec.surface
+    grid = HeightGrid(heights, origin=(-b * cell, -b * cell), cell=cell)
+    bottom = float(heights.min()) - FLOOR_MARGIN
+    geoms = border_geoms(len(tiles) * tile, tile, b * cell, bottom)
+    assets: list[str] = []
+    for k, ((name, lv), spec) in enumerate(zip(tiles, specs, strict=True)):
+        g, a = tile_geoms(spec, name, lv, (k * tile, 0.0), cell, bottom)
+        geoms += g
+        assets += a
+    y = tile / 2
+    start = np.array([0.5 * cfg.platform_size, y, 0.0])
+    start[2] = grid.sample(start[:1], start[1:2])[0]
+    wx = (np.arange(len(tiles)) + 1.0) * tile - GOAL_MARGIN
+    wy = np.full_like(wx, y)
+    points = np.stack([wx, wy, grid.sample(wx, wy).astype(np.float64)], axis=1)
+    walkable = [s.surface.min() for (name, _), s in zip(tiles, specs, strict=True) if name != "gap"]
+    shape = (len(TERRAINS), NUM_LEVELS)
+    course = TerrainMap(
+        grid=grid,
+        geoms_xml="\n    ".join(geoms),
+        assets_xml="\n    ".join(assets),
+        tile_size=tile,
+        num_levels=NUM_LEVELS,
+        params=np.zeros(shape),
+        spawns=np.broadcast_to(start, (*shape, 3)).copy(),
+        goals=tuple(tuple(points.copy() for _ in range(NUM_LEVELS)) for _ in TERRAINS),
+        fall_reference=np.full(shape, min(walkable, default=0.0), np.float32),
+    )
+    segments = [(k * tile, (k + 1) * tile, name) for k, (name, _) in enumerate(tiles)]
+    return course, segments

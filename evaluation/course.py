@@ -1,0 +1,103 @@
+"""The long course: seen and unseen terrains chained along +x, driven by pure pursuit.
+
+One robot walks the course (``build_course_map``) at a fixed forward command while a
+pure-pursuit controller turns it back onto the centreline: with the look-ahead point
+P = (x + L, y_c) on the centreline and alpha the angle from the robot's heading to P,
+    curvature kappa = 2 sin(alpha) / L,   w_z = v_x * kappa   (clipped to the command range)
+The run records, per policy step, the distance along the course (world x, m) and the
+router's weights, for the paper's plot of expert usage along a course.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from common.config import STUDENT, RunConfig
+from common.models.cts_policy import CTSPolicy
+from services.actor.sim.env import Go1VecEnv
+from services.actor.sim.math_utils import quat_to_rot, yaw_of
+from services.actor.sim.terrain import build_course_map
+
+# protocol label of each course terrain ("descend" is the stairs pyramid: up, then down)
+LABELS = {
+    "flat": "F", "descend": "A+D", "gap": "G", "climb_up": "CU", "climb_down": "CD",
+    "slope_up": "SL* up", "slope_down": "SL* down", "rough": "R*",
+}  # fmt: skip
+
+
+def course_tiles(level: int) -> list[tuple[str, int]]:
+    """The course at one difficulty level: flat start, stairs, gaps, climb up and down,
+    the unseen slope up and down and rough ground, flat run-out (heights match at joins)."""
+    middle = ["descend", "gap", "climb_up", "climb_down", "slope_up", "slope_down", "rough"]
+    run_out = 1 if level == 0 else 0  # a second flat tile: another (terrain, level) pair
+    return [("flat", level), *[(t, level) for t in middle], ("flat", run_out)]
+
+
+def pure_pursuit_yaw_rate(
+    xy: np.ndarray, yaw: np.ndarray, line_y: float, lookahead: float, vx: float, max_rate: float
+) -> np.ndarray:
+    """Yaw-rate commands [N] (rad/s) that steer robots at ``xy`` [N, 2] (m) with heading
+    ``yaw`` [N] (rad) onto the line y = ``line_y`` followed in +x."""
+    alpha = np.arctan2(line_y - xy[:, 1], lookahead) - yaw
+    alpha = (alpha + np.pi) % (2 * np.pi) - np.pi
+    return np.clip(vx * 2.0 * np.sin(alpha) / lookahead, -max_rate, max_rate)
+
+
+@dataclass
+class CourseRun:
+    distance: np.ndarray  # [T] world x along the course, m
+    weights: np.ndarray  # [T, E] router weights
+    segments: list[tuple[float, float, str]]  # (x start, x end, label), m
+    completed: bool  # reached the end of the course
+
+
+@torch.no_grad()
+def run_course(
+    cfg: RunConfig,
+    policy: CTSPolicy,
+    level: int = 2,
+    vx: float = 0.75,
+    lookahead: float = 1.0,
+    seed: int = 0,
+    max_seconds: float | None = None,
+) -> CourseRun:
+    """Walk the course once through the student path at ``vx`` m/s, for at most
+    ``max_seconds`` of simulated time (default: 1.5 x the course length / ``vx``)."""
+    tiles = course_tiles(level)
+    course, segments = build_course_map(cfg.env.terrain, tiles, seed)
+    length = segments[-1][1]
+    limit = max_seconds if max_seconds is not None else 1.5 * length / vx
+    sim = cfg.env.sim.model_copy(update={"episode_length_s": limit})
+    env = Go1VecEnv(cfg.env.model_copy(update={"sim": sim}), seed=seed, num_envs=1,
+                    terrain=course)  # fmt: skip
+    env.assign(np.array([0]), 0, 0, STUDENT)
+    env.fix_commands(np.array([[vx, 0.0, 0.0]], np.float32))
+    obs = env.reset()
+    line_y = float(course.spawns[0, 0, 1])
+    max_rate = max(abs(r) for r in cfg.env.commands.velocity_wz)
+    hidden = policy.initial_hidden(1)
+    distance, weights = [], []
+    completed = False
+    while True:
+        proprio = torch.as_tensor(obs.proprio)
+        z, hidden = policy.student_latent(torch.as_tensor(obs.proprio_history),
+                                          torch.as_tensor(obs.depth), proprio, hidden)  # fmt: skip
+        mean, logits, _ = policy.action_mean(z, proprio)
+        distance.append(float(env.qpos[0, 0]))
+        weights.append(torch.softmax(logits, -1)[0].numpy())
+        res = env.step(mean.numpy())
+        if res.terminated[0] or res.timed_out[0]:
+            break
+        q = env.qpos
+        if q[0, 0] >= length - 0.5:
+            completed = True
+            break
+        yaw = yaw_of(quat_to_rot(q[:, 3:7]))
+        env.commands[:, 2] = pure_pursuit_yaw_rate(q[:, 0:2], yaw, line_y, lookahead, vx,
+                                                   max_rate)  # fmt: skip
+        obs = res.obs
+    labelled = [(a, b, LABELS[t]) for a, b, t in segments]
+    return CourseRun(np.array(distance), np.stack(weights), labelled, completed)
