@@ -67,11 +67,17 @@ def _init_worker(queue, threads: int) -> None:
 
 
 def _run_part(
-    checkpoint: Path, cfg_json: dict, specs: list[EpisodeSpec], envs: int, seed: int, student: bool
+    checkpoint: Path,
+    cfg_json: dict,
+    specs: list[EpisodeSpec],
+    envs: int,
+    seeds: tuple[int, int],
+    student: bool,
 ) -> EvaluationResult:
     cfg = RunConfig.model_validate(cfg_json)
     policy, _ = load_policy(checkpoint, cfg)
-    runner = EpisodeRunner(cfg, policy, min(envs, len(specs)), seed, student)
+    seed, terrain_seed = seeds
+    runner = EpisodeRunner(cfg, policy, min(envs, len(specs)), seed, student, terrain_seed)
     return runner.run(specs, progress=_progress.put if _progress is not None else None)
 
 
@@ -109,7 +115,8 @@ def evaluate(
     method: Method, specs: list[EpisodeSpec], envs: int, seed: int, student: bool, workers: int
 ) -> EvaluationResult:
     """The method's episodes over ``workers`` processes (1: in this process); the split and
-    each part's env seed (``seed`` + part) are fixed, so a run repeats exactly."""
+    each part's env seed (``seed`` + part) are fixed and every part has the terrain of
+    ``seed``, so a run repeats exactly."""
     bar = ProgressBar(len(specs), method.name)
     parts = [specs[i::workers] for i in range(workers) if specs[i::workers]]
     cfg_json = method.cfg.model_dump(mode="json")
@@ -123,7 +130,9 @@ def evaluate(
     pool = ProcessPoolExecutor(workers, ctx, initializer=_init_worker, initargs=(queue, threads))
     with pool:
         futures = [
-            pool.submit(_run_part, method.checkpoint, cfg_json, part, envs, seed + i, student)
+            pool.submit(
+                _run_part, method.checkpoint, cfg_json, part, envs, (seed + i, seed), student
+            )
             for i, part in enumerate(parts)
         ]
         while bar.done < len(specs) and not all(f.done() for f in futures):
@@ -137,12 +146,15 @@ def evaluate(
 
 def max_levels(method: Method) -> dict[str, int] | None:
     """Highest level any slot holds per training terrain, from the curriculum state in the
-    checkpoint's run folder (``<run>/checkpoints/<file>``); None without one."""
+    checkpoint's run folder (``<run>/checkpoints/<file>`` or ``<run>/<file>``); None
+    without one."""
     import json
 
-    state = method.checkpoint.parent.parent / method.cfg.cluster.curriculum_state
-    if not state.is_file():
+    name = method.cfg.cluster.curriculum_state
+    found = [d / name for d in method.checkpoint.parents[:2] if (d / name).is_file()]
+    if not found:
         return None
+    state = found[0]
     slots = json.loads(state.read_text()).get("slots", [])
     out: dict[str, int] = {}
     for s in slots:

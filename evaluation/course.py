@@ -2,8 +2,10 @@
 
 One robot walks the course (``build_course_map``) at a fixed forward command while a
 pure-pursuit controller turns it back onto the centreline: with the look-ahead point
-P = (x + L, y_c) on the centreline and alpha the angle from the robot's heading to P,
-    curvature kappa = 2 sin(alpha) / L,   w_z = v_x * kappa   (clipped to the command range)
+P = (x + L, y_c) on the centreline, l its distance and alpha the angle from the robot's
+heading to P,
+    curvature kappa = 2 sin(alpha) / l,   w_z = v_x * kappa   (clipped to the command range)
+The yaw-rate command is set after each step, so the policy sees it one step (20 ms) late.
 The run records, per policy step, the distance along the course (world x, m) and the
 router's weights, for the paper's plot of expert usage along a course.
 """
@@ -30,7 +32,7 @@ LABELS = {
 
 def course_tiles(level: int) -> list[tuple[str, int]]:
     """The course at one difficulty level: flat start, stairs, gaps, climb up and down,
-    the unseen slope up and down and rough ground, flat run-out (heights match at joins)."""
+    the unseen slope up and down and rough ground, flat run-out."""
     middle = ["descend", "gap", "climb_up", "climb_down", "slope_up", "slope_down", "rough"]
     run_out = 1 if level == 0 else 0  # a second flat tile: another (terrain, level) pair
     return [("flat", level), *[(t, level) for t in middle], ("flat", run_out)]
@@ -41,9 +43,11 @@ def pure_pursuit_yaw_rate(
 ) -> np.ndarray:
     """Yaw-rate commands [N] (rad/s) that steer robots at ``xy`` [N, 2] (m) with heading
     ``yaw`` [N] (rad) onto the line y = ``line_y`` followed in +x."""
-    alpha = np.arctan2(line_y - xy[:, 1], lookahead) - yaw
+    dy = line_y - xy[:, 1]
+    alpha = np.arctan2(dy, lookahead) - yaw
     alpha = (alpha + np.pi) % (2 * np.pi) - np.pi
-    return np.clip(vx * 2.0 * np.sin(alpha) / lookahead, -max_rate, max_rate)
+    distance = np.hypot(lookahead, dy)  # to the look-ahead point
+    return np.clip(vx * 2.0 * np.sin(alpha) / distance, -max_rate, max_rate)
 
 
 @dataclass

@@ -3,6 +3,8 @@
 Each wave assigns up to N protocol episodes to the N env slots, resets them with their
 forward command held for the whole episode (``Go1VecEnv.fix_commands``) and steps until
 every slot has finished its first episode; what a slot does after that is not recorded.
+An episode ends when the robot falls (an early termination), times out, or crosses its
+tile's goal line (a success: beyond it lies the next level's tile).
 The deployable student path acts by default (depth, proprioceptive history, GRU), the
 teacher path on request (privileged state; the unseen terrains, which have no task id of
 their own, are given the flat task's). Actions are the policy's means, as deployed.
@@ -21,11 +23,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common.config import STUDENT, TEACHER, TRAIN_TASKS, RunConfig
+from common.config import NUM_LEVELS, STUDENT, TEACHER, TERRAINS, TRAIN_TASKS, RunConfig
 from common.models.cts_policy import CTSPolicy
+from evaluation.figures import expert_cosine_similarity
 from evaluation.protocol import PROTOCOL_TERRAINS, EpisodeRecord, EpisodeSpec
 from services.actor.sim.env import Go1VecEnv
-from services.actor.sim.math_utils import quat_to_rot, to_body
+from services.actor.sim.terrain import build_terrain_map
 from services.learner.checkpoint import check_compatible, load_checkpoint
 
 
@@ -60,21 +63,29 @@ def load_policy(path: Path, cfg: RunConfig) -> tuple[CTSPolicy, int]:
     return policy, int(state["iteration"])
 
 
-def _cosine(experts: torch.Tensor) -> torch.Tensor:
-    """experts [E, B, A] -> [B, E, E] cosine similarity between each pair's actions."""
-    unit = experts / experts.norm(dim=-1, keepdim=True).clamp(min=1e-8)
-    return torch.einsum("eba,fba->bef", unit, unit)
-
-
 class EpisodeRunner:
     """Runs protocol episodes of one policy in a ``Go1VecEnv`` of ``num_envs`` slots."""
 
     def __init__(
-        self, cfg: RunConfig, policy: CTSPolicy, num_envs: int, seed: int, student: bool = True
+        self,
+        cfg: RunConfig,
+        policy: CTSPolicy,
+        num_envs: int,
+        seed: int,
+        student: bool = True,
+        terrain_seed: int | None = None,
     ) -> None:
+        """``seed``: the env's random stream; ``terrain_seed`` (default ``seed``): the
+        terrain map's, the same for every part of a run split over processes."""
         self.cfg, self.policy, self.student = cfg, policy, student
-        self.env = Go1VecEnv(cfg.env, seed=seed, num_envs=num_envs)
+        terrain = build_terrain_map(cfg.env.terrain, seed if terrain_seed is None else terrain_seed)
+        self.env = Go1VecEnv(cfg.env, seed=seed, num_envs=num_envs, terrain=terrain)
         self.group = STUDENT if student else TEACHER
+        # an episode ends at its tile's goal line: further on lies the next level's tile
+        self.finish_x = np.array(
+            [[terrain.waypoints(t, lv)[-1, 0] for lv in range(NUM_LEVELS)]
+             for t in range(len(TERRAINS))]
+        )  # fmt: skip
 
     def run(
         self, specs: list[EpisodeSpec], progress: Callable[[int], None] | None = None
@@ -103,6 +114,7 @@ class EpisodeRunner:
         vx_cmd = np.array([s.vx for s in specs])
         labels = [s.terrain for s in specs]
         teacher_task = torch.as_tensor(np.where(obs.task_id < len(TRAIN_TASKS), obs.task_id, 0))
+        finish = np.array([self.finish_x[s.terrain_id, s.level] for s in specs])
         while active.any():
             proprio = torch.as_tensor(obs.proprio)
             if self.student:
@@ -117,27 +129,25 @@ class EpisodeRunner:
             mean, logits, experts = p.action_mean(z, proprio)
             self._accumulate(result, labels, active, torch.softmax(logits, -1), experts)
             res = env.step(mean.numpy())
-            done = res.terminated | res.timed_out
-            # the velocity the robot reached this step (finished slots are already reset)
-            q, v = env.qpos, env.qvel
-            body = to_body(quat_to_rot(q[:, 3:7]), v[:, 0:3])
-            live = active & ~done
-            lin_err[live] += np.hypot(body[live, 0] - vx_cmd[live], body[live, 1])
-            ang_err[live] += np.abs(v[live, 5])
-            samples[live] += 1
-            for o in res.outcomes:
-                if not active[o.slot]:
-                    continue
-                s, m = specs[o.slot], max(samples[o.slot], 1)
+            # tracking error of the velocity reached this step, before any reset
+            v, w = res.base_lin_vel, res.base_ang_vel
+            lin_err[active] += np.hypot(v[active, 0] - vx_cmd[active], v[active, 1])
+            ang_err[active] += np.abs(w[active, 2])
+            samples[active] += 1
+            ended = {o.slot: (o.terminated, o.success) for o in res.outcomes if active[o.slot]}
+            crossed = active & ~res.terminated & ~res.timed_out & (env.qpos[:, 0] >= finish)
+            ended.update({int(i): (False, True) for i in np.flatnonzero(crossed)})
+            for slot, (terminated, success) in ended.items():
+                s, m = specs[slot], samples[slot]
                 result.records.append(EpisodeRecord(
-                    terrain=s.terrain, level=s.level, vx=s.vx, terminated=o.terminated,
-                    success=o.success, lin_vel_error=float(lin_err[o.slot] / m),
-                    ang_vel_error=float(ang_err[o.slot] / m), length=o.length,
+                    terrain=s.terrain, level=s.level, vx=s.vx, terminated=terminated,
+                    success=success, lin_vel_error=float(lin_err[slot] / m),
+                    ang_vel_error=float(ang_err[slot] / m), length=int(m),
                 ))  # fmt: skip
-                active[o.slot] = False
+                active[slot] = False
                 if progress is not None:
                     progress(1)
-            hidden[torch.as_tensor(done)] = 0.0
+            hidden[torch.as_tensor(res.terminated | res.timed_out)] = 0.0
             obs = res.obs
         env.fix_commands(None)
 
@@ -149,15 +159,18 @@ class EpisodeRunner:
         weights: torch.Tensor,
         experts: torch.Tensor,
     ) -> None:
-        """Add this step's router weights [N, E] and expert cosines per terrain."""
-        cos = _cosine(experts)
+        """Add this step's router weights [N, E] and the cosine similarity between the
+        expert actions [E, N, 12] of the recorded envs, per terrain."""
+        actions = experts.permute(1, 0, 2).numpy()  # [N, E, 12]
+        names = np.array(labels)
         for terrain in set(labels):
-            sel = torch.as_tensor(active & (np.array(labels) == terrain))
-            if not bool(sel.any()):
+            sel = active & (names == terrain)
+            count = int(sel.sum())
+            if not count:
                 continue
             e = weights.shape[1]
             result.usage_sum.setdefault(terrain, np.zeros(e))
             result.similarity_sum.setdefault(terrain, np.zeros((e, e)))
-            result.usage_sum[terrain] += weights[sel].sum(0).numpy()
-            result.similarity_sum[terrain] += cos[sel].sum(0).numpy()
-            result.steps[terrain] = result.steps.get(terrain, 0) + int(sel.sum())
+            result.usage_sum[terrain] += weights.numpy()[sel].sum(0)
+            result.similarity_sum[terrain] += count * expert_cosine_similarity(actions[sel])
+            result.steps[terrain] = result.steps.get(terrain, 0) + count

@@ -159,30 +159,3 @@ def expert_cosine_similarity(expert_actions: np.ndarray) -> np.ndarray:
     norms = np.linalg.norm(actions, axis=-1, keepdims=True)
     unit = actions / np.maximum(norms, EPS)
     return np.einsum("sea,sfa->ef", unit, unit) / actions.shape[0]
-
-
-def mean_usage_per_terrain(
-    weights: np.ndarray, terrain_index: np.ndarray, num_terrains: int
-) -> np.ndarray:
-    """weights [S, E] router weights with terrain_index [S] (ints 0..num_terrains-1) ->
-    [num_terrains, E] mean weight per terrain; a terrain without samples gets a NaN row."""
-    weights = np.asarray(weights, dtype=float)
-    index = np.asarray(terrain_index)
-    if weights.ndim != 2:
-        raise ValueError(f"weights must be [S, E], got shape {weights.shape}")
-    if index.shape != (weights.shape[0],):
-        raise ValueError(
-            f"terrain_index must be [S] with S = {weights.shape[0]}, got shape {index.shape}"
-        )
-    if index.size and not np.issubdtype(index.dtype, np.integer):
-        raise ValueError(f"terrain_index must hold integers, got dtype {index.dtype}")
-    index = index.astype(int)
-    if index.size and (index.min() < 0 or index.max() >= num_terrains):
-        raise ValueError(f"terrain_index values must lie in 0..{num_terrains - 1}")
-    sums = np.zeros((num_terrains, weights.shape[1]))
-    np.add.at(sums, index, weights)
-    counts = np.bincount(index, minlength=num_terrains).astype(float)
-    out = np.full_like(sums, np.nan)
-    seen = counts > 0
-    out[seen] = sums[seen] / counts[seen, None]
-    return out

@@ -159,7 +159,7 @@ def _terrain_order(name: str) -> tuple[int, str]:
 
 
 def max_level_table(levels: dict[str, dict[str, int]]) -> tuple[str, str]:
-    """The maximum curriculum level (0-5) each method reached on each training terrain.
+    """The highest curriculum level (0-5) each method's slots hold on each training terrain.
 
     levels: method -> env terrain name -> max level. Columns: the union of terrains, in
     TRAIN_TASKS order (others after, by name); higher is better.

@@ -152,8 +152,10 @@ def test_pure_pursuit_turns_robots_towards_the_centreline() -> None:
     assert w[0] > 0 > w[1]  # right of the line turns left, left of it turns right
     assert w[2] == 0.0  # on the line, heading along it
     assert w[3] == pytest.approx(0.5 * 2 * np.sin(-0.5))  # on the line, turned: turn back
-    far = pure_pursuit_yaw_rate(np.array([[0.0, -20.0]]), np.zeros(1), 4.0, 1.0, 1.0, 0.8)
-    assert far[0] == pytest.approx(0.8)  # clipped to the command range
+    # 1 m off the line: the look-ahead point lies sqrt(2) m away, 45 degrees to the left
+    assert w[0] == pytest.approx(0.5 * 2 * np.sin(np.pi / 4) / np.sqrt(2))
+    fast = pure_pursuit_yaw_rate(np.array([[0.0, 3.0]]), np.zeros(1), 4.0, 1.0, 5.0, 0.8)
+    assert fast[0] == pytest.approx(0.8)  # clipped to the command range
 
 
 def test_the_course_chains_its_tiles_with_matching_heights_at_the_joins() -> None:
@@ -161,16 +163,17 @@ def test_the_course_chains_its_tiles_with_matching_heights_at_the_joins() -> Non
     from services.actor.sim.terrain import build_course_map
 
     cfg = small_config().env.terrain
-    tiles = course_tiles(2)
-    course, segments = build_course_map(cfg, tiles)
-    tile = course.tile_size
-    assert [s[2] for s in segments] == [t for t, _ in tiles]
-    assert all(a == k * tile and b == (k + 1) * tile for k, (a, b, _) in enumerate(segments))
-    y = tile / 2
-    for k in range(1, len(tiles)):  # either side of each join on the centreline
-        x = np.array([k * tile - 0.05, k * tile + 0.05])
-        before, after = course.grid.sample(x, np.full(2, y))
-        assert abs(before - after) < 0.06, (tiles[k - 1], tiles[k], before, after)
+    for level in range(NUM_LEVELS):
+        tiles = course_tiles(level)
+        course, segments = build_course_map(cfg, tiles)
+        tile = course.tile_size
+        assert [s[2] for s in segments] == [t for t, _ in tiles]
+        assert all(a == k * tile and b == (k + 1) * tile for k, (a, b, _) in enumerate(segments))
+        y = tile / 2
+        for k in range(1, len(tiles)):  # the last cell before each join and the first after
+            x = np.array([k * tile - 0.01, k * tile + 0.01])
+            before, after = course.grid.sample(x, np.full(2, y))
+            assert abs(before - after) < 0.02, (level, tiles[k - 1], tiles[k], before, after)
     spawn = course.spawn_point(3, 4)  # any (terrain, level): the course start
     assert spawn[0] < tile and spawn[1] == pytest.approx(y)
     goals = course.waypoints(0, 0)
@@ -191,3 +194,26 @@ def test_episodes_spread_over_worker_processes_are_all_recorded(tmp_path) -> Non
     terrains, usage = res.usage()
     assert terrains == ["F", "G", "R*"]
     assert np.allclose(usage.sum(1), 1.0, atol=1e-5)  # mean router weights sum to one
+
+
+def test_an_episode_ends_as_a_success_where_the_robot_crosses_its_goal_line(tmp_path) -> None:
+    from evaluation.episodes import EpisodeRunner, load_policy
+
+    ckpt = _checkpoint(tmp_path / "e")
+    cfg = small_config()  # 20 s episodes: only the goal line can end these early
+    policy, _ = load_policy(ckpt, cfg)
+    runner = EpisodeRunner(cfg, policy, num_envs=2, seed=0)
+    step = runner.env.step
+
+    def conveyor(actions):  # carries every robot 0.25 m forward per policy step
+        runner.env.qpos[:, 0] += 0.25
+        return step(actions)
+
+    runner.env.step = conveyor
+    specs = protocol_grid(episodes=1, terrains=("F", "R*"), levels=(0,), commands=(0.5,))
+    res = runner.run(specs)
+    by_terrain = {r.terrain: r for r in res.records}
+    assert set(by_terrain) == {"F", "R*"}
+    assert all(r.success and not r.terminated for r in res.records)
+    # flat spawns mid-tile (about 3.5 m to go), rough at its start (about 6.5 m)
+    assert 10 <= by_terrain["F"].length < by_terrain["R*"].length <= 32

@@ -12,7 +12,6 @@ from evaluation.figures import (
     expert_cosine_similarity,
     expert_similarity_heatmap,
     expert_usage_heatmap,
-    mean_usage_per_terrain,
     router_along_course,
 )
 from evaluation.protocol import EpisodeRecord
@@ -299,17 +298,3 @@ def test_expert_cosine_similarity() -> None:
     assert np.isfinite(zero).all() and zero[0, 1] == pytest.approx(0.0)
     with pytest.raises(ValueError):
         expert_cosine_similarity(sample)
-
-
-def test_mean_usage_per_terrain() -> None:
-    weights = np.array([[0.6, 0.4], [0.2, 0.8], [1.0, 0.0], [0.5, 0.5]])
-    terrain = np.array([0, 0, 2, 2])
-    usage = mean_usage_per_terrain(weights, terrain, num_terrains=3)
-    assert usage.shape == (3, 2)
-    np.testing.assert_allclose(usage[0], [0.4, 0.6])
-    assert np.isnan(usage[1]).all()  # no samples on terrain 1
-    np.testing.assert_allclose(usage[2], [0.75, 0.25])
-    with pytest.raises(ValueError):
-        mean_usage_per_terrain(weights, terrain[:3], num_terrains=3)
-    with pytest.raises(ValueError):
-        mean_usage_per_terrain(weights, np.array([0, 1, 2, 3]), num_terrains=3)

@@ -39,3 +39,33 @@ def test_actors_are_asked_for_their_share_plus_one_unless_they_hand_off(
     learner = LearnerService(cfg, tmp_path, "tcp/127.0.0.1:1", metrics_port=0)
     chunks = [chunk(f"actor-{i}", 6, steps) for i in range(actors)]
     assert learner._chunks_per_actor(chunks) == expected
+
+
+def test_a_chunk_with_unknown_task_ids_is_dropped_and_counted_when_taken(tmp_path) -> None:
+    from batches import random_batch
+
+    from common.messages import ROLLOUT
+    from common.wire import encode
+    from services.learner.service import decode_chunk
+
+    steps, envs = 8, 12
+    cfg = small_config(
+        trainer={"steps_per_env": steps}, cluster={"learner_batch_env_steps": steps * envs}
+    )
+    learner = LearnerService(cfg, tmp_path, "tcp/127.0.0.1:1", metrics_port=0)
+
+    def message(tasks: int) -> bytes:
+        batch = random_batch(cfg, t=steps, n=envs, s=2, tasks=tasks)
+        header = RolloutHeader(
+            actor="a", chunk=0, policy_version=0, num_steps=steps, num_envs=envs,
+            num_students=2, seconds=1.0,
+        )  # fmt: skip
+        arrays = {f: getattr(batch, f).numpy() for f in batch.__dataclass_fields__}
+        return encode(ROLLOUT, header, arrays)
+
+    # ids up to 9 pass the numpy checks on arrival, then fail the learner's own
+    for payload in (message(tasks=10), message(tasks=6)):
+        learner.chunks.put(decode_chunk(payload, cfg))
+    chunks, batch = learner.next_batch(timeout_s=0.1)
+    assert len(chunks) == 1 and int(batch.task.max()) == 5
+    assert learner.metrics.dropped.counts() == {("rollout", "unknown_task"): 1}

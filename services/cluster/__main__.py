@@ -167,7 +167,7 @@ class Cluster:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, help="YAML overrides (default: the paper's run)")
-    parser.add_argument("--actors", type=int, default=2)
+    parser.add_argument("--actors", type=int, default=2, help="at least 1")
     parser.add_argument("--run-dir", type=Path, help="default: <trainer.log_dir>/<name>")
     parser.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1")
     parser.add_argument(
@@ -177,6 +177,8 @@ def main(argv: list[str] | None = None) -> None:
         help="learner's Prometheus port; curriculum +1, actor i +2+i",
     )
     args = parser.parse_args(argv)
+    if args.actors < 1:
+        parser.error(f"--actors must be at least 1, got {args.actors}")
     cluster = Cluster(args)
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: cluster.stop.set())

@@ -106,6 +106,8 @@ class StepResult:
     timed_out: np.ndarray  # [N] bool, time limit (bootstrap from the value)
     outcomes: list[EpisodeOutcome]
     reward_terms: dict[str, np.ndarray]  # weighted contribution per term [N]
+    base_lin_vel: np.ndarray  # [N, 3] float32, body frame, m/s, at the step's end (pre-reset)
+    base_ang_vel: np.ndarray  # [N, 3] float32, body frame, rad/s, likewise
 
 
 class Go1VecEnv:
@@ -425,7 +427,7 @@ class Go1VecEnv:
         if done.size:  # reset robots moved: scan again where they are now
             terrain_h[done] = self._scan(q[done], yaw_of(quat_to_rot(q[done, 3:7])))
         obs = self._observe(done, terrain_h)
-        return StepResult(obs, reward, terminated, timed_out, outcomes, terms)
+        return StepResult(obs, reward, terminated, timed_out, outcomes, terms, lin_vel, ang_vel)
 
     def _check_actions(self, actions: np.ndarray) -> np.ndarray:
         a = np.asarray(actions, dtype=np.float32)

@@ -559,6 +559,17 @@ def build_terrain_map(cfg: TerrainConfig, seed: int = 0) -> TerrainMap:
     )
 
 
+def shifted(spec: TileSpec, dz: float) -> TileSpec:
+    """The tile raised by ``dz`` m (surface, boxes, ramp and height field alike)."""
+    ramp = None if spec.ramp is None else (*spec.ramp[:2], spec.ramp[2] + dz, spec.ramp[3] + dz)
+    return TileSpec(
+        surface=spec.surface + np.float32(dz),
+        box_tops=None if spec.box_tops is None else spec.box_tops + np.float32(dz),
+        ramp=ramp,
+        hfield=None if spec.hfield is None else spec.hfield + dz,
+    )
+
+
 def build_course_map(
     cfg: TerrainConfig, tiles: list[tuple[str, int]], seed: int = 0
 ) -> tuple[TerrainMap, list[tuple[float, float, str]]]:
@@ -567,7 +578,9 @@ def build_course_map(
     the start of the first tile, with the ends of the tiles as waypoints along the
     centreline, so an env runs the course whatever it is assigned. Each (terrain, level)
     appears at most once (a height field is named after it). Also returns the
-    segments (x start, x end, terrain), world m. Falling is judged against the lowest
+    segments (x start, x end, terrain), world m. Each tile is raised or lowered so that it
+    starts, on the centreline, at the height where the tile before ends (off the centreline
+    a rough tile's edge still differs by its noise). Falling is judged against the lowest
     walkable surface of the whole course (gap pits excluded)."""
     _validate(cfg, seed)
     unknown = [t for t, _ in tiles if t not in TERRAINS]
@@ -580,6 +593,9 @@ def build_course_map(
     tile = n * cell
     heights = np.zeros((len(tiles) * n + 2 * b, n + 2 * b), dtype=np.float32)
     specs = [tile_spec(cfg, name, lv, int(seed)) for name, lv in tiles]
+    c = n // 2  # the centreline's cell column
+    for k in range(1, len(specs)):  # each tile starts where the one before ends
+        specs[k] = shifted(specs[k], float(specs[k - 1].surface[-1, c] - specs[k].surface[0, c]))
     for k, spec in enumerate(specs):
         heights[b + k * n : b + (k + 1) * n, b : b + n] = spec.surface
     grid = HeightGrid(heights, origin=(-b * cell, -b * cell), cell=cell)
