@@ -23,6 +23,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from queue import Empty
 
 import torch
 
@@ -66,19 +67,24 @@ def _init_worker(queue, threads: int) -> None:
     torch.set_num_threads(threads)
 
 
-def _run_part(
+def run_part(
     checkpoint: Path,
-    cfg_json: dict,
+    cfg: RunConfig,
     specs: list[EpisodeSpec],
     envs: int,
     seeds: tuple[int, int],
     student: bool,
+    progress,
 ) -> EvaluationResult:
-    cfg = RunConfig.model_validate(cfg_json)
+    """``specs``' episodes with (env, terrain) ``seeds``; ``progress(n)`` as they finish."""
     policy, _ = load_policy(checkpoint, cfg)
     seed, terrain_seed = seeds
     runner = EpisodeRunner(cfg, policy, min(envs, len(specs)), seed, student, terrain_seed)
-    return runner.run(specs, progress=_progress.put if _progress is not None else None)
+    return runner.run(specs, progress=progress)
+
+
+def _worker_part(checkpoint: Path, cfg_json: dict, *args) -> EvaluationResult:
+    return run_part(checkpoint, RunConfig.model_validate(cfg_json), *args, _progress.put)
 
 
 def merge(parts: list[EvaluationResult]) -> EvaluationResult:
@@ -121,9 +127,8 @@ def evaluate(
     parts = [specs[i::workers] for i in range(workers) if specs[i::workers]]
     cfg_json = method.cfg.model_dump(mode="json")
     if workers == 1:
-        policy, _ = load_policy(method.checkpoint, method.cfg)
-        runner = EpisodeRunner(method.cfg, policy, min(envs, len(specs)), seed, student)
-        return runner.run(specs, progress=bar.advance)
+        return run_part(method.checkpoint, method.cfg, specs, envs, (seed, seed), student,
+                        bar.advance)  # fmt: skip
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
     threads = max(1, torch.get_num_threads() // workers)
@@ -131,16 +136,18 @@ def evaluate(
     with pool:
         futures = [
             pool.submit(
-                _run_part, method.checkpoint, cfg_json, part, envs, (seed + i, seed), student
+                _worker_part, method.checkpoint, cfg_json, part, envs, (seed + i, seed), student
             )
             for i, part in enumerate(parts)
         ]
         while bar.done < len(specs) and not all(f.done() for f in futures):
             try:
                 bar.advance(queue.get(timeout=0.5))
-            except Exception:  # queue.Empty; a failed part raises below
+            except Empty:
                 continue
-        results = [f.result() for f in futures]
+        results = [f.result() for f in futures]  # a failed part raises here
+    while bar.done < len(specs) and not queue.empty():
+        bar.advance(queue.get())
     return merge(results)
 
 
