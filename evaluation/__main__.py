@@ -17,6 +17,7 @@ where a method's run folder holds a curriculum state, the highest level per terr
 from __future__ import annotations
 
 import argparse
+import json
 import multiprocessing as mp
 import sys
 import time
@@ -37,7 +38,11 @@ from evaluation.figures import (
 )
 from evaluation.protocol import COMMANDS_VX, PROTOCOL_TERRAINS, EpisodeSpec, protocol_grid
 from evaluation.tables import write_tables
-from services.learner.checkpoint import CheckpointError, IncompatibleCheckpointError
+from services.learner.checkpoint import (
+    CheckpointError,
+    IncompatibleCheckpointError,
+    load_checkpoint,
+)
 
 
 @dataclass
@@ -152,23 +157,26 @@ def evaluate(
 
 
 def max_levels(method: Method) -> dict[str, int] | None:
-    """Highest level any slot holds per training terrain, from the curriculum state in the
-    checkpoint's run folder (``<run>/checkpoints/<file>`` or ``<run>/<file>``); None
-    without one."""
-    import json
-
+    """Highest curriculum level per training terrain: the learner checkpoint's record of
+    the highest any slot has held, else the levels the slots hold now in the curriculum
+    state of the checkpoint's run folder (``<run>/checkpoints/<file>`` or
+    ``<run>/<file>``); None without either."""
+    try:
+        saved = load_checkpoint(method.checkpoint).get("curriculum_max_level")
+    except CheckpointError:
+        saved = None
+    if saved:
+        return {str(k): int(v) for k, v in saved.items()}
     name = method.cfg.cluster.curriculum_state
     found = [d / name for d in method.checkpoint.parents[:2] if (d / name).is_file()]
     if not found:
         return None
-    state = found[0]
-    slots = json.loads(state.read_text()).get("slots", [])
     out: dict[str, int] = {}
-    for s in slots:
+    for s in json.loads(found[0].read_text()).get("slots", []):
         task, level = int(s["task"]), int(s["level"])
         if 0 <= task < len(TRAIN_TASKS) and 0 <= level < NUM_LEVELS:
-            name = TRAIN_TASKS[task]
-            out[name] = max(out.get(name, 0), level)
+            terrain = TRAIN_TASKS[task]
+            out[terrain] = max(out.get(terrain, 0), level)
     return out
 
 

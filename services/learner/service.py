@@ -12,7 +12,9 @@ Message flow (keys in ``common/keys.py``):
   ``CTSPPO.update`` and publishes the new weights (``weights``, version = iteration) and a
   ``Progress`` summary (``progress``);
 - checkpoints every ``trainer.save_interval`` iterations and on exit, and resumes from the
-  newest checkpoint on start: the iteration (and so the weights version) continues.
+  newest checkpoint on start: the iteration (and so the weights version) continues. The
+  checkpoint also keeps the highest curriculum level any slot has held per terrain, from
+  the curriculum summaries (``curriculum_summary``), for the evaluation's level table.
 
 A chunk made by weights newer than the learner's (published before a restart, lost since)
 is dropped as ``future_version``; actors take whatever version the learner publishes.
@@ -34,7 +36,7 @@ import torch
 import zenoh
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
-from common.config import TRAIN_TASKS, RunConfig
+from common.config import NUM_LEVELS, TRAIN_TASKS, RunConfig
 from common.keys import Keys
 from common.messages import (
     CONFIG,
@@ -55,6 +57,7 @@ from common.transport import open_client
 from common.wire import DecodeError, check_arrays, decode, encode
 from services.learner.checkpoint import (
     learner_state,
+    load_checkpoint,
     restore_newest,
     save_checkpoint,
 )
@@ -211,8 +214,12 @@ class LearnerService:
         self.alg = CTSPPO(cfg, cfg.trainer.device)
         self.ckpt_dir = self.run_dir / "checkpoints"
         self.iteration = 0
+        # highest curriculum level any slot has held, per terrain (kept in checkpoints)
+        self.max_level: dict[str, int] = {}
+        self._max_level_lock = threading.Lock()
         if (restored := restore_newest(self.alg, cfg, self.ckpt_dir)) is not None:
             self.iteration, path = restored
+            self.max_level = dict(load_checkpoint(path).get("curriculum_max_level", {}))
             log.info("resumed from %s at iteration %d", path, self.iteration)
         self.metrics = LearnerMetrics(cfg.name, cfg.cluster.max_policy_lag)
         self.metrics.dropped.interval = cfg.cluster.drop_log_s
@@ -294,12 +301,12 @@ class LearnerService:
         self.chunks.put(chunk)
 
     def _on_summary(self, sample: zenoh.Sample) -> None:
+        self._take_summary(sample.payload.to_bytes())
+
+    def _take_summary(self, payload: bytes) -> None:
         try:
             summary, _ = decode(
-                sample.payload.to_bytes(),
-                CURRICULUM_SUMMARY,
-                CurriculumSummary,
-                self.cfg.cluster.max_message_bytes,
+                payload, CURRICULUM_SUMMARY, CurriculumSummary, self.cfg.cluster.max_message_bytes
             )
         except DecodeError as err:
             self.metrics.dropped.drop("curriculum_summary", err.reason, err.detail)
@@ -307,6 +314,11 @@ class LearnerService:
         for terrain, level in summary.mean_level.items():
             if terrain in TRAIN_TASKS:  # labels only for known terrains
                 self.metrics.level.labels(self.cfg.name, terrain).set(level)
+        with self._max_level_lock:
+            for terrain, counts in summary.level_counts.items():
+                held = [lv for lv, c in enumerate(counts[:NUM_LEVELS]) if c > 0]
+                if terrain in TRAIN_TASKS and held:
+                    self.max_level[terrain] = max(self.max_level.get(terrain, 0), max(held))
 
     def _lag_reason(self, version: int) -> str | None:
         if version > self.iteration:
@@ -449,6 +461,8 @@ class LearnerService:
 
     def save(self) -> Path:
         state = learner_state(self.cfg, self.iteration, self.alg)
+        with self._max_level_lock:
+            state["curriculum_max_level"] = dict(self.max_level)
         return save_checkpoint(
             self.ckpt_dir, self.iteration, state, self.cfg.trainer.keep_checkpoints
         )

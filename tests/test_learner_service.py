@@ -1,4 +1,4 @@
-"""How many chunks the learner asks of each actor per weights version."""
+"""The learner service without a router: pacing, chunk checks, the curriculum levels it keeps."""
 
 from __future__ import annotations
 
@@ -69,3 +69,31 @@ def test_a_chunk_with_unknown_task_ids_is_dropped_and_counted_when_taken(tmp_pat
     chunks, batch = learner.next_batch(timeout_s=0.1)
     assert len(chunks) == 1 and int(batch.task.max()) == 5
     assert learner.metrics.dropped.counts() == {("rollout", "unknown_task"): 1}
+
+
+def test_the_highest_curriculum_level_held_is_kept_in_checkpoints_for_the_evaluation(
+    tmp_path,
+) -> None:
+    from common.messages import CURRICULUM_SUMMARY, CurriculumSummary
+    from common.wire import encode
+    from evaluation.__main__ import Method, max_levels
+
+    cfg = small_config()
+    learner = LearnerService(cfg, tmp_path, "tcp/127.0.0.1:1", metrics_port=0)
+
+    def summary(counts: dict[str, list[int]]) -> bytes:
+        return encode(CURRICULUM_SUMMARY, CurriculumSummary(
+            mean_level={k: 0.0 for k in counts}, level_counts=counts,
+            success_rate={k: 0.0 for k in counts}, episodes={k: 1 for k in counts},
+            free_slots=0, leased_slots=2,
+        ))  # fmt: skip
+
+    learner._take_summary(summary({"gap": [1, 0, 0, 1, 0, 0], "flat": [2, 0, 0, 0, 0, 0]}))
+    learner._take_summary(summary({"gap": [1, 1, 0, 0, 0, 0], "flat": [0, 2, 0, 0, 0, 0]}))
+    learner._take_summary(b"\x00not a summary")  # dropped and counted, nothing changes
+    assert learner.max_level == {"gap": 3, "flat": 1}  # gap held level 3 once, flat 1 now
+    path = learner.save()
+    assert max_levels(Method("m", path, cfg)) == {"gap": 3, "flat": 1}
+    # a restarted learner continues from the checkpoint's record
+    again = LearnerService(cfg, tmp_path, "tcp/127.0.0.1:1", metrics_port=0)
+    assert again.max_level == {"gap": 3, "flat": 1}
