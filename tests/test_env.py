@@ -365,3 +365,24 @@ def test_domain_randomization_covers_every_parameter() -> None:
     env.step(zeros(env))  # episode step 2: a push adds up to 0.5 m/s to the base velocity
     kick = np.abs(env.qvel[:, 0:2] - before)
     assert kick.max() > 0.05 and kick.max() <= dr.push_velocity + 0.1
+
+
+def test_fixed_commands_hold_for_the_episode_and_robots_face_the_course() -> None:
+    from services.actor.sim.math_utils import quat_to_rot, yaw_of
+
+    env = make_env(n=3, commands={"resample_interval_s": 0.1})  # 5 policy steps
+    assign_all(env, TERRAINS.index("flat"))  # a velocity task: random headings when sampled
+    fixed = np.array([[0.5, 0.0, 0.0], [0.75, 0.0, 0.0], [1.0, 0.0, 0.2]], np.float32)
+    env.fix_commands(fixed)
+    env.reset()
+    assert np.abs(yaw_of(quat_to_rot(env.qpos[:, 3:7]))).max() <= 0.1
+    for _ in range(12):  # past two resampling times
+        res = env.step(zeros(env))
+    np.testing.assert_array_equal(env.commands, fixed)
+    assert res.base_lin_vel.shape == (3, 3) and res.base_ang_vel.shape == (3, 3)
+    env.fix_commands(None)
+    for _ in range(6):
+        env.step(zeros(env))
+    assert not np.array_equal(env.commands, fixed)  # sampled again
+    with pytest.raises(ValueError, match="finite"):
+        env.fix_commands(np.zeros((2, 3)))
