@@ -217,3 +217,28 @@ def test_an_episode_ends_as_a_success_where_the_robot_crosses_its_goal_line(tmp_
     assert all(r.success and not r.terminated for r in res.records)
     # flat spawns mid-tile (about 3.5 m to go), rough at its start (about 6.5 m)
     assert 10 <= by_terrain["F"].length < by_terrain["R*"].length <= 32
+
+
+@pytest.mark.parametrize("level", [1, 5])
+def test_the_course_geometry_matches_its_height_grid_along_the_centreline(level) -> None:
+    import mujoco
+
+    from evaluation.course import course_tiles
+    from services.actor.sim.env import Go1VecEnv
+    from services.actor.sim.terrain import build_course_map
+
+    cfg = small_config()
+    course, segments = build_course_map(cfg.env.terrain, course_tiles(level))
+    env = Go1VecEnv(cfg.env, num_envs=1, terrain=course)  # its robot waits at the start
+    mujoco.mj_forward(env.model, env.data)
+    y, checked, geom = course.tile_size / 2, 0, np.zeros(1, np.int32)
+    for x in np.arange(2.5, segments[-1][1] - 0.5, 0.13):
+        h = course.grid.sample(np.array([x - 0.04, x, x + 0.04]), np.full(3, y))
+        if np.ptp(h) > 1e-4:
+            continue  # next to an edge, where the grid is quantised to its cells
+        down = mujoco.mj_ray(env.model, env.data, np.array([x, y, 8.0]),
+                             np.array([0.0, 0.0, -1.0]), None, 1, -1, geom)  # fmt: skip
+        assert down > 0, f"no terrain under x = {x:.2f} m"
+        assert 8.0 - down == pytest.approx(h[1], abs=0.015), f"x = {x:.2f} m"
+        checked += 1
+    assert checked > 300
