@@ -29,7 +29,11 @@ from evaluation.figures import expert_cosine_similarity
 from evaluation.protocol import PROTOCOL_TERRAINS, EpisodeRecord, EpisodeSpec
 from services.actor.sim.env import Go1VecEnv
 from services.actor.sim.terrain import build_terrain_map
-from services.learner.checkpoint import check_compatible, load_checkpoint
+from services.learner.checkpoint import (
+    IncompatibleCheckpointError,
+    check_compatible,
+    load_checkpoint,
+)
 
 
 @dataclass
@@ -58,7 +62,11 @@ def load_policy(path: Path, cfg: RunConfig) -> tuple[CTSPolicy, int]:
     state = load_checkpoint(path)
     check_compatible(cfg, state["config"])
     policy = CTSPolicy(cfg.policy, cfg.env)
-    policy.load_state_dict(state["algorithm"]["policy"])
+    try:
+        policy.load_state_dict(state["algorithm"]["policy"])
+    except (KeyError, RuntimeError) as err:  # saved by other code: names or shapes differ
+        msg = f"{path}: the policy's weights do not fit: {err}"
+        raise IncompatibleCheckpointError(msg) from None
     policy.eval()
     return policy, int(state["iteration"])
 

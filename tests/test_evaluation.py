@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 import yaml
 from batches import small_config
 from PIL import Image
@@ -125,6 +126,19 @@ def test_a_checkpoint_of_other_networks_is_refused_naming_the_difference(tmp_pat
     err = capsys.readouterr().err
     assert "policy.num_experts: checkpoint 3, config 6" in err
     assert not (tmp_path / "out" / "table2_tracking_error.md").exists()
+    # other observation sizes: a longer proprioceptive history
+    cfg = small_config(env={"observations": {"history_length": 7}})
+    longer = save_checkpoint(tmp_path / "h", 0, learner_state(cfg, 0, CTSPPO(cfg, "cpu")), 2)
+    args[-1] = f"longer={longer}"
+    assert main(args) == 2
+    assert "env.observations.history_length: checkpoint 7" in capsys.readouterr().err
+    # weights that do not fit the networks their config describes
+    state = torch.load(ckpt, weights_only=True)
+    state["config"] = small_config().model_dump(mode="json")  # claims 6 experts, holds 3
+    torch.save(state, tmp_path / "forged.pt")
+    args[-1] = f"forged={tmp_path / 'forged.pt'}"
+    assert main(args) == 2
+    assert "the policy's weights do not fit" in capsys.readouterr().err
 
 
 def test_evaluation_runs_are_deterministic_for_a_seed(tmp_path) -> None:
