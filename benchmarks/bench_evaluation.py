@@ -1,0 +1,89 @@
+"""Evaluation throughput: the episode runner against the bare policy-and-env loop, one run.
+
+    python benchmarks/bench_evaluation.py [--config configs/default.yaml] [--envs 64] [--steps 200]
+
+Both step ``--envs`` student-group envs on flat ground with a held forward command through
+the deployable student path (depth, history, GRU) of an untrained policy at the config's
+network sizes, ``--steps`` policy steps each:
+  (a) bound: ``student_latent`` + ``action_mean`` + ``Go1VecEnv.step``, nothing recorded;
+  (b) ours:  ``EpisodeRunner.run`` on ``--envs`` protocol episodes whose time limit is
+      ``--steps`` policy steps (an untrained robot stands until then), recording tracking
+      errors, router weights and expert similarity.
+Prints env-steps/s of each, their ratio, and what a full protocol run of one method
+(2,160 episodes of at most 1,000 steps) takes at (b)'s rate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from common.config import STUDENT, TERRAINS, load_config
+from common.models.cts_policy import CTSPolicy
+from evaluation.episodes import EpisodeRunner
+from evaluation.protocol import protocol_grid
+from services.actor.sim.env import Go1VecEnv
+
+
+@torch.no_grad()
+def bound(cfg, policy: CTSPolicy, envs: int, steps: int) -> float:
+    env = Go1VecEnv(cfg.env, seed=0, num_envs=envs)
+    env.assign(np.arange(envs), TERRAINS.index("flat"), 0, STUDENT)
+    env.fix_commands(np.tile(np.array([[0.75, 0.0, 0.0]], np.float32), (envs, 1)))
+    obs = env.reset()
+    hidden = policy.initial_hidden(envs)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        proprio = torch.as_tensor(obs.proprio)
+        z, hidden = policy.student_latent(torch.as_tensor(obs.proprio_history),
+                                          torch.as_tensor(obs.depth), proprio, hidden)  # fmt: skip
+        mean, _, _ = policy.action_mean(z, proprio)
+        obs = env.step(mean.numpy()).obs
+    return envs * steps / (time.perf_counter() - t0)
+
+
+def ours(cfg, policy: CTSPolicy, envs: int, steps: int) -> tuple[float, int]:
+    sim = cfg.env.sim.model_copy(update={"episode_length_s": steps * cfg.env.sim.policy_dt})
+    cfg = cfg.model_copy(update={"env": cfg.env.model_copy(update={"sim": sim})})
+    specs = protocol_grid(episodes=envs, terrains=("F",), levels=(0,), commands=(0.75,))
+    runner = EpisodeRunner(cfg, policy, envs, seed=0)
+    t0 = time.perf_counter()
+    res = runner.run(specs)
+    wall = time.perf_counter() - t0
+    done = sum(r.length for r in res.records)
+    return done / wall, done
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", type=Path, default=Path("configs/default.yaml"))
+    parser.add_argument("--envs", type=int, default=64)
+    parser.add_argument("--steps", type=int, default=200)
+    args = parser.parse_args()
+    cfg = load_config(args.config)
+    torch.manual_seed(0)
+    policy = CTSPolicy(cfg.policy, cfg.env).eval()
+    a = bound(cfg, policy, args.envs, args.steps)
+    b, recorded = ours(cfg, policy, args.envs, args.steps)
+    print(
+        f"{args.config}: {args.envs} student envs x {args.steps} steps, {os.cpu_count()} cores, "
+        f"{torch.get_num_threads()} torch threads ({recorded:,} env-steps recorded by (b))"
+    )
+    print(f"{'run':<40}{'env-steps/s':>12}")
+    print(f"{'(a) bound: policy + env.step':<40}{a:>12,.0f}")
+    print(f"{'(b) EpisodeRunner (recording)':<40}{b:>12,.0f}")
+    print(f"(b) / (a): {b / a:.2f}")
+    full = 2160 * 1000 / b
+    print(f"a full protocol run of one method at (b)'s rate: at most {full / 60:.0f} min")
+
+
+if __name__ == "__main__":
+    main()
