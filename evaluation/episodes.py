@@ -1,10 +1,10 @@
 """Run the protocol's episodes of one checkpoint, batched in the vectorised env.
 
-Each wave assigns up to N protocol episodes to the N env slots, resets them with their
-forward command held for the whole episode (``Go1VecEnv.fix_commands``) and steps until
-every slot has finished its first episode; what a slot does after that is not recorded.
-An episode ends when the robot falls (an early termination), times out, or crosses its
-tile's goal line (a success: beyond it lies the next level's tile).
+The N env slots run protocol episodes one after another, each with its forward command
+held for the whole episode (``Go1VecEnv.fix_commands``); a slot takes the next episode as
+soon as it finishes one (``EpisodeRunner.run``). An episode ends when the robot falls
+(an early termination), times out, or crosses its tile's goal line (a success: beyond it
+lies the next level's tile).
 The deployable student path acts by default (depth, proprioceptive history, GRU), the
 teacher path on request (privileged state; the unseen terrains, which have no task id of
 their own, are given the flat task's). Actions are the policy's means, as deployed.
@@ -95,35 +95,46 @@ class EpisodeRunner:
              for t in range(len(TERRAINS))]
         )  # fmt: skip
 
+    @torch.no_grad()
     def run(
         self, specs: list[EpisodeSpec], progress: Callable[[int], None] | None = None
     ) -> EvaluationResult:
-        """Every spec's episode; ``progress(n)`` is called as n more episodes finish."""
-        result = EvaluationResult()
-        n = self.env.num_envs
-        for start in range(0, len(specs), n):
-            self._wave(specs[start : start + n], result, progress)
-        return result
+        """Every spec's episode; ``progress(n)`` is called as n more episodes finish.
 
-    @torch.no_grad()
-    def _wave(self, wave: list[EpisodeSpec], result: EvaluationResult, progress) -> None:
-        env, p, k = self.env, self.policy, len(wave)
-        ids = np.arange(env.num_envs)
-        # slots beyond the wave repeat its last spec (simulated, never recorded)
-        specs = wave + [wave[-1]] * (env.num_envs - k)
-        env.assign(ids, np.array([s.terrain_id for s in specs]),
-                   np.array([s.level for s in specs]), self.group)  # fmt: skip
-        env.fix_commands(np.array([[s.vx, 0.0, 0.0] for s in specs], np.float32))
+        The N slots start on the first N specs; each slot's next spec is assigned ahead, so
+        that a slot whose episode the env ends (a fall, a time limit) restarts on it at
+        once, and a slot that crosses its goal line is ended (``end_episodes``) and
+        restarts on it one step later."""
+        env, p, n = self.env, self.policy, self.env.num_envs
+        result = EvaluationResult()
+        pending = list(reversed(specs))  # next spec to hand out: pending[-1]
+        current: list[EpisodeSpec | None] = [None] * n
+        following: list[EpisodeSpec | None] = [None] * n
+        commands = np.zeros((n, 3), np.float32)
+
+        def assign(slot: int, spec: EpisodeSpec) -> None:  # from the slot's next reset on
+            env.assign(np.array([slot]), spec.terrain_id, spec.level, self.group)
+            commands[slot] = (spec.vx, 0.0, 0.0)
+            env.fix_commands(commands)
+
+        for slot in range(n):
+            spec = pending.pop() if pending else specs[-1]  # spare slots: never recorded
+            current[slot] = spec if slot < len(specs) else None
+            assign(slot, spec)
         obs = env.reset()
-        hidden = p.initial_hidden(env.num_envs)
-        active = np.arange(env.num_envs) < k
-        lin_err, ang_err = np.zeros(env.num_envs), np.zeros(env.num_envs)
-        samples = np.zeros(env.num_envs, np.int64)
-        vx_cmd = np.array([s.vx for s in specs])
-        labels = [s.terrain for s in specs]
-        teacher_task = torch.as_tensor(np.where(obs.task_id < len(TRAIN_TASKS), obs.task_id, 0))
-        finish = np.array([self.finish_x[s.terrain_id, s.level] for s in specs])
-        while active.any():
+        for slot in range(n):
+            if current[slot] is not None and pending:
+                following[slot] = pending.pop()
+                assign(slot, following[slot])
+        hidden = p.initial_hidden(n)
+        lin_err, ang_err = np.zeros(n), np.zeros(n)
+        samples = np.zeros(n, np.int64)
+        restarting = np.zeros(n, bool)  # ended by us: its next step belongs to no spec
+        while any(c is not None for c in current) or restarting.any():
+            active = np.array([c is not None for c in current]) & ~restarting
+            spec_of = [c if c is not None else specs[-1] for c in current]
+            vx_cmd = np.array([c.vx for c in spec_of])
+            finish = np.array([self.finish_x[c.terrain_id, c.level] for c in spec_of])
             proprio = torch.as_tensor(obs.proprio)
             if self.student:
                 z, hidden = p.student_latent(
@@ -131,33 +142,52 @@ class EpisodeRunner:
                     proprio, hidden,
                 )  # fmt: skip
             else:
+                task = np.where(obs.task_id < len(TRAIN_TASKS), obs.task_id, 0)
                 z = p.teacher_latent(
-                    torch.as_tensor(obs.privileged), torch.as_tensor(obs.heightmap), teacher_task
-                )
+                    torch.as_tensor(obs.privileged), torch.as_tensor(obs.heightmap),
+                    torch.as_tensor(task),
+                )  # fmt: skip
             mean, logits, experts = p.action_mean(z, proprio)
+            labels = [c.terrain for c in spec_of]
             self._accumulate(result, labels, active, torch.softmax(logits, -1), experts)
             res = env.step(mean.numpy())
+            done = res.terminated | res.timed_out
+            hidden[torch.as_tensor(done)] = 0.0
             # tracking error of the velocity reached this step, before any reset
             v, w = res.base_lin_vel, res.base_ang_vel
             lin_err[active] += np.hypot(v[active, 0] - vx_cmd[active], v[active, 1])
             ang_err[active] += np.abs(w[active, 2])
             samples[active] += 1
             ended = {o.slot: (o.terminated, o.success) for o in res.outcomes if active[o.slot]}
-            crossed = active & ~res.terminated & ~res.timed_out & (env.qpos[:, 0] >= finish)
+            crossed = active & ~done & (env.qpos[:, 0] >= finish)
             ended.update({int(i): (False, True) for i in np.flatnonzero(crossed)})
+            for slot in np.flatnonzero(restarting & done):  # restarted on its current spec
+                restarting[slot] = False
+                if following[slot] is not None:
+                    assign(slot, following[slot])
             for slot, (terminated, success) in ended.items():
-                s, m = specs[slot], samples[slot]
+                s, m = current[slot], samples[slot]
                 result.records.append(EpisodeRecord(
                     terrain=s.terrain, level=s.level, vx=s.vx, terminated=terminated,
                     success=success, lin_vel_error=float(lin_err[slot] / m),
                     ang_vel_error=float(ang_err[slot] / m), length=int(m),
                 ))  # fmt: skip
-                active[slot] = False
                 if progress is not None:
                     progress(1)
-            hidden[torch.as_tensor(res.terminated | res.timed_out)] = 0.0
+                lin_err[slot] = ang_err[slot] = samples[slot] = 0
+                current[slot], following[slot] = following[slot], None
+                if current[slot] is None:
+                    continue
+                if not done[slot]:  # crossed its goal line: the env still runs it
+                    env.end_episodes(np.array([slot]))
+                    restarting[slot] = True
+                if pending:  # assigned now if the env has restarted the slot, else then
+                    following[slot] = pending.pop()
+                    if done[slot]:
+                        assign(slot, following[slot])
             obs = res.obs
         env.fix_commands(None)
+        return result
 
     @staticmethod
     def _accumulate(

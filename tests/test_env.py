@@ -386,3 +386,20 @@ def test_fixed_commands_hold_for_the_episode_and_robots_face_the_course() -> Non
     assert not np.array_equal(env.commands, fixed)  # sampled again
     with pytest.raises(ValueError, match="finite"):
         env.fix_commands(np.zeros((2, 3)))
+
+
+def test_end_episodes_times_out_the_slots_at_the_next_step_under_their_new_assignment() -> None:
+    env = make_env(n=3)
+    assign_all(env, TERRAINS.index("flat"))
+    env.reset()
+    for _ in range(3):
+        env.step(zeros(env))
+    env.assign(np.array([1]), TERRAINS.index("gap"), 2, TEACHER)
+    env.end_episodes(np.array([1]))
+    res = env.step(zeros(env))
+    assert res.timed_out.tolist() == [False, True, False]
+    assert not res.terminated.any()
+    assert [o.slot for o in res.outcomes] == [1] and res.outcomes[0].length == 4
+    assert env.task.tolist() == [0, TERRAINS.index("gap"), 0] and env.level[1] == 2
+    assert env.episode_step.tolist() == [4, 0, 4]
+    assert not env.step(zeros(env)).timed_out.any()  # a request ends one episode only

@@ -256,3 +256,32 @@ def test_the_course_geometry_matches_its_height_grid_along_the_centreline(level)
         assert 8.0 - down == pytest.approx(h[1], abs=0.015), f"x = {x:.2f} m"
         checked += 1
     assert checked > 300
+
+
+def test_slots_take_the_next_episode_as_soon_as_they_finish_one(tmp_path) -> None:
+    from evaluation.episodes import EpisodeRunner, load_policy
+
+    ckpt = _checkpoint(tmp_path / "f")
+    cfg = small_config()
+    policy, _ = load_policy(ckpt, cfg)
+    runner = EpisodeRunner(cfg, policy, num_envs=2, seed=0)
+    step, steps = runner.env.step, []
+
+    def conveyor(actions):  # carries every robot 0.25 m forward per policy step
+        runner.env.qpos[:, 0] += 0.25
+        steps.append(1)
+        return step(actions)
+
+    runner.env.step = conveyor
+    specs = protocol_grid(episodes=1, terrains=("F", "R*"), levels=(0,), commands=COMMANDS_VX)
+    res = runner.run(specs)
+    got = sorted((r.terrain, r.vx) for r in res.records)
+    assert got == sorted((s.terrain, s.vx) for s in specs)
+    assert all(r.success and not r.terminated for r in res.records)
+    # each restarted slot begins at its new tile's start: flat about 3.5 m from its goal
+    # line, rough about 6.5 m, at 0.25 m a step
+    for r in res.records:
+        assert (12 <= r.length <= 16) if r.terrain == "F" else (24 <= r.length <= 28), r
+    # slot 0 runs flat, flat, rough and slot 1 flat, rough, rough, each with one step to
+    # restart after a goal line: the run lasts as long as slot 1's three episodes
+    assert len(steps) <= 16 + 28 + 28 + 2

@@ -235,6 +235,7 @@ class Go1VecEnv:
         self.history = np.zeros((n, H, PROPRIO_DIM), np.float32)
         self.depth = np.zeros((n, d.height, d.width), np.float32)
         self._blown = np.zeros(n, bool)
+        self._end = np.zeros(n, bool)  # end_episodes: time out at the next step
 
     # ------------------------------------------------------------------ views
     @property
@@ -294,6 +295,12 @@ class Go1VecEnv:
                 )
         self.fixed_commands = commands
 
+    def end_episodes(self, ids: np.ndarray) -> None:
+        """End the episodes of slots ``ids`` at the next step, as a time limit does (they
+        restart under their pending assignment): e.g. an evaluation that has what it
+        needs from them."""
+        self._end[_as_ints("ids", ids)] = True
+
     # ------------------------------------------------------------------ reset
     def reset(self) -> obs_terms.Observations:
         """Reset every env slot to its assignment; returns the observations."""
@@ -343,6 +350,7 @@ class Go1VecEnv:
         self.commanded_disp[ids] = 0.0
         self.episode_returns[ids] = 0.0
         self._blown[ids] = False
+        self._end[ids] = False
         self.history[ids] = 0.0
 
     def _randomize(self, ids: np.ndarray) -> None:
@@ -394,7 +402,8 @@ class Go1VecEnv:
 
         terminated = self._terminations(q, gravity) | self._blown
         self.episode_step += 1
-        timed_out = (self.episode_step >= self.max_episode_steps) & ~terminated
+        timed_out = ((self.episode_step >= self.max_episode_steps) | self._end) & ~terminated
+        self._end[:] = False
         state = RewardState(
             commands=self.commands, lin_vel=lin_vel, ang_vel=ang_vel,
             lin_vel_world=v[:, 0:3].astype(np.float32), base_pos=q[:, 0:3].astype(np.float32),
