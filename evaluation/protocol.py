@@ -32,7 +32,6 @@ PROTOCOL_TERRAINS: dict[str, tuple[str, ...]] = {
     "SL*": ("slope_up", "slope_down"),
     "R*": ("rough",),
 }
-UNSEEN = ("SL*", "R*")
 COMMANDS_VX: tuple[float, ...] = (0.5, 0.75, 1.0)  # m/s
 LEVEL_BUCKETS: dict[str, tuple[int, ...]] = {"0-1": (0, 1), "2-3": (2, 3), "4-5": (4, 5)}
 
