@@ -3,8 +3,9 @@
     python benchmarks/bench_env.py [--envs 64] [--steps 300]
 
 Three measurements, each in its own process pinned to one core (peak RSS per process):
-  (a) bound:   mj_step alone on the env's own model, terrains and states (snapshots of the
-               running env, restored every 25 policy steps), ``decimation`` calls per step;
+  (a) bound:   mj_step alone, replaying the env's own physics: each of the ``decimation``
+               mj_step calls of every policy step of run (b) from the exact state and
+               controls the env gave it (restored untimed before each call);
   (b) teacher: the full env, every env in the teacher group;
   (c) student: the full env with 15 % student envs (depth at the default update interval).
 Prints env-steps/s, (b)/(a), and what depth adds to a student env's cost: timed directly
@@ -64,32 +65,53 @@ def run_env(num_envs: int, steps: int, student_fraction: float) -> tuple[float, 
     return num_envs * steps / (time.perf_counter() - t0), depth_time[0]
 
 
+class _StateRecorder:
+    """Stands in for the ``mujoco`` module inside the env: records the full integration
+    state (qpos, qvel, warm start, ctrl, ...) right before every ``mj_step``, so that the
+    bound can replay exactly the states and controls the env produced."""
+
+    def __init__(self, mujoco_module) -> None:
+        self._mujoco = mujoco_module
+        self.spec = mujoco_module.mjtState.mjSTATE_INTEGRATION
+        self.states: list[np.ndarray] = []
+        self.recording = False
+
+    def __getattr__(self, name: str):
+        return getattr(self._mujoco, name)
+
+    def mj_step(self, m, d) -> None:
+        if self.recording:
+            state = np.empty(self._mujoco.mj_stateSize(m, self.spec))
+            self._mujoco.mj_getState(m, d, state, self.spec)
+            self.states.append(state)
+        self._mujoco.mj_step(m, d)
+
+
 def run_bound(num_envs: int, steps: int) -> float:
-    """mj_step alone on the same model and states, ``decimation`` per policy step."""
+    """mj_step alone, replaying the env's own physics: every ``mj_step`` of ``steps`` policy
+    steps (``decimation`` each) from the exact state and controls the env gave it."""
     import mujoco
 
+    from services.actor.sim import env as env_module
     from services.actor.sim.demo import trot_actions
 
     env = _make_env(num_envs, 0.0)
+    recorder = _StateRecorder(mujoco)
+    env_module.mujoco = recorder
+    try:
+        for s in range(50 + steps):  # the same trajectory as run_env's (b), recorded after 50
+            recorder.recording = s >= 50
+            env.step(trot_actions(s, num_envs, env.policy_dt))
+    finally:
+        env_module.mujoco = mujoco
     m, d = env.model, env.data
-    spec = mujoco.mjtState.mjSTATE_INTEGRATION
-    snapshots, ctrls = [], []
-    for s in range(50 + steps):  # the env's own trajectory: a state every 25 policy steps
-        env.step(trot_actions(s, num_envs, env.policy_dt))
-        if s >= 50 and (s - 50) % 25 == 0:
-            state = np.empty(mujoco.mj_stateSize(m, spec))
-            mujoco.mj_getState(m, d, state, spec)
-            snapshots.append(state)
-            ctrls.append(d.ctrl.copy())
     elapsed = 0.0
-    for state, ctrl in zip(snapshots, ctrls, strict=True):
-        mujoco.mj_setState(m, d, state, spec)
-        d.ctrl[:] = ctrl
+    for state in recorder.states:
+        mujoco.mj_setState(m, d, state, recorder.spec)
         t0 = time.perf_counter()
-        for _ in range(25 * env.cfg.sim.decimation):
-            mujoco.mj_step(m, d)
+        mujoco.mj_step(m, d)
         elapsed += time.perf_counter() - t0
-    return num_envs * 25 * len(snapshots) / elapsed
+    return num_envs * len(recorder.states) / env.cfg.sim.decimation / elapsed
 
 
 def child(mode: str, num_envs: int, steps: int) -> None:

@@ -229,8 +229,10 @@ def run_rsl(t: int, n: int, repeats: int, actor_hidden, critic_hidden) -> dict:
     obs = _random_obs(n, gen)
     groups = {"actor": list(_obs_dims()), "critic": list(_obs_dims())}
     dist = {"class_name": "GaussianDistribution", "init_std": RunConfig().policy.init_std}
-    actor = MLPModel(obs, groups, "actor", NUM_ACTIONS, actor_hidden, "elu", True, dist)
-    critic = MLPModel(obs, groups, "critic", 1, critic_hidden, "elu", True)
+    actor = MLPModel(obs, groups, "actor", NUM_ACTIONS, hidden_dims=actor_hidden,
+                     activation="elu", obs_normalization=True, distribution_cfg=dist)
+    critic = MLPModel(obs, groups, "critic", 1, hidden_dims=critic_hidden, activation="elu",
+                      obs_normalization=True)  # fmt: skip
     storage = RolloutStorage("rl", n, t, obs, [NUM_ACTIONS], "cpu")
     ppo = PPO(
         actor, critic, storage, num_learning_epochs=alg.num_epochs,

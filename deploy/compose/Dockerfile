@@ -1,9 +1,14 @@
-# Image for the project's services (CPU build of torch).
+# Image for the project's services: the locked CPU environment (requirements/cpu.lock,
+# torch's CPU build), then the project. Dependencies go in before the sources, so that a
+# code edit does not reinstall them.
 FROM python:3.11-slim
+ENV PIP_NO_CACHE_DIR=1 MUJOCO_GL=disable
 WORKDIR /app
-COPY pyproject.toml constraints-cpu.txt README.md ./
+COPY scripts/install-lock ./scripts/
+COPY requirements/cpu.lock ./requirements/
+RUN scripts/install-lock python requirements/cpu.lock
+COPY pyproject.toml README.md ./
 COPY common ./common
 COPY services ./services
 COPY configs ./configs
-RUN pip install --no-cache-dir --extra-index-url https://download.pytorch.org/whl/cpu -c constraints-cpu.txt .
-ENV MUJOCO_GL=disable
+RUN pip install --no-deps --no-build-isolation .
