@@ -45,19 +45,36 @@ def test_collect_builds_a_valid_batch_with_the_student_columns(tmp_path: Path) -
                                          "climb_down"}  # fmt: skip
 
 
-def test_short_training_run_on_flat_raises_the_reward(tmp_path: Path) -> None:
-    # a fixed learning rate: over the first few thousand samples the KL-adaptive rate of
-    # these tiny networks sits near its floor and the trend would take far longer to show
+def flat_rewards(seed: int, run_dir: Path, learn: bool, iterations: int = 30) -> np.ndarray:
+    """Mean reward per step on flat ground for each of ``iterations`` rollouts: with the
+    CTS-MoE update after each one (``learn``), or of the initial policy, never updated."""
+    # 2 s episodes: every rollout mixes episode phases, so the control's reward holds steady
+    # instead of following one episode from the spawn; a fixed learning rate: over the first
+    # few thousand samples the KL-adaptive rate of these tiny networks sits near its floor
     cfg = tiny_run(
-        env={"num_envs": 16},
-        trainer={"tasks": ["flat"], "steps_per_env": 24, "save_interval": 100},
+        env={"num_envs": 16, "sim": {"episode_length_s": 2.0}},
+        trainer={"tasks": ["flat"], "steps_per_env": 24, "save_interval": 1000},
         algorithm={"schedule": "fixed"},
-    )
-    tr = Trainer(cfg, tmp_path, resume=False)
-    rewards = [info.reward_per_task["flat"] for info, _ in tr.train(30)]
-    # the trend, not a number: the last iterations beat the first ones clearly
-    assert np.mean(rewards[-5:]) > np.mean(rewards[:5]) + 0.0015, rewards
-    assert np.polyfit(np.arange(len(rewards)), rewards, 1)[0] > 0, rewards
+    ).model_copy(update={"seed": seed})
+    tr = Trainer(cfg, run_dir, resume=False)
+    if learn:
+        return np.array([info.reward_per_task["flat"] for info, _ in tr.train(iterations)])
+    return np.array([tr.collect()[1].reward_per_task["flat"] for _ in range(iterations)])
+
+
+def test_training_on_flat_beats_the_same_policy_left_untrained(tmp_path: Path) -> None:
+    # Learning against a no-learning control from the same seed (same initial policy, same
+    # envs), over three seeds: what the update adds, whatever the physics engine's exact
+    # trajectories. Per seed, the last 10 of 30 iterations of each run are compared.
+    gains = []
+    for seed in (0, 1, 2):
+        learned = flat_rewards(seed, tmp_path / f"learn{seed}", learn=True)
+        control = flat_rewards(seed, tmp_path / f"control{seed}", learn=False)
+        gains.append(learned[-10:].mean() - control[-10:].mean())
+    # measured gains per step: 0.0036-0.0042 under MuJoCo 4.1, 0.0033-0.0040 under 4.0; the
+    # control's 10-iteration means wander by about 0.001. With the update broken on purpose
+    # (advantages negated, or zeroed) the gains were -0.010 to -0.035.
+    assert min(gains) > 0 and np.mean(gains) > 0.0015, gains
 
 
 def test_resume_gives_the_same_next_update_as_an_uninterrupted_run(tmp_path: Path) -> None:
