@@ -37,6 +37,7 @@ class DepthCamera:
         self.block = block  # cells per side of the empty-space blocks
         self.shape = (cfg.height, cfg.width)
         self.dirs = pixel_directions(cfg)  # [P, 3] camera frame, optical-axis component 1
+        self._dirs64 = self.dirs.astype(np.float64)
         w, p = cfg.width, cfg.height * cfg.width
         self._corners = np.array([0, w - 1, p - w, p - 1], np.int64)  # corner pixels
         p = math.radians(cfg.pitch_deg)
@@ -58,17 +59,15 @@ class DepthCamera:
         """Depth images [M, H, W] float32 (m) of cameras at ``origin`` [M, 3] (m, world) with
         camera-to-world rotations ``rot`` [M, 3, 3]; a ray with no hit within far reads far."""
         origin = np.asarray(origin, np.float64).reshape(-1, 3)
-        rot = np.asarray(rot, np.float64).reshape(-1, 3, 3)
+        rot = np.ascontiguousarray(rot, np.float64).reshape(-1, 3, 3)
         o = origin.copy()  # x, y in cells from the grid corner, z in m
         o[:, 0] = (o[:, 0] - grid.origin[0]) / grid.cell
         o[:, 1] = (o[:, 1] - grid.origin[1]) / grid.cell
-        d = rot @ self.dirs.T.astype(np.float64)  # [M, 3, P] world, m per m of depth
-        d[:, :2] /= grid.cell
         depth = np.empty((origin.shape[0], self.dirs.shape[0]), F32)
         block_min, block_max = grid.blocks(self.block)
         _render_kernel(
-            grid.heights, block_min, block_max, self.block, o, d, self._corners, self.cfg.near,
-            self.cfg.far, depth,
+            grid.heights, block_min, block_max, self.block, o, rot, self._dirs64,
+            1.0 / grid.cell, self._corners, self.cfg.near, self.cfg.far, depth,
         )  # fmt: skip
         return depth.reshape(origin.shape[0], *self.shape)
 
@@ -114,6 +113,16 @@ def pixel_directions(cfg: DepthConfig) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------- ray-casting kernel
+@numba.njit(cache=True, nogil=True, inline="always")
+def _ray(r: np.ndarray, dirs: np.ndarray, p: int, inv_cell: float) -> tuple[float, float, float]:
+    """World direction of pixel ``p``'s ray: camera-frame ``dirs[p]`` turned by ``r`` [3, 3],
+    x and y in cells (``inv_cell`` cells per m) and z in m, per m of depth."""
+    x, y, z = dirs[p, 0], dirs[p, 1], dirs[p, 2]
+    du = (r[0, 0] * x + r[0, 1] * y + r[0, 2] * z) * inv_cell
+    dv = (r[1, 0] * x + r[1, 1] * y + r[1, 2] * z) * inv_cell
+    return du, dv, r[2, 0] * x + r[2, 1] * y + r[2, 2] * z
+
+
 @numba.njit(cache=True, nogil=True)
 def _render_kernel(
     heights: np.ndarray,
@@ -121,23 +130,29 @@ def _render_kernel(
     block_max: np.ndarray,
     block: int,
     o: np.ndarray,
-    d: np.ndarray,
+    rot: np.ndarray,
+    dirs: np.ndarray,
+    inv_cell: float,
     corners: np.ndarray,
     near: float,
     far: float,
     out: np.ndarray,
 ) -> None:
-    """Fill ``out`` [M, P] with the depth (m, in [near, far]) of each ray ``o[m] + s d[m, :,
-    p]``: origins [M, 3] and directions [M, 3, P] with x, y in cells and z in m.
+    """Fill ``out`` [M, P] with the depth (m, in [near, far]) of each pixel ray ``o[m] + s
+    d``, ``d`` = ``rot[m] @ dirs[p]``: origins [M, 3] with x, y in cells and z in m,
+    camera-to-world rotations [M, 3, 3], camera-frame directions [P, 3].
 
     The lowest and highest cells under a camera's frustum (the hull of its origin and its
     corner rays at far) bound where its rays can first hit: not while above the highest,
     surely once below the lowest; on flat ground that pins every hit at once."""
     for m in range(o.shape[0]):
-        zmin, zmax = _frustum_heights(block_min, block_max, block, o[m], d[m], corners, far)
+        r = rot[m]
+        zmin, zmax = _frustum_heights(
+            block_min, block_max, block, o[m], r, dirs, inv_cell, corners, far
+        )
         ou, ov, oz = o[m, 0], o[m, 1], o[m, 2]
-        for p in range(d.shape[2]):
-            du, dv, dz = d[m, 0, p], d[m, 1, p], d[m, 2, p]
+        for p in range(dirs.shape[0]):
+            du, dv, dz = _ray(r, dirs, p, inv_cell)
             s = far
             if dz < 0.0:
                 s0 = max(near, (zmax - oz) / dz)  # above every cell before this
@@ -160,15 +175,18 @@ def _frustum_heights(
     block_max: np.ndarray,
     block: int,
     o: np.ndarray,
-    d: np.ndarray,
+    r: np.ndarray,
+    dirs: np.ndarray,
+    inv_cell: float,
     corners: np.ndarray,
     far: float,
 ) -> tuple[float, float]:
     """Lowest and highest cell (m) of the blocks under one camera's frustum up to depth
-    ``far``: origin o [3] and directions d [3, P] as in ``_render_kernel``."""
+    ``far``: origin o [3], rotation r [3, 3] and directions as in ``_render_kernel``."""
     u_lo, u_hi, v_lo, v_hi = o[0], o[0], o[1], o[1]
     for c in corners:
-        u, v = o[0] + far * d[0, c], o[1] + far * d[1, c]
+        du, dv, _ = _ray(r, dirs, c, inv_cell)
+        u, v = o[0] + far * du, o[1] + far * dv
         u_lo, u_hi, v_lo, v_hi = min(u_lo, u), max(u_hi, u), min(v_lo, v), max(v_hi, v)
     bx, by = block_max.shape
     i0, i1 = _block_range(u_lo, u_hi, block, bx)
