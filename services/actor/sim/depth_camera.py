@@ -27,6 +27,7 @@ from services.actor.sim.height_grid import HeightGrid
 
 F32 = np.float32
 BLOCK = 8  # cells per side of the empty-space blocks (16 cm at 2 cm cells)
+BAND_ROWS = 6  # image rows per band: each band's frustum bounds its own rays' hits
 
 
 class DepthCamera:
@@ -38,8 +39,7 @@ class DepthCamera:
         self.shape = (cfg.height, cfg.width)
         self.dirs = pixel_directions(cfg)  # [P, 3] camera frame, optical-axis component 1
         self._dirs64 = self.dirs.astype(np.float64)
-        w, p = cfg.width, cfg.height * cfg.width
-        self._corners = np.array([0, w - 1, p - w, p - 1], np.int64)  # corner pixels
+        self._bands = band_corners(cfg.height, cfg.width, BAND_ROWS)  # [K, 4] pixels
         p = math.radians(cfg.pitch_deg)
         c, s = math.cos(p), math.sin(p)
         self._base_to_cam = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], F32)
@@ -67,7 +67,7 @@ class DepthCamera:
         block_min, block_max = grid.blocks(self.block)
         _render_kernel(
             grid.heights, block_min, block_max, self.block, o, rot, self._dirs64,
-            1.0 / grid.cell, self._corners, self.cfg.near, self.cfg.far, depth,
+            1.0 / grid.cell, self._bands, self.cfg.near, self.cfg.far, depth,
         )  # fmt: skip
         return depth.reshape(origin.shape[0], *self.shape)
 
@@ -112,6 +112,17 @@ def pixel_directions(cfg: DepthConfig) -> np.ndarray:
     return dirs.reshape(-1, 3).astype(F32)
 
 
+def band_corners(height: int, width: int, rows: int) -> np.ndarray:
+    """Corner pixels [K, 4] (first, last of the top row; first, last of the bottom row) of
+    the K bands of ``rows`` image rows (the last band may be shorter), row-major pixels."""
+    tops = np.arange(0, height, rows)
+    bottoms = np.minimum(tops + rows, height) - 1
+    return np.stack(
+        [tops * width, tops * width + width - 1, bottoms * width, bottoms * width + width - 1],
+        axis=1,
+    ).astype(np.int64)
+
+
 # ---------------------------------------------------------------------- ray-casting kernel
 @numba.njit(cache=True, nogil=True, inline="always")
 def _ray(r: np.ndarray, dirs: np.ndarray, p: int, inv_cell: float) -> tuple[float, float, float]:
@@ -133,40 +144,71 @@ def _render_kernel(
     rot: np.ndarray,
     dirs: np.ndarray,
     inv_cell: float,
-    corners: np.ndarray,
+    bands: np.ndarray,
     near: float,
     far: float,
     out: np.ndarray,
 ) -> None:
     """Fill ``out`` [M, P] with the depth (m, in [near, far]) of each pixel ray ``o[m] + s
     d``, ``d`` = ``rot[m] @ dirs[p]``: origins [M, 3] with x, y in cells and z in m,
-    camera-to-world rotations [M, 3, 3], camera-frame directions [P, 3].
+    camera-to-world rotations [M, 3, 3], camera-frame directions [P, 3], and the corner
+    pixels [K, 4] of the image's bands of rows (``band_corners``).
 
-    The lowest and highest cells under a camera's frustum (the hull of its origin and its
-    corner rays at far) bound where its rays can first hit: not while above the highest,
-    surely once below the lowest; on flat ground that pins every hit at once."""
+    The lowest and highest cells under a band's frustum (the hull of the camera origin and
+    the band's corner rays at far, which holds every ray of the band) bound where its rays
+    can first hit: not while above the highest, surely once below the lowest; on flat
+    ground that pins every hit at once. Low bands see less ground, so their bounds are
+    tighter."""
     for m in range(o.shape[0]):
         r = rot[m]
-        zmin, zmax = _frustum_heights(
-            block_min, block_max, block, o[m], r, dirs, inv_cell, corners, far
-        )
         ou, ov, oz = o[m, 0], o[m, 1], o[m, 2]
-        for p in range(dirs.shape[0]):
-            du, dv, dz = _ray(r, dirs, p, inv_cell)
-            s = far
-            if dz < 0.0:
-                s0 = max(near, (zmax - oz) / dz)  # above every cell before this
-                s_sure = (zmin - oz) / dz  # at or below every cell from here on
-                if s_sure <= s0:  # pinned, as on level ground
-                    s = s0
-                elif s0 < far:
-                    s1 = min(far, s_sure)
-                    hit = _first_hit(heights, block_max, block, ou, ov, oz, du, dv, dz, s0, s1)
-                    s = min(hit, s_sure)
-            elif oz + dz * near < zmax:  # level or rising, but not yet above every cell
-                s1 = far if dz == 0.0 else min(far, (zmax - oz) / dz)
-                s = _first_hit(heights, block_max, block, ou, ov, oz, du, dv, dz, near, s1)
-            out[m, p] = max(near, min(s, far))
+        for b in range(bands.shape[0]):
+            zmin, zmax = _frustum_heights(
+                block_min, block_max, block, o[m], r, dirs, inv_cell, bands[b], far
+            )
+            _render_band(
+                heights, block_max, block, ou, ov, oz, r, dirs, inv_cell, bands[b, 0],
+                bands[b, 3] + 1, zmin, zmax, near, far, out[m],
+            )  # fmt: skip
+
+
+@numba.njit(cache=True, nogil=True)
+def _render_band(
+    heights: np.ndarray,
+    block_max: np.ndarray,
+    block: int,
+    ou: float,
+    ov: float,
+    oz: float,
+    r: np.ndarray,
+    dirs: np.ndarray,
+    inv_cell: float,
+    p0: int,
+    p1: int,
+    zmin: float,
+    zmax: float,
+    near: float,
+    far: float,
+    out: np.ndarray,
+) -> None:
+    """Depths ``out[p0:p1]`` (m) of one camera's pixels p0..p1-1, whose frustum lies over
+    cells between ``zmin`` and ``zmax`` (m); arguments as in ``_render_kernel``."""
+    for p in range(p0, p1):
+        du, dv, dz = _ray(r, dirs, p, inv_cell)
+        s = far
+        if dz < 0.0:
+            s0 = max(near, (zmax - oz) / dz)  # above every cell before this
+            s_sure = (zmin - oz) / dz  # at or below every cell from here on
+            if s_sure <= s0:  # pinned, as on level ground
+                s = s0
+            elif s0 < far:
+                s1 = min(far, s_sure)
+                hit = _first_hit(heights, block_max, block, ou, ov, oz, du, dv, dz, s0, s1)
+                s = min(hit, s_sure)
+        elif oz + dz * near < zmax:  # level or rising, but not yet above every cell
+            s1 = far if dz == 0.0 else min(far, (zmax - oz) / dz)
+            s = _first_hit(heights, block_max, block, ou, ov, oz, du, dv, dz, near, s1)
+        out[p] = max(near, min(s, far))
 
 
 @numba.njit(cache=True, nogil=True)
