@@ -1,9 +1,9 @@
 """Learner update throughput against rsl-rl-lib's own PPO update, on this CPU, in one run.
 
-    python benchmarks/bench_learner.py [--envs 256] [--steps 24] [--threads 2] [--repeats 3]
+    python benchmarks/bench_learner.py [--envs 256] [--steps 24] [--threads 2] [--repeats 5]
 
-Two measurements, each in its own process pinned to the first ``--threads`` cores with
-``--threads`` torch (and OpenMP/MKL) threads, on the same T x N samples:
+Two sides, in one process pinned to the first ``--threads`` cores with ``--threads`` torch
+(and OpenMP/MKL) threads, on the same T x N samples:
   (a) rsl-rl: ``rsl_rl.algorithms.PPO.update()`` (5 epochs x 4 mini-batches, the paper's PPO
       hyperparameters) on an MLPModel actor (Gaussian) and MLPModel critic whose hidden sizes
       are chosen so that each matches its CTS-MoE counterpart's parameter count (actor vs
@@ -16,8 +16,10 @@ Two measurements, each in its own process pinned to the first ``--threads`` core
       update. The batch is random but valid, with 15 % student envs; its actions, log-probs,
       distribution parameters and student latents come from the current policy, so the
       importance ratios stay near 1 as in training. Only ``update()`` is timed.
-Each side runs one warm-up update, then ``--repeats`` timed updates (a fresh rollout before
-each, untimed); the median is reported as samples/s (T x N samples per update). Our split
+Each side runs one warm-up update, then the sides take turns, ``--repeats`` timed updates
+each (a fresh rollout before each, untimed; the order alternates by round), so that both
+see the same machine conditions; the median is reported as samples/s (T x N samples per
+update), and the ratio of each round. Our split
 into PPO epochs, distillation and the rest comes from wrapping the instance's bound
 ``_ppo_epochs`` / ``_distill`` methods (the library code is not changed). "min cores" is the
 lowest CPU-seconds / wall-seconds of a timed update: below ``--threads`` the process did not
@@ -28,11 +30,8 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import os
 import resource
-import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -120,51 +119,47 @@ def _make_batch(algo, cfg, t: int, n: int, gen):
     )  # fmt: skip
 
 
-def run_ours(t: int, n: int, repeats: int) -> dict:
-    import torch
+class OurSide:
+    """``CTSPPO.update`` at the paper's sizes on fresh random batches (made untimed)."""
 
-    from common.config import RunConfig
-    from services.learner.cts_ppo import CTSPPO
+    label = "(b) CTSPPO.update (ours)"
 
-    torch.manual_seed(0)
-    gen = torch.Generator().manual_seed(0)
-    cfg = RunConfig()
-    algo = CTSPPO(cfg, "cpu")
-    split = {"ppo": 0.0, "distill": 0.0}
+    def __init__(self, t: int, n: int) -> None:
+        import torch
 
-    def timed(name, fn):
+        from common.config import RunConfig
+        from services.learner.cts_ppo import CTSPPO
+
+        torch.manual_seed(0)
+        self.t, self.n = t, n
+        self.gen = torch.Generator().manual_seed(0)
+        self.cfg = RunConfig()
+        self.algo = CTSPPO(self.cfg, "cpu")
+        self.split = {"ppo": 0.0, "distill": 0.0}
+        self.algo._ppo_epochs = self._timed("ppo", self.algo._ppo_epochs)
+        self.algo._distill = self._timed("distill", self.algo._distill)
+        self.params = _params(self.algo.policy) + _params(self.algo.critic)
+        self.student_envs = round(STUDENT_FRACTION * n)
+
+    def _timed(self, name: str, fn):
         def wrapper(*args):
             t0 = time.perf_counter()
             out = fn(*args)
-            split[name] += time.perf_counter() - t0
+            self.split[name] += time.perf_counter() - t0
             return out
 
         return wrapper
 
-    algo._ppo_epochs = timed("ppo", algo._ppo_epochs)
-    algo._distill = timed("distill", algo._distill)
-    times, cpu_share, ppo_s, distill_s, skipped = [], [], [], [], 0
-    for i in range(repeats + 1):
-        batch = _make_batch(algo, cfg, t, n, gen)
-        batch.validate(cfg)
-        split["ppo"] = split["distill"] = 0.0
+    def update(self) -> dict:
+        """One timed update: seconds, CPU share, our split, skipped optimiser steps."""
+        batch = _make_batch(self.algo, self.cfg, self.t, self.n, self.gen)
+        batch.validate(self.cfg)
+        self.split["ppo"] = self.split["distill"] = 0.0
         t0, c0 = time.perf_counter(), time.process_time()
-        stats = algo.update(batch)
+        stats = self.algo.update(batch)
         dt, cpu = time.perf_counter() - t0, time.process_time() - c0
-        if i == 0:
-            continue  # warm-up
-        times.append(dt)
-        cpu_share.append(cpu / dt)
-        ppo_s.append(split["ppo"])
-        distill_s.append(split["distill"])
-        skipped += stats.skipped_steps
-    k = times.index(statistics.median(times)) if len(times) % 2 else None
-    pick = (lambda xs: xs[k]) if k is not None else statistics.median
-    return {
-        "times": times, "median": statistics.median(times), "cpu": cpu_share, "ppo_s": pick(ppo_s),
-        "distill_s": pick(distill_s), "skipped": skipped, "params": _params(algo.policy)
-        + _params(algo.critic), "student_envs": int(batch.student_ids.numel()),
-    }  # fmt: skip
+        return {"s": dt, "cpu": cpu / dt, "ppo_s": self.split["ppo"],
+                "distill_s": self.split["distill"], "skipped": stats.skipped_steps}  # fmt: skip
 
 
 # ---------------------------------------------------------------------- rsl-rl PPO
@@ -214,69 +209,84 @@ def _random_obs(n: int, gen):
     return TensorDict(obs, batch_size=[n])
 
 
-def run_rsl(t: int, n: int, repeats: int, actor_hidden, critic_hidden) -> dict:
-    import torch
-    from rsl_rl.algorithms import PPO
-    from rsl_rl.models import MLPModel
-    from rsl_rl.storage import RolloutStorage
+class RslSide:
+    """rsl-rl's ``PPO.update`` on an MLP actor and critic of our parameter counts, its
+    storage filled through act / process_env_step / compute_returns (untimed)."""
 
-    from common.config import RunConfig
-    from common.obs_spec import NUM_ACTIONS
+    label = "(a) rsl-rl PPO.update, MLP"
 
-    torch.manual_seed(0)
-    gen = torch.Generator().manual_seed(0)
-    alg = RunConfig().algorithm
-    obs = _random_obs(n, gen)
-    groups = {"actor": list(_obs_dims()), "critic": list(_obs_dims())}
-    dist = {"class_name": "GaussianDistribution", "init_std": RunConfig().policy.init_std}
-    actor = MLPModel(obs, groups, "actor", NUM_ACTIONS, hidden_dims=actor_hidden,
-                     activation="elu", obs_normalization=True, distribution_cfg=dist)
-    critic = MLPModel(obs, groups, "critic", 1, hidden_dims=critic_hidden, activation="elu",
-                      obs_normalization=True)  # fmt: skip
-    storage = RolloutStorage("rl", n, t, obs, [NUM_ACTIONS], "cpu")
-    ppo = PPO(
-        actor, critic, storage, num_learning_epochs=alg.num_epochs,
-        num_mini_batches=alg.num_mini_batches, clip_param=alg.clip, gamma=alg.gamma,
-        lam=alg.lam, value_loss_coef=alg.value_coef, entropy_coef=alg.entropy_coef,
-        learning_rate=alg.learning_rate, max_grad_norm=alg.max_grad_norm,
-        schedule=alg.schedule, desired_kl=alg.desired_kl, device="cpu",
-    )  # fmt: skip
-    ppo.train_mode()
-    times, cpu_share = [], []
-    for i in range(repeats + 1):
+    def __init__(self, t: int, n: int) -> None:
+        import torch
+        from rsl_rl.algorithms import PPO
+        from rsl_rl.models import MLPModel
+        from rsl_rl.storage import RolloutStorage
+
+        from common.config import RunConfig
+        from common.obs_spec import NUM_ACTIONS
+
+        torch.manual_seed(0)
+        self.t, self.n = t, n
+        self.gen = torch.Generator().manual_seed(0)
+        self.actor_hidden, self.critic_hidden = _rsl_sizes(_our_counts())
+        alg = RunConfig().algorithm
+        self.obs = _random_obs(n, self.gen)
+        groups = {"actor": list(_obs_dims()), "critic": list(_obs_dims())}
+        dist = {"class_name": "GaussianDistribution", "init_std": RunConfig().policy.init_std}
+        actor = MLPModel(self.obs, groups, "actor", NUM_ACTIONS, hidden_dims=self.actor_hidden,
+                         activation="elu", obs_normalization=True, distribution_cfg=dist)
+        critic = MLPModel(self.obs, groups, "critic", 1, hidden_dims=self.critic_hidden,
+                          activation="elu", obs_normalization=True)
+        storage = RolloutStorage("rl", n, t, self.obs, [NUM_ACTIONS], "cpu")
+        self.ppo = PPO(
+            actor, critic, storage, num_learning_epochs=alg.num_epochs,
+            num_mini_batches=alg.num_mini_batches, clip_param=alg.clip, gamma=alg.gamma,
+            lam=alg.lam, value_loss_coef=alg.value_coef, entropy_coef=alg.entropy_coef,
+            learning_rate=alg.learning_rate, max_grad_norm=alg.max_grad_norm,
+            schedule=alg.schedule, desired_kl=alg.desired_kl, device="cpu",
+        )  # fmt: skip
+        self.ppo.train_mode()
+        self.actor_params, self.critic_params = _params(actor), _params(critic)
+        self.params = self.actor_params + self.critic_params
+
+    def update(self) -> dict:
+        """One timed update: seconds and CPU share."""
+        import torch
+
+        n, gen = self.n, self.gen
         with torch.inference_mode():
-            o = obs
-            for _ in range(t):
-                ppo.act(o)
+            o = self.obs
+            for _ in range(self.t):
+                self.ppo.act(o)
                 o = _random_obs(n, gen)
                 dones = (torch.rand(n, generator=gen) < DONE_PROB).long()
                 time_outs = (dones.bool() & (torch.rand(n, generator=gen) < TIMEOUT_SHARE)).float()
                 rewards = 0.1 * torch.randn(n, generator=gen)
-                ppo.process_env_step(o, rewards, dones, {"time_outs": time_outs})
-            ppo.compute_returns(o)
-            obs = o
+                self.ppo.process_env_step(o, rewards, dones, {"time_outs": time_outs})
+            self.ppo.compute_returns(o)
+            self.obs = o
         t0, c0 = time.perf_counter(), time.process_time()
-        ppo.update()
+        self.ppo.update()
         dt, cpu = time.perf_counter() - t0, time.process_time() - c0
-        if i:
-            times.append(dt)
-            cpu_share.append(cpu / dt)
-    return {"times": times, "median": statistics.median(times), "cpu": cpu_share,
-            "params": _params(actor) + _params(critic), "actor_params": _params(actor),
-            "critic_params": _params(critic)}  # fmt: skip
+        return {"s": dt, "cpu": cpu / dt}
 
 
 # ---------------------------------------------------------------------- driver
-def child(args: argparse.Namespace) -> None:
-    _pin(args.threads)
-    if args.mode == "ours":
-        res = run_ours(args.steps, args.envs, args.repeats)
-    else:
-        actor_hidden, critic_hidden = _rsl_sizes(_our_counts())
-        res = run_rsl(args.steps, args.envs, args.repeats, actor_hidden, critic_hidden)
-        res["actor_hidden"], res["critic_hidden"] = actor_hidden, critic_hidden
-    res["peak_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(json.dumps(res))
+def measure(t: int, n: int, threads: int, repeats: int) -> dict:
+    """Both sides in this process, one warm-up update each, then ``repeats`` rounds of one
+    timed update per side, the order alternating by round."""
+    _pin(threads)
+    sides = [RslSide(t, n), OurSide(t, n)]
+    runs: dict[str, list[dict]] = {side.label: [] for side in sides}
+    for side in sides:
+        side.update()  # warm-up
+    for r in range(repeats):
+        for side in sides if r % 2 == 0 else sides[::-1]:
+            runs[side.label].append(side.update())
+    return {"sides": sides, "runs": runs}
+
+
+def _median_run(runs: list[dict]) -> dict:
+    return sorted(runs, key=lambda r: r["s"])[len(runs) // 2]
 
 
 def main() -> None:
@@ -284,58 +294,53 @@ def main() -> None:
     parser.add_argument("--envs", type=int, default=256, help="N, envs per rollout")
     parser.add_argument("--steps", type=int, default=24, help="T, policy steps per rollout")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (and cores)")
-    parser.add_argument("--repeats", type=int, default=3, help="timed updates per side")
-    parser.add_argument("--mode", choices=["ours", "rsl"], help=argparse.SUPPRESS)
+    parser.add_argument("--repeats", type=int, default=5, help="timed updates per side")
     args = parser.parse_args()
-    if args.mode:
-        child(args)
-        return
     th = str(args.threads)
-    env = dict(os.environ, OMP_NUM_THREADS=th, MKL_NUM_THREADS=th, OPENBLAS_NUM_THREADS=th)
+    if os.environ.get("OMP_NUM_THREADS") != th:  # OpenMP reads it at start: run again
+        env = dict(os.environ, OMP_NUM_THREADS=th, MKL_NUM_THREADS=th, OPENBLAS_NUM_THREADS=th)
+        os.execve(sys.executable, [sys.executable, *sys.argv], env)
     load = os.getloadavg()[0]  # other work on these cores makes the timings noisy
-    res = {}
-    for mode in ("rsl", "ours"):
-        proc = subprocess.run(
-            [sys.executable, __file__, "--mode", mode, "--envs", str(args.envs),
-             "--steps", str(args.steps), "--threads", th, "--repeats", str(args.repeats)],
-            env=env, capture_output=True, text=True,
-        )  # fmt: skip
-        if proc.returncode:
-            sys.exit(f"{mode} run failed (exit {proc.returncode}):\n{proc.stderr}")
-        res[mode] = json.loads(proc.stdout.strip().splitlines()[-1])
-    ours, rsl = res["ours"], res["rsl"]
-    counts = _our_counts()
+    res = measure(args.steps, args.envs, args.threads, args.repeats)
+    rsl, ours = res["sides"]
+    r_rsl, r_ours = (res["runs"][side.label] for side in (rsl, ours))
     samples = args.envs * args.steps
+    counts = _our_counts()
     print(
         f"{args.envs} envs x {args.steps} steps = {samples:,} samples per update "
-        f"({ours['student_envs']} student envs), {args.threads} torch threads, "
-        f"warm-up 1 + median of {args.repeats} updates; load average before: {load:.2f}"
+        f"({ours.student_envs} student envs), {args.threads} torch threads, one process, "
+        f"warm-up 1 + {args.repeats} alternating updates per side; load average before: "
+        f"{load:.2f}"
     )
     print(
-        f"parameters: CTS-MoE {ours['params']:,} (policy {counts['policy']:,} + critic "
-        f"{counts['critic']:,}); rsl-rl {rsl['params']:,} (actor {rsl['actor_params']:,} "
-        f"hidden {list(rsl['actor_hidden'])} + critic {rsl['critic_params']:,} hidden "
-        f"{list(rsl['critic_hidden'])}), {rsl['params'] / ours['params'] - 1:+.1%}"
+        f"parameters: CTS-MoE {ours.params:,} (policy {counts['policy']:,} + critic "
+        f"{counts['critic']:,}); rsl-rl {rsl.params:,} (actor {rsl.actor_params:,} "
+        f"hidden {list(rsl.actor_hidden)} + critic {rsl.critic_params:,} hidden "
+        f"{list(rsl.critic_hidden)}), {rsl.params / ours.params - 1:+.1%}"
     )
-    print(f"{'run':<30}{'s/update':>9}{'samples/s':>11}{'peak RSS MB':>13}"
-          f"{'min cores':>11}   runs (s)")  # fmt: skip
-    for label, r in (("(a) rsl-rl PPO.update, MLP", rsl), ("(b) CTSPPO.update (ours)", ours)):
-        runs = " ".join(f"{x:.2f}" for x in r["times"])
-        print(f"{label:<30}{r['median']:>9.2f}{samples / r['median']:>11,.0f}"
-              f"{r['peak_mb']:>13.0f}{min(r['cpu']):>11.2f}   {runs}")  # fmt: skip
-    if min(min(r["cpu"]) for r in (rsl, ours)) < 0.9 * args.threads:
+    print(f"{'run':<30}{'s/update':>9}{'samples/s':>11}{'min cores':>11}   runs (s)")
+    for side, runs in ((rsl, r_rsl), (ours, r_ours)):
+        med = _median_run(runs)["s"]
+        times = " ".join(f"{r['s']:.2f}" for r in runs)
+        print(f"{side.label:<30}{med:>9.2f}{samples / med:>11,.0f}"
+              f"{min(r['cpu'] for r in runs):>11.2f}   {times}")  # fmt: skip
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"peak RSS of the process (both sides): {peak_mb:,.0f} MB")
+    if min(r["cpu"] for r in r_rsl + r_ours) < 0.9 * args.threads:
         print(f"  warning: an update got less than 90 % of {args.threads} cores (CPU s / wall s);"
               " other work on the machine, the timings are not clean")  # fmt: skip
-    ratio = rsl["median"] / ours["median"]
+    ratios = [a["s"] / b["s"] for a, b in zip(r_rsl, r_ours, strict=True)]
+    ratio = _median_run(r_rsl)["s"] / _median_run(r_ours)["s"]
     verdict = "met" if ratio >= 1.0 else "not met"
-    print(f"ours / rsl-rl samples/s: {ratio:.2f} (goal >= 1.0: {verdict})")
-    rest = ours["median"] - ours["ppo_s"] - ours["distill_s"]
-    m = ours["median"]
+    print(f"ours / rsl-rl samples/s: {ratio:.2f} (goal >= 1.0: {verdict}); per round: "
+          + " ".join(f"{x:.2f}" for x in ratios))
+    m = _median_run(r_ours)
+    rest = m["s"] - m["ppo_s"] - m["distill_s"]
     print(
-        f"our split: PPO epochs {ours['ppo_s']:.2f} s ({ours['ppo_s'] / m:.0%}), "
-        f"distillation {ours['distill_s']:.2f} s ({ours['distill_s'] / m:.0%}), "
-        f"rest (validate, GAE/POPArt, normalisers) {rest:.2f} s ({rest / m:.0%}); "
-        f"skipped optimiser steps: {ours['skipped']}"
+        f"our split (median update): PPO epochs {m['ppo_s']:.2f} s ({m['ppo_s'] / m['s']:.0%}), "
+        f"distillation {m['distill_s']:.2f} s ({m['distill_s'] / m['s']:.0%}), rest (validate, "
+        f"GAE/POPArt, normalisers) {rest:.2f} s ({rest / m['s']:.0%}); skipped optimiser "
+        f"steps: {sum(r['skipped'] for r in r_ours)}"
     )
 
 
