@@ -16,7 +16,8 @@ Cluster rates are env-steps/s delivered into the learner's updates over ``--iter
 iterations after two warm-up iterations, read from the services' Prometheus endpoints.
 Also from the actor's endpoint: the share of its wall time spent encoding and publishing
 rollouts, message bytes per env-step, and the time from the learner publishing weights to
-the actor's first step with them (the last swap, sampled once per second).
+the actor's first step with them (the last swap, sampled once per second), and from the
+learner's: its update seconds, beside the in-process trainer's time outside collection.
 """
 
 from __future__ import annotations
@@ -59,16 +60,19 @@ def scrape(port: int, name: str) -> float:
     )
 
 
-def run_in_process(cfg, iterations: int) -> float:
+def run_in_process(cfg, iterations: int) -> tuple[float, float]:
+    """Env-steps/s, and the mean seconds per iteration outside collection (the update)."""
     from services.learner.trainer import Trainer
 
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):
         tr = Trainer(cfg, Path(tmp), resume=False)
         tr.train(2)  # warm-up
         t0 = time.perf_counter()
-        tr.train(iterations)
+        history = tr.train(iterations)
         wall = time.perf_counter() - t0
-    return iterations * cfg.env.num_envs * cfg.trainer.steps_per_env / wall
+    collect = sum(info.seconds for info, _ in history)
+    rate = iterations * cfg.env.num_envs * cfg.trainer.steps_per_env / wall
+    return rate, (wall - collect) / iterations
 
 
 def run_cluster(config: Path, iterations: int, threads: tuple[int, int]) -> dict:
@@ -131,9 +135,10 @@ def run_cluster(config: Path, iterations: int, threads: tuple[int, int]) -> dict
             )
             t0 = time.perf_counter()
             start = {n: scrape(lp if n.startswith("learner") else ap, n) for n in names}
-            delays = []
+            delays, updates = [], []
             while scrape(lp, "learner_iteration") < 2 + iterations:
                 delays.append(scrape(ap, "actor_weights_delay_seconds"))
+                updates.append(scrape(lp, "learner_update_seconds"))
                 time.sleep(1.0)
             wait_iteration(2 + iterations)
             wall = time.perf_counter() - t0
@@ -152,6 +157,7 @@ def run_cluster(config: Path, iterations: int, threads: tuple[int, int]) -> dict
         "publish_share": d["actor_publish_seconds_total"] / wall,
         "bytes_per_step": d["actor_rollout_bytes_total"] / max(d["actor_env_steps_total"], 1),
         "weights_delay": [x for x in delays if x == x],
+        "update_s": statistics.median(x for x in updates if x == x),
     }
 
 
@@ -165,7 +171,7 @@ def main() -> None:
 
     cfg = load_config(args.config)
     chunk = cfg.env.num_envs * cfg.trainer.steps_per_env
-    in_process = run_in_process(cfg, args.iterations)
+    in_process, in_process_update = run_in_process(cfg, args.iterations)
     cores = os.cpu_count() or 1
     runs = {}
     for name, lag in (("hand-off", 0), ("overlapped", 4)):
@@ -188,6 +194,11 @@ def main() -> None:
     for letter, (name, r) in zip("bc", runs.items(), strict=True):
         label = f"({letter}) cluster {name}"
         print(f"{label:<52}{r['rate']:>12,.0f}{r['rate'] / in_process:>15.2f}")
+    print(
+        f"update seconds: in-process {in_process_update:.2f} (iteration time outside collection); "
+        + "; ".join(f"{n.split(',')[0]} {r['update_s']:.2f}" for n, r in runs.items())
+        + " (learner_update_seconds, median of 1 s samples)"
+    )
     for name, r in runs.items():
         delays = r["weights_delay"]
         delay = (
