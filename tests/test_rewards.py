@@ -371,3 +371,14 @@ def test_all_zero_terms_skipped(monkeypatch: pytest.MonkeyPatch) -> None:
     assert not {"joint_acc", "power", "hip_pos"} & set(mgr.term_names)
     _, parts = mgr.compute(make_state(3), np.array([0, 1, 2]))
     assert "power" not in parts
+
+
+def test_tracking_fraction_reads_the_velocity_term_or_the_waypoint_term_by_task() -> None:
+    mgr = RewardManager(CFG, DT)
+    flat, gap = TRAIN_TASKS.index("flat"), TRAIN_TASKS.index("gap")
+    w_vel = PAPER_REWARD_WEIGHTS["lin_vel_xy"][flat] * DT
+    w_wp = PAPER_REWARD_WEIGHTS["waypoint"][gap] * DT
+    half = {"lin_vel_xy": 0.5 * w_vel * 100, "waypoint": 0.25 * w_wp * 100}
+    assert mgr.tracking_fraction(flat, half, 100) == pytest.approx(0.5)
+    assert mgr.tracking_fraction(gap, half, 100) == pytest.approx(0.25)
+    assert math.isnan(mgr.tracking_fraction(flat, half, 0))

@@ -109,6 +109,13 @@ class ActorMetrics:
             ["run", "actor", "terrain", "outcome"],
             registry=r,
         )
+        self.tracking = Gauge(
+            "actor_tracking_reward_fraction",
+            "Tracking return over its maximum (velocity, or waypoint on point-tracking "
+            "tasks), over the episodes that ended in the last chunk",
+            ["run", "actor", "terrain"],
+            registry=r,
+        )
         self.dropped = DropCounter(r, "actor", run)
         self.labels = (run, actor)
 
@@ -337,10 +344,14 @@ class ActorService:
     def _report(self, outcomes: list[EpisodeOutcome]) -> None:
         run, actor = self.metrics.labels
         records = []
+        tracking: dict[str, list[float]] = {}
         for o in outcomes:
             name = TRAIN_TASKS[o.task] if o.task < len(TRAIN_TASKS) else str(o.task)
             kind = "success" if o.success else "failure" if o.failure else "neither"
             self.metrics.episodes.labels(run, actor, name, kind).inc()
+            frac = self.env.rewards.tracking_fraction(o.task, o.returns, o.length)
+            if frac == frac:
+                tracking.setdefault(name, []).append(frac)
             slot = int(self.slot[o.slot])
             self.slot[o.slot] = self.pending_slot[o.slot]  # its next episode has started
             if slot >= 0 and o.task < len(TRAIN_TASKS) and o.level < NUM_LEVELS:
@@ -355,6 +366,8 @@ class ActorService:
                         length=o.length,
                     )
                 )
+        for name, fracs in tracking.items():
+            self.metrics.tracking.labels(run, actor, name).set(float(np.mean(fracs)))
         if not records:
             return
         with self._lock:

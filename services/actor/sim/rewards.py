@@ -237,6 +237,20 @@ class RewardManager:
         """Names of the computed terms, in table order (columns of ``weights``)."""
         return self._names
 
+    def tracking_fraction(self, task: int, returns: dict[str, float], length: int) -> float:
+        """An episode's tracking return as a fraction of its maximum (weight x ``length``
+        steps): the ``lin_vel_xy`` term, or ``waypoint`` where the task weighs it more (the
+        point-tracking tasks); 1 = perfect tracking, NaN when the task weighs neither or the
+        episode has no steps. ``returns`` are the episode's weighted returns per term."""
+        row = self._W_terrain[task]
+        best, weight = None, 0.0
+        for name in ("lin_vel_xy", "waypoint"):
+            if name in self._names and row[self._names.index(name)] > weight:
+                best, weight = name, float(row[self._names.index(name)])
+        if best is None or length <= 0:
+            return float("nan")
+        return returns.get(best, 0.0) / (weight * length)
+
     @property
     def weights(self) -> np.ndarray:
         """Copy of the weight matrix ``[len(TRAIN_TASKS), len(term_names)]`` float32."""

@@ -1,0 +1,225 @@
+"""Learning on this machine: the README's main job for a wall-clock budget, then evaluation.
+
+    python benchmarks/bench_learning.py [--minutes 60] [--config configs/compact_cpu.yaml]
+        [--actors 2] [--out runs/bench-learning] [--interval 30] [--eval-episodes 3]
+
+Runs the local cluster (``python -m services.cluster``: router, learner, curriculum service
+and ``--actors`` actors) on a fresh run folder, with the config's iteration budget lifted so
+that only ``--minutes`` ends it. Every ``--interval`` seconds it reads the services'
+Prometheus endpoints and records, per terrain:
+- the mean curriculum level (curriculum service);
+- the success rate over the last ``--window`` minutes of episodes (curriculum service's
+  episode counts by outcome), and the failure rate;
+- the mean episode length (learner);
+- the tracking reward as a fraction of its maximum (actors: velocity tracking, or the
+  waypoint term on the point-tracking tasks).
+It writes ``learning.csv`` (one row per sample and terrain) and ``learning.png`` (each
+figure against env-steps and against wall time), stops the cluster with Ctrl-C's path (the
+learner writes a checkpoint), and runs the evaluation command on that checkpoint through
+the student path: flat and ascend, levels 0-2, v_x 0.5 / 0.75 / 1.0 m/s, ``--eval-episodes``
+each, printing eta and success per terrain and level bucket (``eval/`` holds its tables).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+FIELDS = ["wall_s", "env_steps", "iteration", "terrain", "level_mean", "episodes",
+          "success_rate", "failure_rate", "episode_length", "tracking_fraction"]  # fmt: skip
+
+
+def scrape(port: int) -> list[tuple[str, dict[str, str], float]]:
+    """(name, labels, value) of every sample on a local endpoint; [] when unreachable."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as r:
+            text = r.read().decode()
+    except OSError:
+        return []
+    return [(s.name, s.labels, s.value) for f in text_string_to_metric_families(text)
+            for s in f.samples]  # fmt: skip
+
+
+def by_terrain(samples, name: str, **match: str) -> dict[str, list[float]]:
+    """Values of metric ``name`` per terrain label, for samples whose labels match."""
+    out: dict[str, list[float]] = {}
+    for n, labels, v in samples:
+        if n == name and all(labels.get(k) == want for k, want in match.items()):
+            out.setdefault(labels.get("terrain", ""), []).append(v)
+    return out
+
+
+def total(samples, name: str) -> float:
+    return sum(v for n, _, v in samples if n == name)
+
+
+class Recorder:
+    """Samples the cluster's endpoints and turns cumulative counts into windowed rates."""
+
+    def __init__(self, base_port: int, actors: int, window_s: float) -> None:
+        self.base, self.actors, self.window_s = base_port, actors, window_s
+        self.history: list[tuple[float, dict[str, dict[str, float]]]] = []  # counts per sample
+        self.rows: list[dict] = []
+
+    def sample(self, wall_s: float, tasks: tuple[str, ...]) -> list[dict]:
+        learner, curriculum = scrape(self.base), scrape(self.base + 1)
+        actors = [s for i in range(self.actors) for s in scrape(self.base + 2 + i)]
+        level = by_terrain(curriculum, "curriculum_level_mean")
+        ep_len = by_terrain(learner, "learner_episode_length_steps")
+        tracking = by_terrain(actors, "actor_tracking_reward_fraction")
+        counts = {
+            t: {o: sum(by_terrain(curriculum, "curriculum_episodes_total", outcome=o).get(t, []))
+                for o in ("success", "failure", "neither")}
+            for t in tasks
+        }  # fmt: skip
+        self.history.append((wall_s, counts))
+        then = next((c for w, c in self.history if w >= wall_s - self.window_s), counts)
+        rows = []
+        for t in tasks:
+            d = {o: counts[t][o] - then[t][o] for o in counts[t]}
+            n = sum(d.values())
+            rows.append({
+                "wall_s": round(wall_s, 1),
+                "env_steps": int(total(learner, "learner_env_steps_total")),
+                "iteration": int(total(learner, "learner_iteration")),
+                "terrain": t,
+                "level_mean": _mean(level.get(t)),
+                "episodes": int(sum(counts[t].values())),
+                "success_rate": d["success"] / n if n else float("nan"),
+                "failure_rate": d["failure"] / n if n else float("nan"),
+                "episode_length": _mean(ep_len.get(t)),
+                "tracking_fraction": _mean(tracking.get(t)),
+            })  # fmt: skip
+        self.rows += rows
+        return rows
+
+
+def _mean(values: list[float] | None) -> float:
+    return sum(values) / len(values) if values else float("nan")
+
+
+def write_csv(rows: list[dict], path: Path) -> None:
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+
+
+def plot(rows: list[dict], tasks: tuple[str, ...], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [("level_mean", "mean curriculum level", (0, 5)),
+              ("success_rate", "success rate (window)", (0, 1)),
+              ("episode_length", "mean episode length (steps)", None),
+              ("tracking_fraction", "tracking reward / max", None)]  # fmt: skip
+    fig, axes = plt.subplots(len(panels), 2, figsize=(12, 12), sharex="col")
+    for row, (key, label, ylim) in enumerate(panels):
+        for col, (xkey, xlabel, scale) in enumerate(
+            (("env_steps", "env-steps (millions)", 1e-6), ("wall_s", "wall time (min)", 1 / 60))
+        ):
+            ax = axes[row, col]
+            for t in tasks:
+                pts = [(r[xkey] * scale, r[key]) for r in rows if r["terrain"] == t]
+                ax.plot([p[0] for p in pts], [p[1] for p in pts], label=t)
+            ax.set_ylabel(label)
+            if ylim:
+                ax.set_ylim(*ylim)
+            ax.grid(alpha=0.3)
+            if row == len(panels) - 1:
+                ax.set_xlabel(xlabel)
+    axes[0, 0].legend(fontsize=8, ncol=2)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def evaluate(checkpoint: Path, config: Path, out: Path, episodes: int) -> str:
+    """Runs the evaluation command; returns its tables of eta and success (Markdown)."""
+    cmd = [sys.executable, "-m", "evaluation", "--config", str(config), "--out", str(out),
+           "--checkpoint", f"final={checkpoint}@{config}", "--terrains", "F", "A",
+           "--levels", "0", "1", "2", "--commands", "0.5", "0.75", "1.0",
+           "--episodes", str(episodes), "--course-seconds", "5"]  # fmt: skip
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / "evaluation.log").open("wb") as log:
+        subprocess.run(cmd, check=True, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    return "\n".join(
+        (out / name).read_text() for name in ("table2_tracking_error.md", "table3_success_rate.md")
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, default=60.0)
+    parser.add_argument("--config", type=Path, default=ROOT / "configs" / "compact_cpu.yaml")
+    parser.add_argument("--actors", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=ROOT / "runs" / "bench-learning")
+    parser.add_argument("--interval", type=float, default=30.0, help="s between samples")
+    parser.add_argument("--window", type=float, default=5.0, help="min, success-rate window")
+    parser.add_argument("--eval-episodes", type=int, default=3)
+    parser.add_argument("--port", type=int, default=17447, help="router port")
+    parser.add_argument("--metrics-base", type=int, default=19100)
+    args = parser.parse_args()
+    from common.config import TRAIN_TASKS
+
+    out = args.out.resolve()
+    run_dir = out / "run"
+    if run_dir.exists():
+        sys.exit(f"{run_dir} exists: a learning run starts fresh; pick another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    data = yaml.safe_load(args.config.read_text()) or {}
+    data.setdefault("trainer", {})["iterations"] = 10**8  # the wall-clock budget ends it
+    config = out / "config.yaml"
+    config.write_text(yaml.safe_dump(data))
+    cmd = [sys.executable, "-m", "services.cluster", "--config", str(config), "--actors",
+           str(args.actors), "--run-dir", str(run_dir), "--port", str(args.port),
+           "--metrics-base", str(args.metrics_base)]  # fmt: skip
+    load = os.getloadavg()[0]
+    with (out / "cluster.log").open("wb") as log:
+        cluster = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    rec = Recorder(args.metrics_base, args.actors, args.window * 60)
+    t0 = time.monotonic()
+    print(f"learning run: {args.config.name}, {args.actors} actors, {args.minutes:g} min, "
+          f"load average before {load:.2f}; samples every {args.interval:g} s into {out}")
+    try:
+        while (wall := time.monotonic() - t0) < args.minutes * 60:
+            if cluster.poll() is not None:
+                sys.exit(f"the cluster exited ({cluster.returncode}); see {out / 'cluster.log'}")
+            time.sleep(min(args.interval, max(args.minutes * 60 - wall, 0.1)))
+            rows = rec.sample(time.monotonic() - t0, TRAIN_TASKS)
+            write_csv(rec.rows, out / "learning.csv")
+            print(f"{rows[0]['wall_s'] / 60:5.1f} min | {rows[0]['env_steps'] / 1e6:6.2f} M "
+                  "env-steps | " + "  ".join(
+                      f"{r['terrain']} L{r['level_mean']:.1f} s{r['success_rate']:.2f} "
+                      f"f{r['failure_rate']:.2f}" for r in rows), flush=True)  # fmt: skip
+    finally:
+        cluster.send_signal(signal.SIGINT)
+        cluster.wait(120)
+    title = f"{args.config.name}, {args.actors} actors, {args.minutes:g} min"
+    plot(rec.rows, TRAIN_TASKS, out / "learning.png", title)
+    checkpoints = sorted((run_dir / "checkpoints").glob("model_*.pt"))
+    if not checkpoints:
+        sys.exit("no checkpoint to evaluate")
+    print(f"evaluating {checkpoints[-1].name} (student path)")
+    print(evaluate(checkpoints[-1], config, out / "eval", args.eval_episodes))
+
+
+if __name__ == "__main__":
+    main()
