@@ -106,6 +106,23 @@ def test_upside_down_robot_terminates() -> None:
     assert "termination" in out.returns and out.returns["termination"] < 0
 
 
+def test_an_early_fall_is_a_failure_against_the_whole_episodes_command() -> None:
+    env = make_env(1, sim={"episode_length_s": 20.0})
+    assign_all(env, FLAT)
+    env.reset()
+    env.commands[:] = (0.5, 0.0, 0.0)
+    for _ in range(100):  # 2 s of a 20 s episode, standing
+        env.step(zeros(env))
+    env.qpos[0, 3:7] = (0.0, 1.0, 0.0, 0.0)  # then it falls over
+    (out,) = env.step(zeros(env)).outcomes
+    assert out.terminated and out.length == 101
+    # 2.02 s lived at 0.5 m/s, plus the 17.98 s the fall cut off at the same command (the
+    # lived part follows the heading, which drifts a little as the robot stands and falls)
+    assert out.commanded_distance == pytest.approx(0.5 * 20.0, abs=0.05)
+    assert out.distance < 0.5 * out.commanded_distance
+    assert out.failure and not out.success
+
+
 def test_success_failure_rule() -> None:
     d = np.array([5.0, 3.0, 1.0, 1.0, 0.5, 6.0])
     cmd = np.array([20.0, 4.0, 4.0, 1.0, 0.0, 20.0])
@@ -403,3 +420,30 @@ def test_end_episodes_times_out_the_slots_at_the_next_step_under_their_new_assig
     assert env.task.tolist() == [0, TERRAINS.index("gap"), 0] and env.level[1] == 2
     assert env.episode_step.tolist() == [4, 0, 4]
     assert not env.step(zeros(env)).timed_out.any()  # a request ends one episode only
+
+
+@pytest.mark.parametrize("terrain", ["gap", "climb_up"])
+def test_base_height_is_measured_from_the_ground_under_the_robot(terrain: str) -> None:
+    # stand a robot on flat ground just before a pit or a riser (level 5): the ground
+    # ahead, which the heightmap scan covers, must not move its base height
+    env = make_env(1)
+    task = TERRAINS.index(terrain)
+    assign_all(env, task, level=5)
+    env.reset()
+    grid = env.terrain.grid
+    spawn = env.terrain.spawn_point(task, 5)
+    xs = spawn[0] + np.arange(0.0, 6.0, 0.02)
+    ys = np.full_like(xs, spawn[1])
+    h = grid.sample(xs, ys)
+    step = np.flatnonzero(np.abs(np.diff(h)) > 0.3)[0]  # the first edge of 0.3 m or more
+    x = xs[step] - 0.45  # base 0.45 m before it: all four feet on the near side
+    ground = float(grid.sample(np.array([x]), np.array([spawn[1]]))[0])
+    assert np.allclose(grid.sample(x + np.linspace(-0.4, 0.3, 36), np.full(36, spawn[1])), ground)
+    env.qpos[0, 0:3] = (x, spawn[1], ground + 0.32)
+    env.qpos[0, 3:7] = (1.0, 0.0, 0.0, 0.0)
+    env.qvel[0] = 0.0
+    env.step(zeros(env))
+    height = env.base_height()[0]
+    assert height == pytest.approx(env.qpos[0, 2] - ground, abs=1e-4)
+    scan = env._scan(env.qpos, np.zeros(1))[0]
+    assert abs((env.qpos[0, 2] - scan.mean()) - height) > 0.02  # what the scan mean read

@@ -197,7 +197,7 @@ def test_the_course_chains_its_tiles_with_matching_heights_at_the_joins() -> Non
 
 
 def test_episodes_spread_over_worker_processes_are_all_recorded(tmp_path) -> None:
-    from evaluation.__main__ import Method, evaluate
+    from evaluation.workers import Method, evaluate
 
     ckpt = _checkpoint(tmp_path / "d")
     cfg = small_config(env={"sim": {"episode_length_s": 0.3}})
@@ -285,3 +285,23 @@ def test_slots_take_the_next_episode_as_soon_as_they_finish_one(tmp_path) -> Non
     # slot 0 runs flat, flat, rough and slot 1 flat, rough, rough, each with one step to
     # restart after a goal line: the run lasts as long as slot 1's three episodes
     assert len(steps) <= 16 + 28 + 28 + 2
+
+
+def test_the_command_line_spreads_episodes_over_worker_processes(tmp_path) -> None:
+    # as a user runs it: spawned workers must import what they run (not ``__main__``)
+    import subprocess
+    import sys
+
+    ckpt = _checkpoint(tmp_path / "w")
+    out = tmp_path / "out"
+    cmd = [
+        sys.executable, "-m", "evaluation", "--config", str(_eval_config(tmp_path)),
+        "--out", str(out), "--episodes", "1", "--terrains", "F", "G", "--levels", "0",
+        "--commands", "1.0", "--envs", "4", "--workers", "2", "--course-seconds", "0.5",
+        "--checkpoint", f"moe={ckpt}",
+    ]  # fmt: skip
+    done = subprocess.run(cmd, cwd=Path(__file__).resolve().parents[1], capture_output=True,
+                          text=True, timeout=240)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    rows = (out / "table3_success_rate.csv").read_text().splitlines()
+    assert {r.split(",")[1] for r in rows[1:]} >= {"F", "G"}

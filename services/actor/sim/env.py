@@ -74,7 +74,7 @@ class EpisodeOutcome:
     timed_out: bool
     blew_up: bool  # physics became non-finite or ran away
     distance: float  # m, xy distance from the spawn point
-    commanded_distance: float  # m, length of the displacement the commands asked for
+    commanded_distance: float  # m, the commands' displacement over the whole episode length
     length: int  # policy steps
     returns: dict[str, float] = field(default_factory=dict)  # weighted return per reward term
 
@@ -397,7 +397,7 @@ class Go1VecEnv:
         self._read_contacts()
         yaw = yaw_of(rot)
         terrain_h = self._scan(q, yaw)  # [N, 187] terrain heights under the scan points
-        base_height = q[:, 2] - terrain_h.mean(1)
+        base_height = self.base_height()
         self.waypoints.update(q[:, 0:2])
 
         terminated = self._terminations(q, gravity) | self._blown
@@ -437,6 +437,14 @@ class Go1VecEnv:
             terrain_h[done] = self._scan(q[done], yaw_of(quat_to_rot(q[done, 3:7])))
         obs = self._observe(done, terrain_h)
         return StepResult(obs, reward, terminated, timed_out, outcomes, terms, lin_vel, ang_vel)
+
+    def base_height(self) -> np.ndarray:
+        """Height of each base above the ground under its robot [N] (m): the base's z
+        minus the mean terrain height under the four feet (from the last physics step),
+        so that a gap's floor or the ground beyond a riser ahead does not count."""
+        feet = self.data.xpos[self.foot_ids]  # [N, 4, 3] world
+        ground = self.terrain.grid.sample(feet[..., 0], feet[..., 1])
+        return (self.qpos[:, 2] - ground.mean(1)).astype(np.float32)
 
     def _check_actions(self, actions: np.ndarray) -> np.ndarray:
         a = np.asarray(actions, dtype=np.float32)
@@ -500,7 +508,13 @@ class Go1VecEnv:
         q = self.qpos
         dist = np.linalg.norm(q[done, 0:2] - self.spawn_xy[done], axis=1)
         dist = np.where(self._blown[done], 0.0, dist)
-        commanded = np.linalg.norm(self.commanded_disp[done], axis=1)
+        # the whole episode's commanded distance: what the commands asked for so far, and
+        # for the steps an early end cut off, the last command's speed (legged_gym's
+        # |c| * T_max); a robot that falls early has not covered half of it
+        left_s = np.maximum(self.max_episode_steps - self.episode_step[done], 0) * self.policy_dt
+        commanded = np.linalg.norm(self.commanded_disp[done], axis=1) + left_s * np.linalg.norm(
+            self.commands[done, :2], axis=1
+        )
         goal = self.waypoints.goal_reached[done] & is_point_task(self.task[done])
         success, failure = classify_episode(
             dist, commanded, goal, self._blown[done], self.terrain.tile_size
