@@ -60,3 +60,15 @@ def test_waypoints_advance_and_goal() -> None:
     wp.update(np.array([[1.95, 0.0], [4.9, 0.0]]))
     np.testing.assert_array_equal(wp.goal_reached, [True, True])
     np.testing.assert_array_equal(wp.target()[:, 0], [2.0, 5.0])  # stays on the final goal
+
+
+def test_a_waypoint_passed_off_the_centreline_counts_as_reached() -> None:
+    wp = WaypointTracker(1, 3, radius=0.2)
+    wp.reset(np.array([0]), [np.array([[1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0]])])
+    wp.update(np.array([[0.99, 0.3]]))  # 0.3 m to the side, not yet past
+    assert wp.target()[0, 0] == 1.0
+    wp.update(np.array([[1.01, 0.3]]))  # past its x, never within 0.2 m
+    assert wp.target()[0, 0] == 2.0
+    wp.update(np.array([[2.5, 0.3]]))
+    wp.update(np.array([[3.05, -0.3]]))  # past the goal line: the goal counts as reached
+    assert wp.goal_reached[0]

@@ -78,7 +78,9 @@ def test_reset_to_given_assignment() -> None:
         assert env.qpos[i, 2] == pytest.approx(spawn[2] + env.cfg.robot.spawn_height)
         assert env.commands[i, 0] >= -1.0
     assert env.commands[0, 1] == 0 and env.commands[0, 2] == 0 and env.commands[0, 0] >= 0
-    np.testing.assert_array_equal(env.waypoints.target()[0], env.terrain.waypoints(GAP, 4)[0])
+    course = env.terrain.waypoints(GAP, 4)  # laid on the robot's own line along +x
+    course[:, 1] = env.spawn_xy[0, 1]
+    np.testing.assert_array_equal(env.waypoints.target()[0], course[0])
 
 
 def test_timeout_is_not_a_termination() -> None:
@@ -447,3 +449,27 @@ def test_base_height_is_measured_from_the_ground_under_the_robot(terrain: str) -
     assert height == pytest.approx(env.qpos[0, 2] - ground, abs=1e-4)
     scan = env._scan(env.qpos, np.zeros(1))[0]
     assert abs((env.qpos[0, 2] - scan.mean()) - height) > 0.02  # what the scan mean read
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_the_waypoint_term_rewards_a_straight_walk_from_the_spawn(seed: int) -> None:
+    # the env's waypoints for a robot spawned off the centreline (up to 0.3 m), walked
+    # straight along +x at the command's speed by script (the tracker and the term, not
+    # the physics) over the whole tile to its goal
+    from test_rewards import make_state
+
+    from services.actor.sim import rewards as rw
+
+    env = make_env(1, seed=seed)
+    assign_all(env, GAP, level=2)
+    env.reset()
+    offset = env.spawn_xy[0, 1] - env.terrain.spawn_point(GAP, 2)[1]
+    vx, pos, values = 0.6, env.spawn_xy.copy(), []
+    while not env.waypoints.goal_reached[0]:
+        env.waypoints.update(pos)
+        s = make_state(1, commands=[[vx, 0.0, 0.0]], lin_vel_world=[[vx, 0.0, 0.0]],
+                       base_pos=[[pos[0, 0], pos[0, 1], 0.3]], waypoint=env.waypoints.target())
+        values.append(float(rw.waypoint(s, env.cfg.rewards)[0]))
+        pos[0, 0] += vx * env.policy_dt
+        assert len(values) < 2000, "the walk never reached the goal"
+    assert min(values) > 0.99, f"a step of the walk {offset:+.2f} m off was not fully rewarded"

@@ -59,9 +59,13 @@ class WaypointTracker:
         return self.points[self._rows, self.current]
 
     def update(self, base_xy: np.ndarray) -> None:
-        """Advance envs whose base [N, 2] is within ``radius`` of their current waypoint."""
-        dist = np.linalg.norm(self.target()[:, :2] - base_xy, axis=1)
-        reached = dist < self.radius
+        """Advance envs whose base [N, 2] is within ``radius`` of their current waypoint or
+        has passed its x (courses run along +x): a robot walking straight off the
+        centreline passes its waypoints without touching them, and must not then be asked
+        to turn back."""
+        target = self.target()[:, :2]
+        dist = np.linalg.norm(target - base_xy, axis=1)
+        reached = (dist < self.radius) | (base_xy[:, 0] >= target[:, 0])
         final = reached & (self.current == self.count - 1)
         self.goal_reached |= final
         self.current[reached & ~final] += 1

@@ -331,13 +331,14 @@ class Go1VecEnv:
         self._spawn_z[ids] = spawn[:, 2]
         self._randomize(ids)
         self.actuator.reset(ids, np.broadcast_to(self.default_pose, (k, 12)))
-        self.waypoints.reset(
-            ids,
-            [
-                self.terrain.waypoints(t, lv)
-                for t, lv in zip(self.task[ids], self.level[ids], strict=True)
-            ],
-        )
+        # the course's waypoints on the robot's own line along +x: the tiles do not vary
+        # along y, and a robot spawned off the centreline then tracks them walking straight
+        courses = []
+        for i, t, lv in zip(ids, self.task[ids], self.level[ids], strict=True):
+            wp = self.terrain.waypoints(t, lv)
+            wp[:, 1] = self.spawn_xy[i, 1]
+            courses.append(wp)
+        self.waypoints.reset(ids, courses)
         if self.fixed_commands is None:
             self.commands[ids] = sample_commands(self.task[ids], cfg.commands, rng)
         else:
