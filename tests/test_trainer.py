@@ -38,8 +38,8 @@ def test_collect_builds_a_valid_batch_with_the_student_columns(tmp_path: Path) -
     batch.validate(cfg)
     assert batch.proprio.shape == (13, 8, 45) and batch.actions.shape == (12, 8, 12)
     students = np.flatnonzero(tr.collector.obs.group == STUDENT)
-    assert batch.student_ids.tolist() == students.tolist() == [0]  # 15 % of 8 envs
-    assert batch.student[:, 0].all() and not batch.student[:, 1:].any()
+    assert batch.student_ids.tolist() == students.tolist() == [6]  # the curriculum's layout
+    assert batch.student[:, 6].all() and batch.student.sum() == batch.student[:, 6].sum()
     assert batch.depth.abs().sum() > 0  # the student's camera sees the floor
     assert set(info.reward_per_task) == {"flat", "ascend", "descend", "gap", "climb_up",
                                          "climb_down"}  # fmt: skip
@@ -170,3 +170,31 @@ def test_collected_student_latents_match_the_distillation_unroll(tmp_path: Path)
         )  # fmt: skip
     assert batch.hidden0.abs().sum() > 0
     torch.testing.assert_close(z, batch.student_latent, rtol=1e-4, atol=1e-5)
+
+
+def test_the_trainers_levels_move_under_the_curriculum_rule_from_the_next_episode(
+    tmp_path: Path,
+) -> None:
+    # 0.1 s episodes of standing robots at levels up to 5: each ends as a failure (it has
+    # not covered half its commanded distance), and failures lower levels
+    cfg = tiny_run(
+        env={"num_envs": 12, "sim": {"episode_length_s": 0.1}},
+        trainer={"max_initial_level": 5, "steps_per_env": 12},
+    )
+    tr = Trainer(cfg, tmp_path, resume=False)
+    start = tr.env.level.copy()
+    assert start.max() > 0
+    _, info = tr.collect()
+    assert info.outcomes and all(o.failure for o in info.outcomes)
+    slots = {s.slot: s for s in tr.curriculum.slots}
+    now = np.array([slots[int(s)].level for s in tr.slot_of_env])
+    assert now.sum() < start.sum()
+    # every env's running episode already has its slot's new level, and every outcome
+    # went through the rule: none was ignored as stale
+    np.testing.assert_array_equal(tr.env.level, now)
+    counted = sum(c.episodes for c in tr.curriculum.counters.values())
+    assert counted == len(info.outcomes) and not tr.curriculum.ignored
+    # the levels persist with the checkpoints, and a resumed trainer continues from them
+    tr.save()
+    again = Trainer(cfg, tmp_path, resume=True)
+    np.testing.assert_array_equal(again.env.level, now)

@@ -1,21 +1,23 @@
-"""Default env assignments, for an env whose slots no curriculum service hands out (the
-in-process trainer, or an actor while the curriculum service is unreachable)."""
+"""Default env assignments, for an actor's envs while no curriculum service hands out slots
+(it is unreachable): the curriculum's own slot layout, so that the student group is the
+same either way."""
 
 from __future__ import annotations
 
+from fractions import Fraction
+
 import numpy as np
 
-from common.config import STUDENT, TEACHER, TRAIN_TASKS, RunConfig
+from common.config import TRAIN_TASKS, RunConfig
+from services.curriculum.state import slot_layout
 
 
 def fixed_assignments(cfg: RunConfig, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
-    """(task [N], level [N], group [N]) for the in-process trainer: tasks cycle over the
-    envs and the first ``round(student_fraction * N)`` envs are students, so the student
-    group covers every task once it has at least as many envs as there are tasks."""
+    """(task [N], level [N], group [N]): env i as curriculum slot i would be laid out
+    (``slot_layout``), levels drawn from 0..``trainer.max_initial_level``."""
     n = cfg.env.num_envs
-    ids = np.array([TRAIN_TASKS.index(t) for t in cfg.trainer.tasks])
-    task = ids[np.arange(n) % len(ids)]
+    tasks = tuple(TRAIN_TASKS.index(t) for t in cfg.trainer.tasks)
+    fraction = Fraction(cfg.student_fraction).limit_denominator(1_000_000)
+    layout = np.array([slot_layout(i, tasks, fraction) for i in range(n)]).reshape(n, 2)
     level = rng.integers(0, cfg.trainer.max_initial_level + 1, n)
-    group = np.full(n, TEACHER, np.int8)
-    group[: round(cfg.student_fraction * n)] = STUDENT
-    return task, level, group
+    return layout[:, 0], level, layout[:, 1].astype(np.int8)

@@ -3,12 +3,18 @@
 Each iteration collects T policy steps of all N envs (teacher envs act through the teacher
 encoder, student envs through the student encoder and its GRU), runs ``CTSPPO.update`` on
 the batch, logs progress to stdout and TensorBoard, and checkpoints every
-``save_interval`` iterations. Env assignments (task, level, group) are fixed at start:
-tasks cycle over ``trainer.tasks``, levels are drawn from 0..``max_initial_level`` and the
-first ``student_fraction`` of the envs form the student group.
+``save_interval`` iterations.
+
+The curriculum runs in process through the curriculum service's own code: the envs are the
+N slots of a ``CurriculumState`` (its task and student layout, its initial levels), and
+every finished episode goes through ``CurriculumState.apply`` (the paper's rule) as it
+ends, before the env resets, so a new level takes effect from the very next episode. The
+state is saved beside the checkpoints (``cluster.curriculum_state``) and restored on
+resume.
 
 Resuming restores the learner exactly (weights, optimisers, POPArt, normalisers, learning
-rate, torch RNG) and continues the iteration count; the envs start new episodes.
+rate, torch RNG) and the levels, and continues the iteration count; the envs start new
+episodes.
 """
 
 from __future__ import annotations
@@ -20,18 +26,21 @@ import numpy as np
 import torch
 from torch.utils.tensorboard import SummaryWriter
 
-from common.config import TRAIN_TASKS, RunConfig
+from common.config import NUM_LEVELS, TRAIN_TASKS, RunConfig
+from common.messages import Outcome, Outcomes
 from common.models.cts_policy import CTSPolicy
 from common.rollout import RolloutBatch
-from services.actor.assignments import fixed_assignments
 from services.actor.collector import RolloutCollector, RolloutInfo
-from services.actor.sim.env import Go1VecEnv
+from services.actor.sim.env import EpisodeOutcome, Go1VecEnv
+from services.curriculum.state import CurriculumState, StateError
 from services.learner.checkpoint import (
     learner_state,
     restore_newest,
     save_checkpoint,
 )
 from services.learner.cts_ppo import CTSPPO, UpdateStats
+
+TRAINER = "trainer"  # the in-process curriculum's one lease holder
 
 
 class Trainer:
@@ -44,14 +53,49 @@ class Trainer:
         self.device = torch.device(cfg.trainer.device)
         self.alg = CTSPPO(cfg, self.device)
         self.env = Go1VecEnv(cfg.env, seed=cfg.seed)
-        self.env.assign(np.arange(self.env.num_envs), *fixed_assignments(cfg, self.env.rng))
-        steps = cfg.trainer.steps_per_env
-        self.collector = RolloutCollector(self.env, self.alg.policy, steps, self.device)
         self.iteration = 0
         self.ckpt_dir = self.run_dir / "checkpoints"
-        if resume and (restored := restore_newest(self.alg, cfg, self.ckpt_dir)) is not None:
+        self.curriculum_path = self.run_dir / cfg.cluster.curriculum_state
+        self.curriculum = CurriculumState(cfg)
+        restored = restore_newest(self.alg, cfg, self.ckpt_dir) if resume else None
+        if restored is not None and self.curriculum_path.is_file():
+            try:
+                self.curriculum = CurriculumState.load(self.curriculum_path, cfg)
+            except StateError as err:
+                print(f"curriculum state not restored ({err}): levels start anew", flush=True)
+        self.curriculum_rng = np.random.default_rng([cfg.seed, 1])
+        leased = self.curriculum.lease(TRAINER, self.env.num_envs)
+        self.slot_of_env = np.array([a.slot for a in leased])  # env i runs this slot
+        self._env_of_slot = {int(s): i for i, s in enumerate(self.slot_of_env)}
+        self._assign(leased)
+        self.env.on_episode_end = self._episodes_ended
+        steps = cfg.trainer.steps_per_env
+        self.collector = RolloutCollector(self.env, self.alg.policy, steps, self.device)
+        if restored is not None:
             self._resumed(*restored)
         self.writer = SummaryWriter(self.run_dir / "tensorboard")
+
+    # ------------------------------------------------------------------ curriculum
+    def _assign(self, slots) -> None:
+        """Each slot's env runs the slot's assignment from its next episode on."""
+        for a in slots:
+            self.env.assign(np.array([self._env_of_slot[a.slot]]), a.task, a.level, a.group)
+
+    def _episodes_ended(self, outcomes: list[EpisodeOutcome]) -> None:
+        """The curriculum rule on finished episodes, before their envs reset."""
+        records = [
+            Outcome(slot=int(self.slot_of_env[o.slot]), task=o.task, level=o.level,
+                    group=o.group, success=o.success, failure=o.failure, length=o.length)
+            for o in outcomes
+            if o.task < len(TRAIN_TASKS) and o.level < NUM_LEVELS
+        ]  # fmt: skip
+        if records:
+            batch = Outcomes(actor=TRAINER, outcomes=records)
+            self._assign(self.curriculum.apply(batch, self.curriculum_rng))
+
+    def mean_levels(self) -> dict[str, float]:
+        """Mean curriculum level per training task."""
+        return self.curriculum.summary().mean_level
 
     @property
     def policy(self) -> CTSPolicy:
@@ -101,9 +145,12 @@ class Trainer:
             f"s {s.surrogate_student:+.4f}  entropy {s.entropy:.3f}  distill "
             f"{s.distill_loss:.4f}  kl {s.kl:.4f}  lr {s.learning_rate:.2e}  router entropy "
             f"{s.router_entropy:.3f}  skipped {s.skipped_steps}\n"
-            f"   expert usage % {usage}",
+            f"   expert usage % {usage}\n"
+            f"   level  " + "  ".join(f"{k} {v:.1f}" for k, v in self.mean_levels().items()),
             flush=True,
         )
+        for k, v in self.mean_levels().items():
+            w.add_scalar(f"Curriculum/level/{k}", v, it)
         for k, v in info.reward_per_task.items():
             w.add_scalar(f"Train/mean_reward/{k}", v, it)
         if info.episode_lengths:
@@ -128,6 +175,7 @@ class Trainer:
 
     # ------------------------------------------------------------------ checkpoints
     def save(self) -> Path:
+        self.curriculum.save(self.curriculum_path)
         state = learner_state(self.cfg, self.iteration, self.alg)
         return save_checkpoint(
             self.ckpt_dir, self.iteration, state, self.cfg.trainer.keep_checkpoints
