@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import yaml
@@ -12,6 +15,8 @@ from evaluation.video import main
 from services.learner.checkpoint import learner_state, save_checkpoint
 from services.learner.cts_ppo import CTSPPO
 
+ROOT = Path(__file__).resolve().parents[1]
+
 
 def _setup(tmp_path: Path) -> tuple[Path, Path]:
     cfg = small_config()
@@ -21,19 +26,24 @@ def _setup(tmp_path: Path) -> tuple[Path, Path]:
     return ckpt, config
 
 
-def test_the_walk_is_written_as_a_gif_of_rendered_frames(tmp_path: Path, capsys) -> None:
+def test_the_walk_is_written_as_a_gif_of_rendered_frames(tmp_path: Path) -> None:
+    # in a process of its own, as a user runs it: MuJoCo picks its GL backend when it is
+    # first imported, which in this test process happened long before
     ckpt, config = _setup(tmp_path)
     out = tmp_path / "walk.gif"
     args = ["--checkpoint", str(ckpt), "--config", str(config), "--terrain", "ascend",
             "--level", "1", "--seconds", "0.3", "--size", "96", "64", "--out", str(out)]
-    assert main(args) == 0
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    done = subprocess.run([sys.executable, "-m", "evaluation.video", *args], env=env,
+                          cwd=ROOT, capture_output=True, text=True, timeout=180)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
     with Image.open(out) as gif:
         assert gif.format == "GIF" and gif.size == (96, 64)
         assert gif.n_frames >= 2
         gif.seek(1)
         colours = gif.convert("RGB").getcolors(maxcolors=1 << 16)
         assert colours is None or len(colours) > 10  # a scene, not a blank frame
-    assert "frames" in capsys.readouterr().out
+    assert "frames" in done.stdout and "not available" not in done.stderr
 
 
 def test_the_path_plot_shows_the_tile(tmp_path: Path) -> None:
