@@ -132,6 +132,7 @@ class Trainer:
         if info.episode_lengths:
             episodes += f", mean length {ep_len:.0f}, successes {info.successes}"
         rewards = "  ".join(f"{k} {v:+.3f}" for k, v in info.reward_per_task.items())
+        levels = self.mean_levels()
         usage = "  ".join(
             f"{task} " + "/".join(f"{100 * u:.0f}" for u in s.expert_usage_per_task[k])
             for k, task in enumerate(TRAIN_TASKS)
@@ -146,10 +147,10 @@ class Trainer:
             f"{s.distill_loss:.4f}  kl {s.kl:.4f}  lr {s.learning_rate:.2e}  router entropy "
             f"{s.router_entropy:.3f}  skipped {s.skipped_steps}\n"
             f"   expert usage % {usage}\n"
-            f"   level  " + "  ".join(f"{k} {v:.1f}" for k, v in self.mean_levels().items()),
+            f"   level  " + "  ".join(f"{k} {v:.1f}" for k, v in levels.items()),
             flush=True,
         )
-        for k, v in self.mean_levels().items():
+        for k, v in levels.items():
             w.add_scalar(f"Curriculum/level/{k}", v, it)
         for k, v in info.reward_per_task.items():
             w.add_scalar(f"Train/mean_reward/{k}", v, it)
