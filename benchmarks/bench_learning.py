@@ -12,7 +12,10 @@ Prometheus endpoints and records, per terrain:
   episode counts by outcome), and the failure rate;
 - the mean episode length (learner);
 - the tracking reward as a fraction of its maximum (actors: velocity tracking, or the
-  waypoint term on the point-tracking tasks).
+  waypoint term on the point-tracking tasks);
+- the actors' episode counts by what ended them (``ends_<cause>``) and the episodes, and
+  the successes, in which a hip or thigh touched something (cumulative).
+Every checkpoint is kept, so that earlier ones can be evaluated afterwards (time-to-walk).
 It writes ``learning.csv`` (one row per sample and terrain) and ``learning.png`` (each
 figure against env-steps and against wall time), stops the cluster with Ctrl-C's path (the
 learner writes a checkpoint), and runs the evaluation command on that checkpoint through
@@ -37,8 +40,11 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+END_CAUSES = ("trunk_contact", "leg_contact", "tilt", "fall", "blow_up", "timeout")
 FIELDS = ["wall_s", "env_steps", "iteration", "terrain", "level_mean", "episodes",
-          "success_rate", "failure_rate", "episode_length", "tracking_fraction"]  # fmt: skip
+          "success_rate", "failure_rate", "episode_length", "tracking_fraction",
+          *(f"ends_{c}" for c in END_CAUSES), "leg_contact_episodes",
+          "leg_contact_successes"]  # fmt: skip
 
 
 def scrape(port: int) -> list[tuple[str, dict[str, str], float]]:
@@ -81,6 +87,9 @@ class Recorder:
         level = by_terrain(curriculum, "curriculum_level_mean")
         ep_len = by_terrain(learner, "learner_episode_length_steps")
         tracking = by_terrain(actors, "actor_tracking_reward_fraction")
+        ends = {c: by_terrain(actors, "actor_episode_ends_total", cause=c) for c in END_CAUSES}
+        legs = {k: by_terrain(actors, "actor_leg_contact_episodes_total", outcome=k)
+                for k in ("success", "failure", "neither")}  # fmt: skip
         counts = {
             t: {o: sum(by_terrain(curriculum, "curriculum_episodes_total", outcome=o).get(t, []))
                 for o in ("success", "failure", "neither")}
@@ -103,6 +112,9 @@ class Recorder:
                 "failure_rate": d["failure"] / n if n else float("nan"),
                 "episode_length": _mean(ep_len.get(t)),
                 "tracking_fraction": _mean(tracking.get(t)),
+                **{f"ends_{c}": int(sum(ends[c].get(t, []))) for c in END_CAUSES},
+                "leg_contact_episodes": int(sum(sum(v.get(t, [])) for v in legs.values())),
+                "leg_contact_successes": int(sum(legs["success"].get(t, []))),
             })  # fmt: skip
         self.rows += rows
         return rows
@@ -186,6 +198,7 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     data = yaml.safe_load(args.config.read_text()) or {}
     data.setdefault("trainer", {})["iterations"] = 10**8  # the wall-clock budget ends it
+    data["trainer"]["keep_checkpoints"] = 10**6  # all of them, for time-to-walk
     config = out / "config.yaml"
     config.write_text(yaml.safe_dump(data))
     cmd = [sys.executable, "-m", "services.cluster", "--config", str(config), "--actors",

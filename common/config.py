@@ -196,6 +196,10 @@ class RewardConfig(_Model):
     )
     shared_reward: bool = Field(False, description="every task uses the Flat column (ablation)")
     scale_by_dt: bool = Field(True, description="multiply weights by the policy dt")
+    only_positive_rewards: bool = Field(
+        True,
+        description="clip each step's summed reward at 0, termination penalty outside the clip",
+    )
     tracking_sigma: float = Field(0.25, gt=0)
     base_height_target: float = Field(0.30, gt=0, description="m above terrain")
     soft_joint_limit: float = Field(0.9, gt=0, le=1)
@@ -214,7 +218,12 @@ class RewardConfig(_Model):
 
 
 class TerminationConfig(_Model):
-    contact_force: float = Field(1.0, ge=0, description="base/thigh contact that ends, N")
+    contact_force: float = Field(1.0, ge=0, description="trunk contact above this ends, N")
+    leg_contact_ends: bool = Field(
+        False,
+        description="hip or thigh contact ends an episode too (else only the collision "
+        "term penalises it, as legged_gym does)",
+    )
     max_tilt_deg: float = Field(60.0, gt=0, le=180)
     fall_depth: float = Field(0.5, gt=0, description="base this far below spawn surface ends, m")
 

@@ -8,7 +8,6 @@ can share one router.
     cts/<run>/rollout/<actor>               pub (actor): rollout chunks
     cts/<run>/outcomes/<actor>              pub (actor): finished episodes
     cts/<run>/curriculum/assign             queryable (curriculum): slots for an actor
-    cts/<run>/curriculum/assignments/<actor> pub (curriculum): new levels for its slots
     cts/<run>/curriculum/state              queryable (curriculum): the full state
     cts/<run>/curriculum/summary            pub (curriculum): levels per terrain
     cts/<run>/alive/<role>/<id>             liveliness tokens (actor, learner, curriculum)
@@ -42,9 +41,6 @@ class Keys:
 
     def outcome(self, actor: str) -> str:
         return f"{self.root}/outcomes/{_check(actor)}"
-
-    def assignments(self, actor: str) -> str:
-        return f"{self.root}/curriculum/assignments/{_check(actor)}"
 
     def alive(self, role: str, ident: str) -> str:
         return f"{self.root}/alive/{_check(role)}/{_check(ident)}"

@@ -119,7 +119,8 @@ class Assignments(_Msg):
 
 
 class Outcome(_Msg):
-    """A finished episode of one slot, as the actor's env reported it."""
+    """A finished episode of one slot, as the actor's env reported it, and the level the
+    actor drew for the slot's next episode by the curriculum rule (already in effect)."""
 
     slot: int = Field(ge=0)
     task: int = Field(ge=0, lt=len(TRAIN_TASKS))
@@ -128,6 +129,7 @@ class Outcome(_Msg):
     success: bool
     failure: bool
     length: int = Field(ge=0)
+    next_level: int = Field(ge=0, lt=NUM_LEVELS)
 
 
 class Outcomes(_Msg):

@@ -96,12 +96,18 @@ env:
       termination:       [    -5.0,     -5.0,     -5.0,    -20.0,    -20.0,    -20.0]
     shared_reward: false
     scale_by_dt: true
+    # legged_gym's only_positive_rewards: each step's sum of every term but termination is
+    # clipped at 0, so that ending an episode never pays more than living through it
+    only_positive_rewards: true
     tracking_sigma: 0.25
     base_height_target: 0.3
     soft_joint_limit: 0.9
     contact_force_threshold: 0.1
   termination:
     contact_force: 1.0
+    # legged_gym's rule: trunk contact ends an episode, hip and thigh contacts are only
+    # penalised (collision term); true ends on hip or thigh contact as well
+    leg_contact_ends: false
     max_tilt_deg: 60.0
     fall_depth: 0.5
   domain_rand:

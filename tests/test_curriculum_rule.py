@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from common.config import NUM_LEVELS, STUDENT, TEACHER, TRAIN_TASKS, make_config
+from common.curriculum_rule import is_allowed, next_level
 from common.messages import Outcome, Outcomes
-from services.curriculum.curriculum_rule import next_level
 from services.curriculum.state import (
     CurriculumState,
     CurriculumStateMsg,
@@ -174,73 +174,85 @@ def test_pool_limit() -> None:
 
 # ---------------------------------------------------------------------- outcomes
 def _outcome(s, success: bool = True, failure: bool = False, **over) -> Outcome:
+    """An outcome of slot ``s`` at its level, with the level the rule would give after a
+    success (one up) or a failure (one down) unless ``next_level`` is given."""
     fields = {"slot": s.slot, "task": s.task, "level": s.level, "group": s.group}
     fields.update(over)
+    lv = fields["level"]
+    step = min(lv + 1, NUM_LEVELS - 1) if success else max(lv - 1, 0) if failure else lv
+    fields.setdefault("next_level", step)
     return Outcome(success=success, failure=failure, length=100, **fields)
 
 
-def test_apply_updates_levels_and_counters() -> None:
+def test_is_allowed_accepts_exactly_what_the_rule_draws() -> None:
+    rng = np.random.default_rng(3)
+    for level in range(NUM_LEVELS):
+        for success, failure in ((True, False), (False, True), (False, False)):
+            drawn = {next_level(level, success, failure, rng) for _ in range(400)}
+            allowed = {n for n in range(NUM_LEVELS) if is_allowed(level, n, success, failure)}
+            assert drawn == allowed, (level, success, failure)
+    assert not is_allowed(0, 0, True, True)
+    assert not is_allowed(NUM_LEVELS, 0, False, True)
+    assert not is_allowed(2, NUM_LEVELS, True, False)
+
+
+def test_apply_records_the_actors_levels_and_counts() -> None:
     st = _state()
     slots = st.lease("a1", 12)
-    rng = np.random.default_rng(0)
-    changed = st.apply(Outcomes(actor="a1", outcomes=[_outcome(s) for s in slots]), rng)
-    assert changed and all(c.level == 1 for c in changed)  # from 0: up or stay at 0
-    assert {c.slot for c in changed} == {s.slot for s in st.slots if s.level == 1}
+    assert st.apply(Outcomes(actor="a1", outcomes=[_outcome(s) for s in slots])) == 12
+    assert all(s.level == 1 for s in st.slots)
     flat = TRAIN_TASKS.index("flat")
     n_flat = sum(s.task == flat for s in slots)
     assert st.counters[flat].episodes == n_flat and st.counters[flat].successes == n_flat
     summary = st.summary()
     assert sum(summary.episodes.values()) == 12
     assert summary.success_rate["flat"] == 1.0
-    flat_levels = [s.level for s in st.slots if s.task == flat]
-    assert summary.mean_level["flat"] == pytest.approx(np.mean(flat_levels))
+    assert summary.mean_level["flat"] == 1.0
     assert sum(sum(c) for c in summary.level_counts.values()) == 12
 
-    # neither: counted, level kept
+    # a success may also send a slot to any easier level; neither keeps it
     s0 = st.slots[0]
-    before = s0.level
-    assert st.apply(Outcomes(actor="a1", outcomes=[_outcome(s0, success=False)]), rng) == []
-    assert s0.level == before and st.counters[s0.task].episodes == n_flat + 1
+    st.apply(Outcomes(actor="a1", outcomes=[_outcome(s0, next_level=0)]))
+    assert s0.level == 0
+    st.apply(Outcomes(actor="a1", outcomes=[_outcome(s0, success=False)]))
+    assert s0.level == 0 and st.counters[s0.task].episodes == n_flat + 2
+    assert st.resyncs == 0 and not st.ignored
 
 
-def test_apply_ignores_foreign_and_stale_outcomes() -> None:
+def test_apply_takes_the_lease_holders_level_when_they_disagree() -> None:
+    """A restarted service's state may be older than the actor's last outcomes."""
+    st = _state()
+    (s,) = st.lease("a1", 1)
+    assert st.apply(Outcomes(actor="a1", outcomes=[_outcome(s, level=3)])) == 1
+    assert st.slots[0].level == 4 and st.resyncs == 1 and not st.ignored
+
+
+def test_apply_ignores_foreign_stale_and_impossible_outcomes() -> None:
     st = _state()
     a = st.lease("a1", 2)
     b = st.lease("b1", 2)
-    rng = np.random.default_rng(0)
     bad = [
         _outcome(b[0]),  # leased to another actor
-        _outcome(a[0], level=3),  # not the slot's current level (stale)
         _outcome(a[1], task=5),  # not its task
         _outcome(a[1], group=1 - a[1].group),  # not its group
-        Outcome(slot=99, task=0, level=0, group=0, success=True, failure=False, length=1),
-        _outcome(a[0], success=True, failure=True),
+        _outcome(a[0], slot=99),  # no such slot
+        _outcome(a[0], success=True, failure=True, next_level=0),
+        _outcome(a[0], next_level=3),  # a success moves one level up, not three
+        _outcome(a[0], success=False, failure=False, next_level=1),  # neither keeps it
     ]
-    assert st.apply(Outcomes(actor="a1", outcomes=bad), rng) == []
+    assert st.apply(Outcomes(actor="a1", outcomes=bad)) == 0
     assert st.ignored == {
         "not_leased": 1,
-        "stale_assignment": 3,
+        "stale_assignment": 2,
         "unknown_slot": 1,
         "contradictory": 1,
+        "forbidden_level": 2,
     }
     assert st.counters == {}
     assert all(s.level == 0 for s in st.slots)
     st.release("a1")
-    assert st.apply(Outcomes(actor="a1", outcomes=[_outcome(a[0])]), rng) == []
+    assert st.apply(Outcomes(actor="a1", outcomes=[_outcome(a[0])])) == 0
     assert st.ignored["not_leased"] == 2
-
-
-def test_levels_follow_the_rule_over_many_episodes() -> None:
-    st = _state()
-    slots = st.lease("a1", 60)
-    rng = np.random.default_rng(1)
-    for _ in range(40):  # always succeed: most slots climb to the top
-        st.apply(Outcomes(actor="a1", outcomes=[_outcome(s) for s in st.slots]), rng)
-    assert np.mean([s.level for s in st.slots]) > 3
-    for _ in range(40):  # always fail: everything ends at the bottom
-        outs = [_outcome(s, success=False, failure=True) for s in st.slots]
-        st.apply(Outcomes(actor="a1", outcomes=outs), rng)
-    assert all(s.level == 0 for s in st.slots) and len(slots) == 60
 
 
 # ---------------------------------------------------------------------- persistence
@@ -249,10 +261,9 @@ def test_save_load_round_trip(tmp_path: Path) -> None:
     st = CurriculumState(cfg)
     st.lease("a1", 7)
     st.lease("a2", 5)
-    rng = np.random.default_rng(2)
     for _ in range(5):
         outs = [_outcome(s, success=bool(s.slot % 3)) for s in st.slots if s.actor == "a1"]
-        st.apply(Outcomes(actor="a1", outcomes=outs), rng)
+        st.apply(Outcomes(actor="a1", outcomes=outs))
     st.release("a2")
     st.lease("a3", 2)
     path = tmp_path / "sub" / "state.json"

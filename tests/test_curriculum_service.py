@@ -1,5 +1,5 @@
 """The curriculum service as a real process over real Zenoh on loopback: leases, outcomes
-and pushed levels, liveliness, restart with persisted state, and bad messages."""
+and the levels they record, liveliness, restart with persisted state, and bad messages."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 import urllib.request
 from collections.abc import Callable, Iterator
@@ -173,95 +172,85 @@ def _levels(slots: list[SlotAssignment]) -> dict[int, int]:
 
 def test_leases_outcomes_liveliness_and_restart(cluster: Cluster) -> None:
     c, keys = cluster, cluster.keys
-    pushed: list[Assignments] = []
-    lock = threading.Lock()
+    got = c.assign("a1", 8)
+    assert got.actor == "a1" and [s.slot for s in got.slots] == list(range(8))
+    assert all(s.level == 0 for s in got.slots)
+    assert c.assign("a1", 8) == got  # a repeated request: the same slots
 
-    def on_push(sample: zenoh.Sample) -> None:
-        msg = decode(sample.payload.to_bytes(), ASSIGNMENTS, Assignments, 1 << 26)[0]
-        with lock:
-            pushed.append(msg)
-
-    sub = c.client.declare_subscriber(keys.assignments("a1"), on_push)
-    try:
-        got = c.assign("a1", 8)
-        assert got.actor == "a1" and [s.slot for s in got.slots] == list(range(8))
-        assert all(s.level == 0 for s in got.slots)
-        assert c.assign("a1", 8) == got  # a repeated request: the same slots
-        time.sleep(0.3)  # let the push subscription reach the router
-
-        # successes -> new levels pushed; the actor's view follows the pushes
-        known = {s.slot: s for s in got.slots}
-        for rnd in range(3):
-            outs = [
-                Outcome(**s.model_dump(), success=True, failure=False, length=50)
-                for s in known.values()
-            ]
-            c.client.put(keys.outcome("a1"), encode(OUTCOMES, Outcomes(actor="a1", outcomes=outs)))
-
-            def synced(rnd: int = rnd) -> bool:
-                st = c.state()
-                if sum(v.episodes for v in st.counters.values()) != 8 * (rnd + 1):
-                    return False
-                with lock:
-                    for msg in pushed:
-                        for s in msg.slots:
-                            known[s.slot] = s
-                    pushed.clear()
-                return {s.slot: s.level for s in st.slots} == _levels(list(known.values()))
-
-            _until(synced, 5.0, f"round {rnd}'s pushes")
-        levels = _levels(list(known.values()))
-        assert any(lv > 0 for lv in levels.values())
-        assert c.assign("a1", 8).slots == sorted(known.values(), key=lambda s: s.slot)
-
-        # a1's liveliness token goes away -> its slots go back to the pool, levels kept
-        token = c.client.liveliness().declare_token(keys.alive("actor", "a1"))
-        time.sleep(0.3)
-        token.undeclare()
-        st = c.state_when(lambda s: all(x.actor is None for x in s.slots), "a1's release")
-        assert {s.slot: s.level for s in st.slots} == levels
-        assert st.unconfirmed == []
-
-        # a2 gets those very slots, with their levels
-        a2 = c.assign("a2", 8)
-        assert _levels(a2.slots) == levels
-        a3 = c.assign("a3", 2)  # an actor without a liveliness token
-        assert [s.slot for s in a3.slots] == [8, 9]
-        summary = _until(
-            lambda: (got := _summary(c)) is not None and got.leased_slots == 10 and got,
-            6.0,
-            "a summary with 10 leased slots",
+    # the actor draws each next level; the service records it
+    known = {s.slot: s.level for s in got.slots}
+    for rnd in range(3):
+        outs = []
+        for s in got.slots:
+            fail = rnd == 2 and s.slot % 2 == 1
+            nxt = max(known[s.slot] - 1, 0) if fail else known[s.slot] + 1
+            outs.append(Outcome(**{**s.model_dump(), "level": known[s.slot]},
+                                success=not fail, failure=fail, length=50,
+                                next_level=nxt))  # fmt: skip
+            known[s.slot] = nxt
+        c.client.put(keys.outcome("a1"), encode(OUTCOMES, Outcomes(actor="a1", outcomes=outs)))
+        c.state_when(
+            lambda st, n=8 * (rnd + 1): sum(v.episodes for v in st.counters.values()) == n,
+            f"round {rnd}'s outcomes",
         )
-        assert summary.free_slots == 0 and sum(summary.episodes.values()) == 24
+    st = c.state()
+    assert (
+        {s.slot: s.level for s in st.slots}
+        == known
+        == {i: 3 if i % 2 == 0 else 1 for i in range(8)}
+    )
+    assert st.ignored == {}
+    levels = known
+    assert _levels(c.assign("a1", 8).slots) == levels
+    text = c.service.metrics()
+    assert _metric(text, "curriculum_level_resyncs_total", run=RUN) == 0.0
 
-        # restart: levels and leases come back; a2 (token present) keeps its slots, a3's
-        # leases are released after the grace period
-        a2_token = c.client.liveliness().declare_token(keys.alive("actor", "a2"))
-        time.sleep(0.3)
-        before = c.state()
-        assert c.service.stop() == 0
-        saved = json.loads((c.service.run_dir / "curriculum_state.json").read_text())
-        assert [s["actor"] for s in saved["slots"]] == ["a2"] * 8 + ["a3"] * 2
-        c.service.start()
-        c.wait_ready()
-        after = c.state()
-        assert [(s.slot, s.level, s.task, s.group) for s in after.slots] == [
-            (s.slot, s.level, s.task, s.group) for s in before.slots
-        ]
-        assert after.counters == before.counters
-        st = c.state_when(lambda s: not s.unconfirmed, "leases to settle", timeout=8.0)
-        assert {s.slot for s in st.slots if s.actor == "a2"} == set(levels)
-        assert [s.actor for s in st.slots if s.slot in (8, 9)] == [None, None]
-        assert c.assign("a2", 8) == a2  # re-requesting after the restart: same slots
-        a2_token.undeclare()
+    # a1's liveliness token goes away -> its slots go back to the pool, levels kept
+    token = c.client.liveliness().declare_token(keys.alive("actor", "a1"))
+    time.sleep(0.3)
+    token.undeclare()
+    st = c.state_when(lambda s: all(x.actor is None for x in s.slots), "a1's release")
+    assert {s.slot: s.level for s in st.slots} == levels
+    assert st.unconfirmed == []
 
-        text = c.service.metrics()
-        for terrain, task in (("flat", 0), ("gap", 3)):
-            lv = [s.level for s in st.slots if s.task == task]
-            mean = _metric(text, "curriculum_level_mean", run=RUN, terrain=terrain)
-            assert mean == pytest.approx(sum(lv) / len(lv))
-    finally:
-        sub.undeclare()
+    # a2 gets those very slots, with their levels
+    a2 = c.assign("a2", 8)
+    assert _levels(a2.slots) == levels
+    a3 = c.assign("a3", 2)  # an actor without a liveliness token
+    assert [s.slot for s in a3.slots] == [8, 9]
+    summary = _until(
+        lambda: (got := _summary(c)) is not None and got.leased_slots == 10 and got,
+        6.0,
+        "a summary with 10 leased slots",
+    )
+    assert summary.free_slots == 0 and sum(summary.episodes.values()) == 24
+
+    # restart: levels and leases come back; a2 (token present) keeps its slots, a3's
+    # leases are released after the grace period
+    a2_token = c.client.liveliness().declare_token(keys.alive("actor", "a2"))
+    time.sleep(0.3)
+    before = c.state()
+    assert c.service.stop() == 0
+    saved = json.loads((c.service.run_dir / "curriculum_state.json").read_text())
+    assert [s["actor"] for s in saved["slots"]] == ["a2"] * 8 + ["a3"] * 2
+    c.service.start()
+    c.wait_ready()
+    after = c.state()
+    assert [(s.slot, s.level, s.task, s.group) for s in after.slots] == [
+        (s.slot, s.level, s.task, s.group) for s in before.slots
+    ]
+    assert after.counters == before.counters
+    st = c.state_when(lambda s: not s.unconfirmed, "leases to settle", timeout=8.0)
+    assert {s.slot for s in st.slots if s.actor == "a2"} == set(levels)
+    assert [s.actor for s in st.slots if s.slot in (8, 9)] == [None, None]
+    assert c.assign("a2", 8) == a2  # re-requesting after the restart: same slots
+    a2_token.undeclare()
+
+    text = c.service.metrics()
+    for terrain, task in (("flat", 0), ("gap", 3)):
+        lv = [s.level for s in st.slots if s.task == task]
+        mean = _metric(text, "curriculum_level_mean", run=RUN, terrain=terrain)
+        assert mean == pytest.approx(sum(lv) / len(lv))
     log = c.service_log()
     assert "restored 10 slots" in log and "actor a3 did not come back" in log
 
@@ -302,7 +291,7 @@ def test_bad_messages_are_dropped_and_counted(cluster: Cluster) -> None:
         msg = {"schema": schema, "kind": OUTCOMES, "header": header, "arrays": {}}
         return msgpack.packb(msg, use_bin_type=True)
 
-    good = Outcome(**slots[0].model_dump(), success=False, failure=True, length=3)
+    good = Outcome(**slots[0].model_dump(), success=False, failure=True, length=3, next_level=0)
     bad_task = {**good.model_dump(), "task": 42}
     c.client.put(key, b"\xc1\xc1 definitely not msgpack")
     c.client.put(key, envelope(SCHEMA_VERSION + 7, Outcomes(actor="a1", outcomes=[]).model_dump()))
@@ -311,7 +300,9 @@ def test_bad_messages_are_dropped_and_counted(cluster: Cluster) -> None:
     c.client.put(key, encode(OUTCOMES, Outcomes(actor="zz", outcomes=[good])))  # key says a1
     assert query(c.client, keys.assign, b"\x93garbage", 2.0) is None  # error reply
     assert query(c.client, keys.assign, None, 2.0) is None
-    foreign = Outcome(slot=3000, task=0, level=0, group=0, success=True, failure=False, length=1)
+    foreign = Outcome(
+        slot=3000, task=0, level=0, group=0, success=True, failure=False, length=1, next_level=1
+    )
     c.client.put(key, encode(OUTCOMES, Outcomes(actor="a1", outcomes=[good, foreign])))
 
     # still serving, and the good outcome was applied

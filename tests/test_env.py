@@ -473,3 +473,38 @@ def test_the_waypoint_term_rewards_a_straight_walk_from_the_spawn(seed: int) -> 
         pos[0, 0] += vx * env.policy_dt
         assert len(values) < 2000, "the walk never reached the goal"
     assert min(values) > 0.99, f"a step of the walk {offset:+.2f} m off was not fully rewarded"
+
+
+@pytest.mark.parametrize("leg_contact_ends", [False, True])
+def test_hip_or_thigh_contact_ends_an_episode_only_when_configured(
+    leg_contact_ends: bool,
+) -> None:
+    env = make_env(2, termination={"leg_contact_ends": leg_contact_ends})
+    assign_all(env, FLAT)
+    env.reset()
+    env.qpos[0, 2] = 0.10  # crouched, thighs swung back onto the ground, trunk clear
+    env.qpos[0, 7:] = np.tile([0.0, -0.5, -0.9], 4)
+    res = env.step(zeros(env))
+    assert res.terminated[0] == leg_contact_ends and not res.terminated[1]
+    if leg_contact_ends:
+        (out,) = res.outcomes
+        assert out.ended_by == "leg_contact" and out.leg_contact
+        return
+    env.end_episodes(np.arange(2))  # the episode runs on; its outcome records the touch
+    outs = {o.slot: o for o in env.step(zeros(env)).outcomes}
+    assert outs[0].ended_by == outs[1].ended_by == "timeout"
+    assert outs[0].leg_contact and not outs[1].leg_contact
+
+
+def test_each_end_names_its_cause() -> None:
+    env = make_env(3)
+    assign_all(env, FLAT)
+    env.reset()
+    env.qpos[0, 3:7] = (0.7071, 0.7071, 0.0, 0.0)  # on its side: tilt (hips touch too)
+    env.qpos[0, 2] = 0.12
+    env.qpos[1, 2] = 0.06  # trunk on the ground, legs folded forward
+    env.qpos[1, 7:] = np.tile([0.0, 1.57, -0.9], 4)
+    outs = {o.slot: o for o in env.step(zeros(env)).outcomes}
+    assert outs[0].ended_by == "tilt" and outs[0].leg_contact
+    assert outs[1].ended_by == "trunk_contact"
+    assert 2 not in outs

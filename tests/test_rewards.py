@@ -323,12 +323,37 @@ def test_contributions_sum_to_total() -> None:
     s.episode_step = rng.integers(0, 5, n)
     s.terminated = rng.random(n) < 0.2
     ids = rng.integers(0, len(TERRAINS), n)
-    mgr = RewardManager(CFG, DT)
+    mgr = RewardManager(RewardConfig(only_positive_rewards=False), DT)
     total, parts = mgr.compute(s, ids)
     assert total.shape == (n,) and total.dtype == np.float32
     assert set(parts) == set(mgr.term_names)
     np.testing.assert_allclose(sum(parts.values()), total, rtol=1e-5, atol=1e-6)
     assert np.all(np.isfinite(total))
+    # clipped: the sum without termination floored at 0, then the termination penalty
+    clipped, clipped_parts = RewardManager(CFG, DT).compute(s, ids)
+    for name in parts:
+        np.testing.assert_array_equal(clipped_parts[name], parts[name])
+    living = total - parts["termination"]
+    want = np.maximum(living, 0.0) + parts["termination"]
+    np.testing.assert_allclose(clipped, want, rtol=1e-5, atol=1e-6)
+    assert (living < 0).any() and (parts["termination"] < 0).any()  # both cases exercised
+
+
+def test_only_positive_rewards_makes_ending_dearer_than_living() -> None:
+    """On a hard tile where every step's sum is negative, an early termination beats
+    living to the timeout without the clip, and never with it."""
+    s = make_state(1, projected_gravity=[[0.0, 0.0, -1.0]], base_height=[0.15])
+    s.commands[:] = [1.0, 0.0, 0.0]  # waypoint straight ahead, robot standing still
+    ended = make_state(1, projected_gravity=[[0.0, 0.0, -1.0]], base_height=[0.15],
+                       terminated=[True])  # fmt: skip
+    ended.commands[:] = s.commands
+    ids = np.array([T["climb_up"]])
+    steps = 1000  # 20 s at 50 Hz
+    for clip, ending_pays in ((False, True), (True, False)):
+        mgr = RewardManager(RewardConfig(only_positive_rewards=clip), DT)
+        living = float(mgr.compute(s, ids)[0][0]) * steps
+        ending = float(mgr.compute(ended, ids)[0][0])
+        assert (ending > living) is ending_pays, (clip, ending, living)
 
 
 def test_eval_terrains_use_flat_weights() -> None:

@@ -50,9 +50,15 @@ def flat_rewards(seed: int, run_dir: Path, learn: bool, iterations: int = 30) ->
     CTS-MoE update after each one (``learn``), or of the initial policy, never updated."""
     # 2 s episodes: every rollout mixes episode phases, so the control's reward holds steady
     # instead of following one episode from the spawn; a fixed learning rate: over the first
-    # few thousand samples the KL-adaptive rate of these tiny networks sits near its floor
+    # few thousand samples the KL-adaptive rate of these tiny networks sits near its floor;
+    # the unclipped reward (the margins below were measured on it; the clip is tested with
+    # the rewards)
     cfg = tiny_run(
-        env={"num_envs": 16, "sim": {"episode_length_s": 2.0}},
+        env={
+            "num_envs": 16,
+            "sim": {"episode_length_s": 2.0},
+            "rewards": {"only_positive_rewards": False},
+        },
         trainer={"tasks": ["flat"], "steps_per_env": 24, "save_interval": 1000},
         algorithm={"schedule": "fixed"},
     ).model_copy(update={"seed": seed})

@@ -3,16 +3,19 @@
 Stateless: at start it asks the learner for the run's config and the latest weights and the
 curriculum service for env slots; nothing about an actor is configured anywhere else.
 
-- Each env of the actor runs one global slot's assignment (task, level, group). New levels
-  pushed by the curriculum apply at that env's next reset (``Go1VecEnv.assign``).
+- Each env of the actor runs one global slot's assignment (task, level, group). As an
+  episode ends, before the env resets, the actor draws the slot's next level by the
+  curriculum rule (``curriculum_step.advance_levels``), so a new level applies to the very
+  next episode.
 - Rollout chunks of T steps are published on ``rollout/<actor>``, tagged with the actor id
   and the oldest weights version used in the chunk.
 - New weights are swapped in as soon as they arrive, between two env steps.
-- Finished episodes go to the curriculum (``outcomes/<actor>``) with their global slot. While
-  the curriculum service is down (its liveliness token gone) the actor keeps its current
-  assignments and drops the outcomes, counting them: the curriculum's rule is applied to a
-  slot's state as it is now, so replaying old outcomes after a restart would apply them to
-  levels they were not produced at. It asks for slots again when the service comes back.
+- Finished episodes go to the curriculum (``outcomes/<actor>``) after each chunk, with
+  their global slot and the level drawn for the next episode; the service checks and
+  records them. While the curriculum service is down (its liveliness token gone) the actor
+  goes on drawing levels and drops the outcomes, counting them. When the service comes
+  back the actor asks for its slots again; for the slots it keeps, its own levels stand
+  (the service takes them from the next outcomes).
 - SIGTERM/SIGINT: the chunk in progress is dropped (the learner only takes whole T-step
   chunks), the liveliness token is withdrawn and the session closed.
 """
@@ -30,7 +33,7 @@ import torch
 import zenoh
 from prometheus_client import CollectorRegistry, Counter, Gauge
 
-from common.config import NUM_LEVELS, TRAIN_TASKS, RunConfig
+from common.config import TRAIN_TASKS, RunConfig
 from common.keys import Keys
 from common.messages import (
     ASSIGN_REQUEST,
@@ -55,7 +58,8 @@ from common.transport import RELIABLE, open_client, query, wait_for
 from common.wire import DecodeError, decode, encode
 from services.actor.assignments import fixed_assignments
 from services.actor.collector import RolloutCollector
-from services.actor.sim.env import EpisodeOutcome, Go1VecEnv
+from services.actor.curriculum_step import advance_levels
+from services.actor.sim.env import END_CAUSES, EpisodeOutcome, Go1VecEnv
 
 log = logging.getLogger("actor")
 MAX_CONFIG_BYTES = 1 << 20
@@ -109,6 +113,18 @@ class ActorMetrics:
             ["run", "actor", "terrain", "outcome"],
             registry=r,
         )
+        self.ends = Counter(
+            "actor_episode_ends",
+            "Finished episodes by what ended them (" + ", ".join(END_CAUSES) + ")",
+            ["run", "actor", "terrain", "cause"],
+            registry=r,
+        )
+        self.leg_contact = Counter(
+            "actor_leg_contact_episodes",
+            "Finished episodes in which a hip or thigh touched something, by outcome",
+            ["run", "actor", "terrain", "outcome"],
+            registry=r,
+        )
         self.tracking = Gauge(
             "actor_tracking_reward_fraction",
             "Tracking return over its maximum (velocity, or waypoint on point-tracking "
@@ -156,7 +172,7 @@ class ActorService:
         self.stop = threading.Event()
         self._lock = threading.Lock()
         self._pending_weights: tuple[int, dict[str, torch.Tensor], float] | None = None
-        self._pending_levels: list[SlotAssignment] = []
+        self._outbox: list[Outcome] = []  # outcomes of this chunk, sent after it
         self._curriculum_alive = False
         self._need_slots = True
         self._need_weights = False
@@ -178,7 +194,6 @@ class ActorService:
         self._shapes = {n: (t.dtype, tuple(t.shape)) for n, t in self.policy.state_dict().items()}
         self._decls = [
             s.declare_subscriber(k.weights, self._on_weights),
-            s.declare_subscriber(k.assignments(self.actor), self._on_assignments),
             s.liveliness().declare_subscriber(
                 f"{k.root}/alive/curriculum/*", self._on_curriculum, history=True
             ),
@@ -193,6 +208,8 @@ class ActorService:
             raise RuntimeError("the learner's weights do not fit the run's config (see above)")
         seed = cfg.seed + zlib.crc32(self.actor.encode())
         self.env = Go1VecEnv(cfg.env, seed=seed)
+        self.level_rng = np.random.default_rng([seed % 2**32, 1])
+        self.env.on_episode_end = self._episodes_ended
         n = self.env.num_envs
         # until the curriculum answers: the trainer's default assignments, no global slots
         self.env.assign(np.arange(n), *fixed_assignments(cfg, self.env.rng))
@@ -239,26 +256,6 @@ class ActorService:
             self._chunks_per_version = header.chunks_per_actor
         self._new_weights.set()
 
-    def _on_assignments(self, sample: zenoh.Sample) -> None:
-        try:
-            self._take_assignments(sample.payload.to_bytes())
-        except Exception as err:  # never let a message take the actor down
-            self.metrics.dropped.drop("assignments", "handler_error", repr(err))
-
-    def _take_assignments(self, payload: bytes) -> None:
-        try:
-            msg, _ = decode(
-                payload,
-                ASSIGNMENTS,
-                Assignments,
-                self.cfg.cluster.max_message_bytes,
-            )
-        except DecodeError as err:
-            self.metrics.dropped.drop("assignments", err.reason, err.detail)
-            return
-        with self._lock:
-            self._pending_levels.extend(msg.slots)
-
     def _on_learner(self, sample: zenoh.Sample) -> None:
         """A (re)started learner: ask for its weights after this chunk, whatever their
         version (it may have resumed from a checkpoint behind ours)."""
@@ -274,7 +271,7 @@ class ActorService:
             self._curriculum_alive = alive
         log.info(
             "curriculum service %s",
-            "up" if alive else "down: keeping assignments, dropping outcomes until it is back",
+            "up" if alive else "down: keeping slots and levels, dropping outcomes until it is back",
         )
 
     # ------------------------------------------------------------------ between steps
@@ -303,7 +300,9 @@ class ActorService:
     # ------------------------------------------------------------------ curriculum
     def _request_slots(self, timeout_s: float) -> None:
         """Lease one global slot per env; on success the slots apply at each env's next
-        reset. Without an answer the actor keeps what it runs."""
+        reset, except that a slot the env already runs keeps the level the actor drew for
+        it (the actor's is newer than a restarted service's). Without an answer the actor
+        keeps what it runs."""
         req = encode(ASSIGN_REQUEST, AssignRequest(actor=self.actor, num_slots=self.env.num_envs))
         got = query(self.session, self.keys.assign, req, timeout_s)
         if got is None:
@@ -318,7 +317,12 @@ class ActorService:
         except DecodeError as err:
             self.metrics.dropped.drop("assignments", err.reason, err.detail)
             return
-        self._assign(np.arange(self.env.num_envs), msg.slots)
+        _, level, _ = self.env.next_assignment()
+        slots = [
+            a.model_copy(update={"level": int(level[i])}) if a.slot == self.pending_slot[i] else a
+            for i, a in enumerate(msg.slots)
+        ]
+        self._assign(np.arange(self.env.num_envs), slots)
         with self._lock:
             self._need_slots = False
             self._curriculum_alive = True
@@ -333,41 +337,34 @@ class ActorService:
         )
         self.pending_slot[envs] = [a.slot for a in slots]
 
-    def _apply_levels(self) -> None:
-        with self._lock:
-            updates, self._pending_levels = self._pending_levels, []
-        where = {int(s): i for i, s in enumerate(self.pending_slot) if s >= 0}
-        mine = [(where[a.slot], a) for a in updates if a.slot in where]
-        if mine:
-            self._assign(np.array([i for i, _ in mine]), [a for _, a in mine])
-
-    def _report(self, outcomes: list[EpisodeOutcome]) -> None:
-        run, actor = self.metrics.labels
-        records = []
-        tracking: dict[str, list[float]] = {}
+    def _episodes_ended(self, outcomes: list[EpisodeOutcome]) -> None:
+        """``Go1VecEnv.on_episode_end``: before the envs reset, draw their next levels (not
+        where a newly leased slot is pending) and queue the outcomes; count them."""
+        m, (run, actor) = self.metrics, self.metrics.labels
         for o in outcomes:
             name = TRAIN_TASKS[o.task] if o.task < len(TRAIN_TASKS) else str(o.task)
             kind = "success" if o.success else "failure" if o.failure else "neither"
-            self.metrics.episodes.labels(run, actor, name, kind).inc()
+            m.episodes.labels(run, actor, name, kind).inc()
+            m.ends.labels(run, actor, name, o.ended_by).inc()
+            if o.leg_contact:
+                m.leg_contact.labels(run, actor, name, kind).inc()
+        keep = self.pending_slot != self.slot
+        self._outbox += advance_levels(self.env, outcomes, self.slot, self.level_rng, keep)
+        for o in outcomes:
+            self.slot[o.slot] = self.pending_slot[o.slot]  # its next episode starts now
+
+    def _report(self, outcomes: list[EpisodeOutcome]) -> None:
+        """After a chunk: the tracking gauges of its episodes, and its outcomes to the
+        curriculum (dropped and counted while the service is down)."""
+        run, actor = self.metrics.labels
+        tracking: dict[str, list[float]] = {}
+        for o in outcomes:
             frac = self.env.rewards.tracking_fraction(o.task, o.returns, o.length)
-            if frac == frac:
-                tracking.setdefault(name, []).append(frac)
-            slot = int(self.slot[o.slot])
-            self.slot[o.slot] = self.pending_slot[o.slot]  # its next episode has started
-            if slot >= 0 and o.task < len(TRAIN_TASKS) and o.level < NUM_LEVELS:
-                records.append(
-                    Outcome(
-                        slot=slot,
-                        task=o.task,
-                        level=o.level,
-                        group=o.group,
-                        success=o.success,
-                        failure=o.failure,
-                        length=o.length,
-                    )
-                )
+            if frac == frac and o.task < len(TRAIN_TASKS):
+                tracking.setdefault(TRAIN_TASKS[o.task], []).append(frac)
         for name, fracs in tracking.items():
             self.metrics.tracking.labels(run, actor, name).set(float(np.mean(fracs)))
+        records, self._outbox = self._outbox, []
         if not records:
             return
         with self._lock:
@@ -429,7 +426,6 @@ class ActorService:
         self.chunk += 1
         self._chunks_on_version += 1
         self._report(info.outcomes)
-        self._apply_levels()
         with self._lock:
             need = self._need_slots and self._curriculum_alive
             need_weights, self._need_weights = self._need_weights, False

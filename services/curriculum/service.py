@@ -2,8 +2,7 @@
 curriculum rule to their episode outcomes, over Zenoh.
 
     cts/<run>/curriculum/assign               queryable: AssignRequest -> Assignments
-    cts/<run>/outcomes/*                      subscriber: Outcomes -> rule -> pushes
-    cts/<run>/curriculum/assignments/<actor>  pub: Assignments with the slots whose level changed
+    cts/<run>/outcomes/*                      subscriber: Outcomes -> checked, recorded
     cts/<run>/alive/actor/*                   liveliness (history): DELETE releases the slots
     cts/<run>/curriculum/state                queryable: CurriculumStateMsg (kind CURRICULUM_STATE)
     cts/<run>/curriculum/summary              pub: CurriculumSummary, every ~2 s and after changes
@@ -14,9 +13,13 @@ at most every 0.5 s while it changes, and on exit; it is restored at start, with
 leases unconfirmed until the actor shows its liveliness token, asks again or sends outcomes
 (see ``state``'s docstring), and released after ``lease_grace_s`` otherwise.
 
-Zenoh runs the handlers on its own threads; one lock guards the state. Pushes are published
-while the lock is held, so an actor receives the level changes of a slot in order. No
-message can stop the service: decode errors are dropped and counted by reason, and any other
+The actors draw each slot's next level by the curriculum rule themselves, as its episode
+ends, so that it applies to the very next episode; their outcomes carry it, and the service
+checks that the rule could have made that move and records it (``CurriculumState.apply``).
+It sends nothing back: a slot's level reaches an actor when the slot is leased.
+
+Zenoh runs the handlers on its own threads; one lock guards the state. No message can stop
+the service: decode errors are dropped and counted by reason, and any other
 exception in a handler is logged and counted as ``handler_error``.
 """
 
@@ -30,7 +33,6 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
 
-import numpy as np
 import zenoh
 from prometheus_client import CollectorRegistry
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
@@ -95,8 +97,6 @@ class CurriculumService:
 
         self._lock = threading.Lock()
         self.state, self.restored = self._restore()
-        episodes = sum(c.episodes for c in self.state.counters.values())
-        self.rng = np.random.default_rng([cfg.seed % 2**32, episodes])
         # the Prometheus counters count this process's episodes (a restart resets them)
         self._base_episodes = self._episode_counts()
         self._base_ignored = dict(self.state.ignored)
@@ -276,11 +276,8 @@ class CurriculumService:
         if not msg.outcomes:
             return
         with self._lock:
-            changed = self.state.apply(msg, self.rng)
-            self._changed()
-            if changed and self._session is not None:
-                push = encode(ASSIGNMENTS, Assignments(actor=msg.actor, slots=changed))
-                self._session.put(self.keys.assignments(msg.actor), push)
+            if self.state.apply(msg):
+                self._changed()
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         actor = Keys.last_chunk(str(sample.key_expr))
@@ -379,7 +376,8 @@ class CurriculumService:
 class _StateCollector(Collector):
     """``curriculum_level_mean``, ``curriculum_slots``, ``curriculum_success_rate``,
     ``curriculum_episodes_total``, ``curriculum_outcomes_ignored_total``,
-    ``curriculum_slots_leased`` and ``curriculum_slots_free``, read from the state."""
+    ``curriculum_level_resyncs_total``, ``curriculum_slots_leased`` and
+    ``curriculum_slots_free``, read from the state."""
 
     def __init__(self, service: CurriculumService) -> None:
         self.svc = service
@@ -390,6 +388,7 @@ class _StateCollector(Collector):
             summary = svc.state.summary()
             episodes = svc._episode_counts()
             ignored = dict(svc.state.ignored)
+            resyncs = svc.state.resyncs
         mean = GaugeMetricFamily(
             "curriculum_level_mean", "Mean level over a terrain's slots", labels=["run", "terrain"]
         )
@@ -415,17 +414,24 @@ class _StateCollector(Collector):
             eps.add_metric([run, *key], n - svc._base_episodes.get(key, 0))
         ign = CounterMetricFamily(
             "curriculum_outcomes_ignored",
-            "Outcomes not applied (slot unknown, not leased to the sender, or not its current "
-            "assignment) by this process, by reason",
+            "Outcomes not recorded (slot unknown, not leased to the sender, another task or "
+            "group than the slot's, a level move the rule cannot make) by this process, by "
+            "reason",
             labels=["run", "reason"],
         )
         for reason, n in sorted(ignored.items()):
             ign.add_metric([run, reason], n - svc._base_ignored.get(reason, 0))
+        resync = CounterMetricFamily(
+            "curriculum_level_resyncs",
+            "Outcomes whose level was not the slot's recorded one: the actor's was taken",
+            labels=["run"],
+        )
+        resync.add_metric([run], resyncs)
         leased = GaugeMetricFamily("curriculum_slots_leased", "Slots leased", labels=["run"])
         leased.add_metric([run], summary.leased_slots)
         free = GaugeMetricFamily("curriculum_slots_free", "Slots in the pool", labels=["run"])
         free.add_metric([run], summary.free_slots)
-        yield from (mean, slots, rate, eps, ign, leased, free)
+        yield from (mean, slots, rate, eps, ign, resync, leased, free)
 
 
 def _ranges(slots: list[Any]) -> str:

@@ -40,8 +40,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from common.config import NUM_LEVELS, STUDENT, TEACHER, TRAIN_TASKS, RunConfig
+from common.curriculum_rule import is_allowed
 from common.messages import CurriculumSummary, Outcome, Outcomes, SlotAssignment
-from services.curriculum.curriculum_rule import next_level
 
 STATE_FORMAT = 1
 MAX_SLOTS = 1 << 16  # the pool never grows beyond this (a guard against runaway requests)
@@ -49,8 +49,8 @@ MAX_SLOTS = 1 << 16  # the pool never grows beyond this (a guard against runaway
 _ActorName = Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]+$")]
 
 # reasons an outcome is ignored (counted in ``CurriculumState.ignored``)
-UNKNOWN_SLOT, NOT_LEASED, STALE, CONTRADICTORY = (
-    "unknown_slot", "not_leased", "stale_assignment", "contradictory",
+UNKNOWN_SLOT, NOT_LEASED, STALE, CONTRADICTORY, FORBIDDEN = (
+    "unknown_slot", "not_leased", "stale_assignment", "contradictory", "forbidden_level",
 )  # fmt: skip
 
 
@@ -132,6 +132,7 @@ class CurriculumState:
         self.slots: list[Slot] = []
         self.counters: dict[int, TaskCounters] = {}
         self.ignored: dict[str, int] = {}
+        self.resyncs = 0  # outcomes whose level was not the slot's (see ``apply``)
         self.unconfirmed: set[str] = set()
 
     # ------------------------------------------------------------------ leases
@@ -202,36 +203,40 @@ class CurriculumState:
         s = self.slots[o.slot]
         if s.actor != actor:
             return NOT_LEASED
-        if (s.task, s.level, s.group) != (o.task, o.level, o.group):
+        if (s.task, s.group) != (o.task, o.group):
             return STALE
         if o.success and o.failure:
             return CONTRADICTORY
+        if not is_allowed(o.level, o.next_level, o.success, o.failure):
+            return FORBIDDEN
         return None
 
-    def apply(self, outcomes: Outcomes, rng: np.random.Generator) -> list[SlotAssignment]:
-        """Apply the curriculum rule to every outcome of a slot leased to the sending actor
-        whose (task, level, group) is the slot's current assignment; count and ignore the
-        others (``ignored``, by reason). Returns the slots whose level changed."""
-        changed: dict[int, Slot] = {}
-        applied = False
+    def apply(self, outcomes: Outcomes) -> int:
+        """Record the outcomes of slots leased to the sending actor: count each result and
+        set the slot's level to the outcome's ``next_level``, which the actor drew by the
+        curriculum rule and already runs. Outcomes of a slot the sender does not hold, with
+        another task or group than the slot's, or with a transition the rule cannot make
+        are counted in ``ignored`` (by reason) and change nothing. An outcome's ``level``
+        may differ from the slot's: the lease holder runs the slot, so its level is taken
+        (counted in ``resyncs``); this happens when a restarted service's state file is
+        older than the actor's last outcomes. Returns the number of outcomes recorded."""
+        recorded = 0
         for o in outcomes.outcomes:
             reason = self._why_ignored(outcomes.actor, o)
             if reason is not None:
                 self.ignored[reason] = self.ignored.get(reason, 0) + 1
                 continue
-            applied = True
+            recorded += 1
             s = self.slots[o.slot]
             c = self.counters.setdefault(s.task, TaskCounters())
             c.episodes += 1
             c.successes += int(o.success)
             c.failures += int(o.failure)
-            level = next_level(s.level, o.success, o.failure, rng)
-            if level != s.level:
-                s.level = level
-                changed[s.slot] = s
-        if applied:
+            self.resyncs += int(o.level != s.level)
+            s.level = o.next_level
+        if recorded:
             self.unconfirmed.discard(outcomes.actor)
-        return [changed[i].assignment() for i in sorted(changed)]
+        return recorded
 
     # ------------------------------------------------------------------ views
     def task_ids(self) -> list[int]:

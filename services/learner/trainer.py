@@ -5,12 +5,12 @@ encoder, student envs through the student encoder and its GRU), runs ``CTSPPO.up
 the batch, logs progress to stdout and TensorBoard, and checkpoints every
 ``save_interval`` iterations.
 
-The curriculum runs in process through the curriculum service's own code: the envs are the
-N slots of a ``CurriculumState`` (its task and student layout, its initial levels), and
-every finished episode goes through ``CurriculumState.apply`` (the paper's rule) as it
-ends, before the env resets, so a new level takes effect from the very next episode. The
-state is saved beside the checkpoints (``cluster.curriculum_state``) and restored on
-resume.
+The curriculum runs in process through the cluster's own code: the envs are the N slots of
+a ``CurriculumState`` (its task and student layout, its initial levels); as an episode
+ends, before the env resets, ``curriculum_step.advance_levels`` draws its next level by the
+paper's rule, as an actor does, and ``CurriculumState.apply`` records it, as the curriculum
+service does, so a new level takes effect from the very next episode. The state is saved
+beside the checkpoints (``cluster.curriculum_state``) and restored on resume.
 
 Resuming restores the learner exactly (weights, optimisers, POPArt, normalisers, learning
 rate, torch RNG) and the levels, and continues the iteration count; the envs start new
@@ -26,11 +26,12 @@ import numpy as np
 import torch
 from torch.utils.tensorboard import SummaryWriter
 
-from common.config import NUM_LEVELS, TRAIN_TASKS, RunConfig
-from common.messages import Outcome, Outcomes
+from common.config import TRAIN_TASKS, RunConfig
+from common.messages import Outcomes
 from common.models.cts_policy import CTSPolicy
 from common.rollout import RolloutBatch
 from services.actor.collector import RolloutCollector, RolloutInfo
+from services.actor.curriculum_step import advance_levels
 from services.actor.sim.env import EpisodeOutcome, Go1VecEnv
 from services.curriculum.state import CurriculumState, StateError
 from services.learner.checkpoint import (
@@ -83,15 +84,9 @@ class Trainer:
 
     def _episodes_ended(self, outcomes: list[EpisodeOutcome]) -> None:
         """The curriculum rule on finished episodes, before their envs reset."""
-        records = [
-            Outcome(slot=int(self.slot_of_env[o.slot]), task=o.task, level=o.level,
-                    group=o.group, success=o.success, failure=o.failure, length=o.length)
-            for o in outcomes
-            if o.task < len(TRAIN_TASKS) and o.level < NUM_LEVELS
-        ]  # fmt: skip
+        records = advance_levels(self.env, outcomes, self.slot_of_env, self.curriculum_rng)
         if records:
-            batch = Outcomes(actor=TRAINER, outcomes=records)
-            self._assign(self.curriculum.apply(batch, self.curriculum_rng))
+            self.curriculum.apply(Outcomes(actor=TRAINER, outcomes=records))
 
     def mean_levels(self) -> dict[str, float]:
         """Mean curriculum level per training task."""

@@ -60,6 +60,10 @@ def _per_id(name: str, a: np.ndarray | int, n: int) -> np.ndarray:
     return arr
 
 
+# what ended an episode (``EpisodeOutcome.ended_by``), in the order a step checks them
+END_CAUSES = ("blow_up", "trunk_contact", "leg_contact", "tilt", "fall", "timeout")
+
+
 @dataclass
 class EpisodeOutcome:
     """What one finished episode of one env slot achieved."""
@@ -73,6 +77,8 @@ class EpisodeOutcome:
     terminated: bool  # ended by a failure condition (not by timeout)
     timed_out: bool
     blew_up: bool  # physics became non-finite or ran away
+    ended_by: str  # END_CAUSES: what ended it
+    leg_contact: bool  # a hip or thigh touched something above the termination force
     distance: float  # m, xy distance from the spawn point
     commanded_distance: float  # m, the commands' displacement over the whole episode length
     length: int  # policy steps
@@ -192,7 +198,7 @@ class Go1VecEnv:
         self.foot_ids = legs("foot")
         self.body_contact_ids = np.concatenate(
             [self.trunk_ids[:, None], legs("hip"), legs("thigh"), legs("calf")], axis=1
-        )  # [N, 13]: trunk, hips, thighs, calves (the first 9 end an episode on contact)
+        )  # [N, 13]: trunk, hips, thighs, calves (see _terminations for which end an episode)
         robot_bodies = [np.arange(t, t + go1.NBODY) for t in self.trunk_ids]
         self.robot_geoms = [np.flatnonzero(np.isin(m.geom_bodyid, b)) for b in robot_bodies]
         self._base_mass = m.body_mass[self.trunk_ids].copy()
@@ -236,6 +242,8 @@ class Go1VecEnv:
         self.depth = np.zeros((n, d.height, d.width), np.float32)
         self._blown = np.zeros(n, bool)
         self._end = np.zeros(n, bool)  # end_episodes: time out at the next step
+        self._cause = np.full(n, len(END_CAUSES) - 1, np.int8)  # index into END_CAUSES
+        self._leg_contact = np.zeros(n, bool)  # a hip or thigh touched, this episode
 
     # ------------------------------------------------------------------ views
     @property
@@ -282,6 +290,10 @@ class Go1VecEnv:
         if bad_group.size:
             raise ValueError(f"group must be 0 (teacher) or 1 (student), got {bad_group.tolist()}")
         self._next[:, ids] = task, level, group
+
+    def next_assignment(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Copies of what each env runs from its next reset: (task, level, group), [N] each."""
+        return self._next[0].copy(), self._next[1].copy(), self._next[2].copy()
 
     def fix_commands(self, commands: np.ndarray | None) -> None:
         """Evaluation: from each env's next reset on, hold commands [N, 3] (v_x m/s, v_y m/s,
@@ -352,6 +364,7 @@ class Go1VecEnv:
         self.episode_returns[ids] = 0.0
         self._blown[ids] = False
         self._end[ids] = False
+        self._leg_contact[ids] = False
         self.history[ids] = 0.0
 
     def _randomize(self, ids: np.ndarray) -> None:
@@ -401,7 +414,7 @@ class Go1VecEnv:
         base_height = self.base_height()
         self.waypoints.update(q[:, 0:2])
 
-        terminated = self._terminations(q, gravity) | self._blown
+        terminated = self._terminations(q, gravity)
         self.episode_step += 1
         timed_out = ((self.episode_step >= self.max_episode_steps) | self._end) & ~terminated
         self._end[:] = False
@@ -495,11 +508,23 @@ class Go1VecEnv:
         self.foot_force[bad], self.body_force[bad] = 0.0, 0.0
 
     def _terminations(self, q: np.ndarray, gravity: np.ndarray) -> np.ndarray:
+        """Failure ends [N] bool; records each env's cause (``END_CAUSES``, the first that
+        holds) and whether a hip or thigh touched. Trunk contact always ends an episode,
+        hip or thigh contact only with ``termination.leg_contact_ends``."""
         t = self.cfg.termination
-        contact = (self.body_force[:, :9] > t.contact_force).any(1)  # trunk, hips or thighs
-        tilt = gravity[:, 2] > -np.cos(np.deg2rad(t.max_tilt_deg))
-        fall = q[:, 2] < self._floor_ref[self.task, self.level] - t.fall_depth
-        return contact | tilt | fall
+        legs = (self.body_force[:, 1:9] > t.contact_force).any(1)  # hips and thighs
+        self._leg_contact |= legs
+        causes = (
+            self._blown,
+            self.body_force[:, 0] > t.contact_force,
+            legs & t.leg_contact_ends,
+            gravity[:, 2] > -np.cos(np.deg2rad(t.max_tilt_deg)),
+            q[:, 2] < self._floor_ref[self.task, self.level] - t.fall_depth,
+        )
+        self._cause[:] = len(END_CAUSES) - 1
+        for k in range(len(causes) - 1, -1, -1):  # the first cause that holds wins
+            self._cause[causes[k]] = k
+        return self._cause < len(END_CAUSES) - 1
 
     def _outcomes(
         self, done: np.ndarray, terminated: np.ndarray, timed_out: np.ndarray
@@ -528,7 +553,8 @@ class Go1VecEnv:
                 slot=i, task=int(self.task[i]), level=int(self.level[i]), group=int(self.group[i]),
                 success=bool(success[j]), failure=bool(failure[j]),
                 terminated=bool(terminated[i]), timed_out=bool(timed_out[i]),
-                blew_up=bool(self._blown[i]), distance=float(dist[j]),
+                blew_up=bool(self._blown[i]), ended_by=END_CAUSES[self._cause[i]],
+                leg_contact=bool(self._leg_contact[i]), distance=float(dist[j]),
                 commanded_distance=float(commanded[j]),
                 length=int(self.episode_step[i]),
                 returns={name: float(self.episode_returns[i, k]) for k, name in enumerate(names)},

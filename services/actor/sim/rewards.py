@@ -205,7 +205,10 @@ class RewardManager:
     missing from the config are 0. With ``shared_reward`` every task uses the Flat row; with
     ``scale_by_dt`` every weight is multiplied by ``policy_dt`` (s). Terms whose weight is 0
     for every task are not computed and do not appear in ``term_names``. Evaluation terrains
-    (ids >= len(TRAIN_TASKS)) use the Flat row.
+    (ids >= len(TRAIN_TASKS)) use the Flat row. With ``only_positive_rewards`` (legged_gym's
+    remedy) the sum of every term but ``termination`` is clipped at 0 each step and the
+    termination penalty is added after the clip, so that ending an episode early never
+    beats living through it; the per-term contributions are reported unclipped.
     """
 
     def __init__(self, cfg: RewardConfig, policy_dt: float) -> None:
@@ -279,5 +282,10 @@ class RewardManager:
         for j, (name, fn) in enumerate(zip(self._names, self._fns, strict=True)):
             c = w[:, j] * fn(state, self.cfg)
             parts[name] = c
-            total += c
+            if name != "termination":
+                total += c
+        if self.cfg.only_positive_rewards:
+            total = np.maximum(total, _F32(0.0))
+        if "termination" in parts:
+            total += parts["termination"]
         return total, parts

@@ -8,6 +8,11 @@
 Success and failure are decided by the env (``services.actor.sim.env.classify_episode``);
 an episode that is neither (it travelled at least half the commanded distance without
 reaching the goal) keeps its level.
+
+Whoever runs the env draws the next level (``next_level``) as the episode ends, before the
+env resets, so the new level applies to the very next episode: the actor in the cluster,
+the in-process trainer alone. The curriculum service only records the transitions the
+outcomes report, after checking each one with ``is_allowed``.
 """
 
 from __future__ import annotations
@@ -47,3 +52,17 @@ def next_level(
             return 0
         return max(level - 1, 0)
     return level
+
+
+def is_allowed(
+    level: int, new_level: int, success: bool, failure: bool, num_levels: int = NUM_LEVELS
+) -> bool:
+    """Whether ``next_level`` can move a slot from ``level`` to ``new_level`` after an
+    episode with this result (both levels within 0..``num_levels - 1``)."""
+    if not (0 <= level < num_levels and 0 <= new_level < num_levels) or (success and failure):
+        return False
+    if success:
+        return new_level == min(level + 1, num_levels - 1) or new_level < max(level, 1)
+    if failure:
+        return new_level in (0, max(level - 1, 0))
+    return new_level == level
