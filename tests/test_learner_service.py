@@ -19,23 +19,17 @@ def chunk(actor: str, envs: int, steps: int) -> Chunk:
 
 
 @pytest.mark.parametrize(
-    ("lag", "batch", "actors", "expected"),
+    ("batch", "actors", "expected"),
     [
-        (4, 48, 1, 2),  # one chunk a batch, plus one collected during the update
-        (0, 48, 1, 1),  # hand-off: the share only, then wait for the new weights
-        (4, 96, 2, 2),  # two actors share a two-chunk batch
-        (0, 96, 2, 1),
-        (0, 100, 2, 2),  # a share is rounded up: the batch is always filled
+        (48, 1, 1),  # one chunk a batch
+        (96, 2, 1),  # two actors share a two-chunk batch
+        (100, 2, 2),  # a share is rounded up: the batch is always filled
+        (192, 2, 2),
     ],
 )
-def test_actors_are_asked_for_their_share_plus_one_unless_they_hand_off(
-    tmp_path, lag, batch, actors, expected
-) -> None:
+def test_actors_are_asked_for_their_share_of_a_batch(tmp_path, batch, actors, expected) -> None:
     steps = 8
-    cfg = small_config(
-        trainer={"steps_per_env": steps},
-        cluster={"max_policy_lag": lag, "learner_batch_env_steps": batch},
-    )
+    cfg = small_config(trainer={"steps_per_env": steps}, cluster={"learner_batch_env_steps": batch})
     learner = LearnerService(cfg, tmp_path, "tcp/127.0.0.1:1", metrics_port=0)
     chunks = [chunk(f"actor-{i}", 6, steps) for i in range(actors)]
     assert learner._chunks_per_actor(chunks) == expected

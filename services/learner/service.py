@@ -446,18 +446,13 @@ class LearnerService:
         )
 
     def _chunks_per_actor(self, chunks: list[Chunk]) -> int:
-        """How many chunks each actor should send for the next version: its share of a
-        batch, plus one to collect while the learner updates. Actors that run further
-        ahead would only compete with the update for CPU and make chunks that go stale.
-
-        With ``max_policy_lag`` 0 a chunk collected during an update would be stale, so
-        actors send their share only and wait for the new weights: the hand-off that suits
-        actors sharing the learner's cores (``BENCHMARKS.md``)."""
+        """How many chunks each actor should send per version: its share of a batch,
+        rounded up so that the batch is always filled. The actors' credit
+        (``services/actor/pacing.py``) adds one chunk, once, to collect while the learner
+        updates, unless ``max_policy_lag`` is 0 (the hand-off)."""
         actors = {c.header.actor for c in chunks}
         steps = sum(c.header.num_steps * c.header.num_envs for c in chunks) / len(chunks)
-        share = self.cfg.cluster.learner_batch_env_steps / (steps * len(actors))
-        ahead = 1 if self.cfg.cluster.max_policy_lag > 0 else 0
-        return math.ceil(share) + ahead
+        return math.ceil(self.cfg.cluster.learner_batch_env_steps / (steps * len(actors)))
 
     def save(self) -> Path:
         state = learner_state(self.cfg, self.iteration, self.alg)
