@@ -5,6 +5,8 @@ Every message is packed by ``common.wire.encode`` under its kind (the constants 
 
 from __future__ import annotations
 
+from typing import Annotated
+
 from pydantic import BaseModel, ConfigDict, Field
 
 from common.config import NUM_LEVELS, TRAIN_TASKS, RunConfig
@@ -80,7 +82,12 @@ class WeightsHeader(_Msg):
     version: int = Field(ge=0, description="policy version = learner iteration")
     published_at: float = Field(0.0, description="sender's wall clock at publishing, s")
     chunks_per_actor: int = Field(
-        0, ge=0, description="chunks an actor should send per version (0: no limit)"
+        0, ge=0, description="an actor's share of a batch, in chunks (0: no limit)"
+    )
+    chunks_done: dict[Annotated[str, Field(pattern=_ID)], int] = Field(
+        default_factory=dict,
+        description="per actor, the number of the last of its chunks the learner has used "
+        "or dropped (an actor's chunks sent after it are still in flight)",
     )
 
 

@@ -1,70 +1,95 @@
-"""The actors' chunk credit: one share per weights version, plus ``ahead`` chunks once."""
+"""The actors' window of chunks in flight, against a simulated learner."""
 
 from __future__ import annotations
 
 import pytest
 
-from services.actor.pacing import ChunkCredit
+from services.actor.pacing import ChunkWindow
 
 
-def sends(credit: ChunkCredit, most: int = 100) -> int:
-    """Chunks sent before the actor has to wait."""
-    n = 0
-    while credit.may_send() and n < most:
-        credit.sent()
-        n += 1
-    return n
+class Sim:
+    """One actor and a learner taking ``share`` chunks a batch from a FIFO queue."""
+
+    def __init__(self, ahead: int, share: int) -> None:
+        self.w, self.share = ChunkWindow(ahead), share
+        self.queue: list[tuple[int, int]] = []  # (chunk number, version it was made with)
+        self.version, self.next_chunk, self.done = 0, 0, None
+        self.w.on_weights(share, None)
+
+    def send_while_allowed(self, most: int = 50) -> int:
+        n = 0
+        while self.w.may_send() and n < most:
+            self.queue.append((self.next_chunk, self.version))
+            self.w.sent(self.next_chunk)
+            self.next_chunk += 1
+            n += 1
+        return n
+
+    def update(self) -> list[int]:
+        """The learner takes a batch (if it has one), updates, publishes; the policy lags of
+        the chunks it used."""
+        if len(self.queue) < self.share:
+            return []
+        batch, self.queue = self.queue[: self.share], self.queue[self.share :]
+        self.version += 1
+        self.done = batch[-1][0]
+        self.w.on_weights(self.share, self.done)
+        return [self.version - 1 - v for _, v in batch]
 
 
-def test_a_slow_learner_gets_one_share_per_version_after_the_first() -> None:
-    c = ChunkCredit(ahead=1)
-    c.new_version(0, share=2)
-    assert sends(c) == 3  # its share and one to collect during the update
-    for v in range(1, 6):  # the actor always waits: exactly one share per version
-        c.new_version(v, share=2)
-        assert sends(c) == 2
+@pytest.mark.parametrize("share", [1, 2, 3])
+def test_chunks_are_used_one_version_old_and_the_queue_stays_short(share: int) -> None:
+    sim = Sim(ahead=1, share=share)
+    lags = []
+    for _ in range(30):  # a learner slower than the actor: the actor always fills its window
+        sim.send_while_allowed()
+        lags += sim.update()
+        assert len(sim.queue) <= 1
+    assert max(lags[share:]) <= 1  # after the first batch: one version old at most
 
 
-def test_a_fast_learner_never_lets_the_credit_pile_up() -> None:
-    c = ChunkCredit(ahead=1)
-    for v in range(10):  # versions arrive faster than the actor spends its credit
-        c.new_version(v, share=2)
-    assert c.left == 3
-    c.new_version(20, share=2)  # a jump over versions: still capped
-    assert sends(c) == 3
+def test_a_surplus_is_used_up_instead_of_kept() -> None:
+    sim = Sim(ahead=1, share=2)
+    for _ in range(6):  # the actor sent extra chunks while the learner started (timeouts)
+        sim.queue.append((sim.next_chunk, 0))
+        sim.w.sent(sim.next_chunk)
+        sim.next_chunk += 1
+    assert sim.send_while_allowed() == 0  # the window is full
+    for _ in range(10):
+        sim.update()
+        sim.send_while_allowed()
+    sim.update()
+    assert len(sim.queue) <= 1  # as without the surplus: the window, less a batch
 
 
-def test_partly_spent_credit_carries_over() -> None:
-    c = ChunkCredit(ahead=1)
-    c.new_version(0, share=2)
-    c.sent()  # one of three sent when the next version arrives
-    c.new_version(1, share=2)
-    assert sends(c) == 3  # 2 left + 2 granted, capped at 3
-    c.new_version(2, share=2)
-    assert sends(c) == 2
+def test_hand_off_sends_a_share_then_waits_for_the_update() -> None:
+    sim = Sim(ahead=0, share=2)
+    for _ in range(5):
+        assert sim.send_while_allowed() == 2
+        assert sim.update() == [0, 0]  # made by the very weights the learner updates
+        assert sim.queue == []
 
 
-def test_hand_off_sends_a_share_then_waits() -> None:
-    c = ChunkCredit(ahead=0)
-    for v in range(3):
-        c.new_version(v, share=2)
-        assert sends(c) == 2
+def test_unknown_to_the_learner_means_nothing_in_flight() -> None:
+    w = ChunkWindow(ahead=1)
+    w.on_weights(1, None)
+    w.sent(0)
+    w.sent(1)
+    assert not w.may_send()
+    w.on_weights(1, None)  # a restarted learner: its queue is gone
+    assert w.in_flight() == 0 and w.may_send()
+    w.on_weights(1, 500)  # this actor restarted under an id the learner knows
+    assert w.in_flight() == 0 and w.may_send()
 
 
 def test_no_share_means_no_limit() -> None:
-    c = ChunkCredit(ahead=1)
-    c.new_version(0, share=0)
-    assert sends(c, most=50) == 50
-
-
-def test_a_restarted_learner_grants_one_share() -> None:
-    c = ChunkCredit(ahead=1)
-    c.new_version(40, share=1)
-    assert sends(c) == 2
-    c.new_version(12, share=1)  # lower version after a restart
-    assert sends(c) == 1
+    w = ChunkWindow(ahead=1)
+    w.on_weights(0, None)
+    for i in range(20):
+        assert w.may_send()
+        w.sent(i)
 
 
 def test_negative_ahead_is_refused() -> None:
     with pytest.raises(ValueError, match="ahead"):
-        ChunkCredit(ahead=-1)
+        ChunkWindow(ahead=-1)

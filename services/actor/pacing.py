@@ -1,39 +1,44 @@
-"""How far an actor may run ahead of the learner: a credit of chunks per weights version.
+"""How far an actor may run ahead of the learner: a window of chunks in flight.
 
-The learner asks each actor for its share of a batch per version (``WeightsHeader.
-chunks_per_actor``). Each new version adds that share to the actor's credit, which is
-capped at the share plus ``ahead`` chunks; a chunk sent spends one, and with no credit left
-the actor waits for the next version. ``ahead`` = 1 (``cluster.max_policy_lag`` > 0) lets
-the actors collect the next batch while the learner updates: the first version gets one
-share more, every later one exactly one share, so the actors send chunks as fast as the
-learner takes them and a chunk waits at most about one update for it. A limit per version
-("share + 1 on every version") would let actors that outrun the learner send two shares
-per version, and the surplus would sit in the learner's queue until it went stale.
-``ahead`` = 0 is the hand-off: a share, then wait for the update.
+A chunk is in flight from the moment the actor sends it until the learner has used it in a
+batch or dropped it. Each weights message carries the actor's share of a batch
+(``WeightsHeader.chunks_per_actor``) and, per actor, the number of the last chunk the
+learner has done with (``chunks_done``). The actor sends while fewer than its share plus
+``ahead`` chunks are in flight, and otherwise waits for the next weights. With ``ahead`` = 1
+(``cluster.max_policy_lag`` > 0) the actors collect the next batch while the learner
+updates on this one, so a chunk waits about one update and is used one version old; with
+``ahead`` = 0 they hand off: a share, then wait for the update.
+
+The window closes the loop on what the learner actually took. A limit per version ("a
+share + 1 chunks on every version") is open: a fast actor sends two shares per version, and
+any surplus (the chunks sent while a learner starts up, say) stays in the learner's queue
+for good, so every chunk waits for as many updates as the surplus holds batches.
 """
 
 from __future__ import annotations
 
 
-class ChunkCredit:
+class ChunkWindow:
     def __init__(self, ahead: int) -> None:
         if ahead < 0:
             raise ValueError(f"ahead must be >= 0, got {ahead}")
         self.ahead = ahead
-        self.share = 0  # chunks per version; 0: no limit
-        self.left = ahead  # chunks that may still be sent
-        self.version = -1
+        self.share = 0  # the learner's wish; 0: no limit
+        self.last_sent = -1  # number of the last chunk sent
+        self.done = -1  # number of the last chunk the learner has done with
 
-    def new_version(self, version: int, share: int) -> None:
-        """Weights ``version`` swapped in, with the learner's ``share`` (0: no limit). A
-        jump over several versions grants one share for each (a restarted learner's lower
-        version, one share)."""
-        steps = max(version - self.version, 1) if self.version >= 0 else 1
-        self.share, self.version = share, version
-        self.left = min(self.left + steps * share, share + self.ahead)
+    def on_weights(self, share: int, done: int | None) -> None:
+        """Weights swapped in with the learner's ``share`` and its ``done`` for this actor.
+        None (the learner has done with none of this actor's chunks: it is new, or the
+        learner restarted and lost its queue) counts nothing as in flight."""
+        self.share = share
+        self.done = self.last_sent if done is None else done
+
+    def in_flight(self) -> int:
+        return max(self.last_sent - self.done, 0)
 
     def may_send(self) -> bool:
-        return self.share == 0 or self.left > 0
+        return self.share == 0 or self.in_flight() < self.share + self.ahead
 
-    def sent(self) -> None:
-        self.left -= 1
+    def sent(self, chunk: int) -> None:
+        self.last_sent = chunk

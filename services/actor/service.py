@@ -59,7 +59,7 @@ from common.wire import DecodeError, decode, encode
 from services.actor.assignments import fixed_assignments
 from services.actor.collector import RolloutCollector
 from services.actor.curriculum_step import advance_levels
-from services.actor.pacing import ChunkCredit
+from services.actor.pacing import ChunkWindow
 from services.actor.sim.env import END_CAUSES, EpisodeOutcome, Go1VecEnv
 
 log = logging.getLogger("actor")
@@ -172,7 +172,7 @@ class ActorService:
         self.start_timeout_s = start_timeout_s
         self.stop = threading.Event()
         self._lock = threading.Lock()
-        self._pending_weights: tuple[int, dict[str, torch.Tensor], float, int] | None = None
+        self._pending_weights: tuple[int, dict[str, torch.Tensor], WeightsHeader] | None = None
         self._outbox: list[Outcome] = []  # outcomes of this chunk, sent after it
         self._curriculum_alive = False
         self._need_slots = True
@@ -189,7 +189,7 @@ class ActorService:
         self.cfg = self._fetch_config()
         cfg = self.cfg
         self.metrics.dropped.interval = cfg.cluster.drop_log_s
-        self.credit = ChunkCredit(ahead=1 if cfg.cluster.max_policy_lag > 0 else 0)
+        self.window = ChunkWindow(ahead=1 if cfg.cluster.max_policy_lag > 0 else 0)
         self.policy = CTSPolicy(cfg.policy, cfg.env).eval()
         self._shapes = {n: (t.dtype, tuple(t.shape)) for n, t in self.policy.state_dict().items()}
         self._decls = [
@@ -252,9 +252,7 @@ class ActorService:
             self.metrics.dropped.drop("weights", err.reason, err.detail)
             return
         with self._lock:
-            self._pending_weights = (
-                header.version, state, header.published_at, header.chunks_per_actor
-            )  # fmt: skip
+            self._pending_weights = (header.version, state, header)
         self._new_weights.set()
 
     def _on_learner(self, sample: zenoh.Sample) -> None:
@@ -288,13 +286,14 @@ class ActorService:
                 self._new_weights.clear()
         if pending is None:
             return
-        version, state, published_at, share = pending
+        version, state, header = pending
+        published_at = header.published_at
         self.policy.load_state_dict(state)
         if published_at > 0:
             delay = time.time() - published_at
             self.metrics.weights_delay.labels(*self.metrics.labels).set(delay)
         self.version = version
-        self.credit.new_version(version, share)
+        self.window.on_weights(header.chunks_per_actor, header.chunks_done.get(self.actor))
         self.metrics.version.labels(*self.metrics.labels).set(version)
         self.metrics.swaps.labels(*self.metrics.labels).inc()
 
@@ -381,14 +380,14 @@ class ActorService:
 
     # ------------------------------------------------------------------ loop
     def _wait_for_weights(self) -> None:
-        """With no chunk credit left (``pacing``), wait for the next version (at most
-        ``MAX_WAIT_S``: without a learner the actor carries on)."""
-        if self.credit.may_send():
-            return
+        """With a full window of chunks in flight (``pacing``), wait for the next weights
+        (at most ``MAX_WAIT_S``: without a learner the actor carries on)."""
         end = time.monotonic() + MAX_WAIT_S
-        while not self.stop.is_set() and time.monotonic() < end:
-            if self._new_weights.wait(0.2):
+        while not self.window.may_send() and not self.stop.is_set():
+            if time.monotonic() >= end:
                 return
+            if self._new_weights.wait(0.2):
+                self._swap_weights()
 
     def run_one_chunk(self) -> None:
         self._wait_for_weights()
@@ -422,8 +421,8 @@ class ActorService:
         m.bytes.labels(*lab).inc(len(payload))
         m.steps.labels(*lab).inc(batch.num_steps * batch.num_envs)
         m.rate.labels(*lab).set(batch.num_steps * batch.num_envs / max(info.seconds, 1e-9))
+        self.window.sent(self.chunk)
         self.chunk += 1
-        self.credit.sent()
         self._report(info.outcomes)
         with self._lock:
             need = self._need_slots and self._curriculum_alive

@@ -75,11 +75,20 @@ class Chunk:
     arrays: dict[str, np.ndarray]
 
 
-def weights_message(policy: torch.nn.Module, version: int, chunks_per_actor: int = 0) -> bytes:
-    """The policy's state dict as a weights message (float and int arrays, no pickle)."""
+def weights_message(
+    policy: torch.nn.Module,
+    version: int,
+    chunks_per_actor: int = 0,
+    chunks_done: dict[str, int] | None = None,
+) -> bytes:
+    """The policy's state dict as a weights message (float and int arrays, no pickle), with
+    the pacing figures for the actors (``services/actor/pacing.py``)."""
     arrays = {k: v.detach().cpu().numpy() for k, v in policy.state_dict().items()}
     header = WeightsHeader(
-        version=version, published_at=time.time(), chunks_per_actor=chunks_per_actor
+        version=version,
+        published_at=time.time(),
+        chunks_per_actor=chunks_per_actor,
+        chunks_done=dict(chunks_done or {}),
     )
     return encode(WEIGHTS, header, arrays)
 
@@ -231,6 +240,7 @@ class LearnerService:
         self._queue_limit = (lag + 2) * cfg.cluster.learner_batch_env_steps
         self._queued_steps = 0
         self._queue_lock = threading.Lock()
+        self._done: dict[str, int] = {}  # actor -> its last chunk used or dropped
         self.stop = threading.Event()
         self._weights = weights_message(self.alg.policy, self.iteration)
         self._weights_lock = threading.Lock()
@@ -281,24 +291,25 @@ class LearnerService:
     def _on_rollout(self, sample: zenoh.Sample) -> None:
         try:
             chunk = decode_chunk(sample.payload.to_bytes(), self.cfg)
-            reason = self._lag_reason(chunk.header.policy_version)
-            if reason:
-                raise DecodeError(
-                    reason, f"version {chunk.header.policy_version}, learner {self.iteration}"
-                )
         except DecodeError as err:
             self.metrics.dropped.drop("rollout", err.reason, err.detail)
             return
-        steps = chunk.header.num_steps * chunk.header.num_envs
+        h = chunk.header
+        reason = self._lag_reason(h.policy_version)
+        steps = h.num_steps * h.num_envs
         with self._queue_lock:
-            if self._queued_steps + steps > self._queue_limit:
-                full = True
+            full = not reason and self._queued_steps + steps > self._queue_limit
+            if reason or full:
+                self._done[h.actor] = h.chunk
             else:
-                full, self._queued_steps = False, self._queued_steps + steps
-        if full:  # actors outpace the learner: what would queue here would go stale
+                self._queued_steps += steps
+        if reason:
+            detail = f"version {h.policy_version}, learner {self.iteration}"
+            self.metrics.dropped.drop("rollout", reason, detail)
+        elif full:  # actors outpace the learner: what would queue here would go stale
             self.metrics.dropped.drop("rollout", "queue_full", f"{self._queued_steps} queued")
-            return
-        self.chunks.put(chunk)
+        else:
+            self.chunks.put(chunk)
 
     def _on_summary(self, sample: zenoh.Sample) -> None:
         self._take_summary(sample.payload.to_bytes())
@@ -347,6 +358,7 @@ class LearnerService:
                 continue
             with self._queue_lock:
                 self._queued_steps -= chunk.header.num_steps * chunk.header.num_envs
+                self._done[chunk.header.actor] = chunk.header.chunk  # used or dropped below
             reason = self._lag_reason(chunk.header.policy_version)
             if reason:  # went stale while queued
                 self.metrics.dropped.drop("rollout", reason, "while queued")
@@ -370,7 +382,11 @@ class LearnerService:
         stats = self.alg.update(batch)
         update_s = time.perf_counter() - t0
         self.iteration += 1
-        payload = weights_message(self.alg.policy, self.iteration, self._chunks_per_actor(chunks))
+        with self._queue_lock:
+            done = dict(self._done)
+        payload = weights_message(
+            self.alg.policy, self.iteration, self._chunks_per_actor(chunks), done
+        )
         with self._weights_lock:
             self._weights = payload
         self._pub_weights.put(payload)
@@ -446,10 +462,10 @@ class LearnerService:
         )
 
     def _chunks_per_actor(self, chunks: list[Chunk]) -> int:
-        """How many chunks each actor should send per version: its share of a batch,
-        rounded up so that the batch is always filled. The actors' credit
-        (``services/actor/pacing.py``) adds one chunk, once, to collect while the learner
-        updates, unless ``max_policy_lag`` is 0 (the hand-off)."""
+        """Each actor's share of a batch, in chunks, rounded up so that the batch is always
+        filled. An actor keeps at most its share and one more chunk in flight (sent, not
+        yet used or dropped here; ``services/actor/pacing.py``), or its share alone when
+        ``max_policy_lag`` is 0 (the hand-off)."""
         actors = {c.header.actor for c in chunks}
         steps = sum(c.header.num_steps * c.header.num_envs for c in chunks) / len(chunks)
         return math.ceil(self.cfg.cluster.learner_batch_env_steps / (steps * len(actors)))
