@@ -21,6 +21,10 @@ figure against env-steps and against wall time), stops the cluster with Ctrl-C's
 learner writes a checkpoint), and runs the evaluation command on that checkpoint through
 the student path: flat and ascend, levels 0-2, v_x 0.5 / 0.75 / 1.0 m/s, ``--eval-episodes``
 each, printing eta and success per terrain and level bucket (``eval/`` holds its tables).
+Then time-to-walk: the checkpoints nearest to every 5 minutes of the run are evaluated
+together on flat ground (levels 0-1, the same commands, ``--eval-episodes`` each; the
+student path) and the first one whose eta is at most 0.20 is named (``time_to_walk/``).
+``--post-only`` runs just these two evaluations on an existing ``--out``.
 """
 
 from __future__ import annotations
@@ -42,7 +46,8 @@ sys.path.insert(0, str(ROOT))
 
 END_CAUSES = ("trunk_contact", "leg_contact", "tilt", "fall", "blow_up", "timeout")
 FIELDS = ["wall_s", "env_steps", "iteration", "terrain", "level_mean", "episodes",
-          "success_rate", "failure_rate", "episode_length", "tracking_fraction",
+          "successes", "failures", "success_rate", "failure_rate", "episode_length",
+          "tracking_fraction",
           *(f"ends_{c}" for c in END_CAUSES), "leg_contact_episodes",
           "leg_contact_successes"]  # fmt: skip
 
@@ -108,6 +113,8 @@ class Recorder:
                 "terrain": t,
                 "level_mean": _mean(level.get(t)),
                 "episodes": int(sum(counts[t].values())),
+                "successes": int(counts[t]["success"]),
+                "failures": int(counts[t]["failure"]),
                 "success_rate": d["success"] / n if n else float("nan"),
                 "failure_rate": d["failure"] / n if n else float("nan"),
                 "episode_length": _mean(ep_len.get(t)),
@@ -177,6 +184,60 @@ def evaluate(checkpoint: Path, config: Path, out: Path, episodes: int) -> str:
     )
 
 
+def read_csv(path: Path) -> list[dict]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def time_to_walk(rows: list[dict], run_dir: Path, config: Path, out: Path, episodes: int,
+                 every_min: float = 5.0) -> str:
+    """Flat eta (levels 0-1, student path) of the checkpoint nearest to every ``every_min``
+    minutes of the run, as a Markdown table, and the first time it is at most 0.20."""
+    ckpts = {int(p.stem.split("_")[1]): p for p in (run_dir / "checkpoints").glob("model_*.pt")}
+    if not ckpts:
+        return "no checkpoints"
+    marks: dict[str, tuple[float, int]] = {}
+    last = float(rows[-1]["wall_s"])
+    minute = every_min
+    while minute * 60 <= last + 1:
+        row = min(rows, key=lambda r: abs(float(r["wall_s"]) - minute * 60))
+        it = min(ckpts, key=lambda i: abs(i - int(row["iteration"])))
+        marks[f"min{minute:g}"] = (minute, it)
+        minute += every_min
+    cmd = [sys.executable, "-m", "evaluation", "--config", str(config), "--out", str(out),
+           "--terrains", "F", "--levels", "0", "1", "--commands", "0.5", "0.75", "1.0",
+           "--episodes", str(episodes), "--course-seconds", "1"]  # fmt: skip
+    for name, (_, it) in marks.items():
+        cmd += ["--checkpoint", f"{name}={ckpts[it]}@{config}"]
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / "evaluation.log").open("wb") as log:
+        subprocess.run(cmd, check=True, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    eta = {r["method"]: float(r["eta_mean"]) for r in read_csv(out / "table2_tracking_error.csv")
+           if r["bucket"] == "0-1"}  # fmt: skip
+    lines = ["| minutes | iteration | flat eta (levels 0-1) |", "|---|---|---|"]
+    first = None
+    for name, (minute, it) in marks.items():
+        lines.append(f"| {minute:g} | {it} | {eta[name]:.3f} |")
+        if first is None and eta[name] <= 0.20:
+            first = minute
+    lines.append("")
+    lines.append(f"time-to-walk (flat eta <= 0.20): {first:g} min" if first is not None
+                 else "time-to-walk: flat eta stayed above 0.20")  # fmt: skip
+    return "\n".join(lines)
+
+
+def post(out: Path, config: Path, episodes: int) -> None:
+    """The evaluation of the last checkpoint and time-to-walk, on a finished run."""
+    run_dir = out / "run"
+    checkpoints = sorted((run_dir / "checkpoints").glob("model_*.pt"))
+    if not checkpoints:
+        sys.exit("no checkpoint to evaluate")
+    print(f"evaluating {checkpoints[-1].name} (student path)")
+    print(evaluate(checkpoints[-1], config, out / "eval", episodes))
+    print(time_to_walk(read_csv(out / "learning.csv"), run_dir, config, out / "time_to_walk",
+                       episodes))  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=60.0)
@@ -188,10 +249,15 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=3)
     parser.add_argument("--port", type=int, default=17447, help="router port")
     parser.add_argument("--metrics-base", type=int, default=19100)
+    parser.add_argument("--post-only", action="store_true",
+                        help="only the evaluations, on the finished run in --out")  # fmt: skip
     args = parser.parse_args()
     from common.config import TRAIN_TASKS
 
     out = args.out.resolve()
+    if args.post_only:
+        post(out, out / "config.yaml", args.eval_episodes)
+        return
     run_dir = out / "run"
     if run_dir.exists():
         sys.exit(f"{run_dir} exists: a learning run starts fresh; pick another --out")
@@ -227,11 +293,7 @@ def main() -> None:
         cluster.wait(120)
     title = f"{args.config.name}, {args.actors} actors, {args.minutes:g} min"
     plot(rec.rows, TRAIN_TASKS, out / "learning.png", title)
-    checkpoints = sorted((run_dir / "checkpoints").glob("model_*.pt"))
-    if not checkpoints:
-        sys.exit("no checkpoint to evaluate")
-    print(f"evaluating {checkpoints[-1].name} (student path)")
-    print(evaluate(checkpoints[-1], config, out / "eval", args.eval_episodes))
+    post(out, config, args.eval_episodes)
 
 
 if __name__ == "__main__":

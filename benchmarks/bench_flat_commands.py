@@ -1,0 +1,143 @@
+"""Flat ground under the training's own sampled commands: what a checkpoint fails, and the
+success share a perfect command follower would reach (the bound).
+
+    python benchmarks/bench_flat_commands.py --checkpoint runs/x/checkpoints/model_004000.pt
+        [--config configs/compact_cpu.yaml] [--envs 64] [--student]
+
+The training's curriculum rule on flat ground: a success needs more than half the tile
+(4 m) from the spawn point at the end of the episode, a failure less than half the
+commanded distance. Commands (v_x, v_y, w_z) are drawn uniformly from the config's ranges
+at reset and again every ``resample_interval_s``, with a random spawn heading.
+
+- The bound: a perfect follower integrates the same kind of commands exactly (Monte
+  Carlo, 50,000 episodes); its distance is its commanded distance, so it never fails, and
+  it succeeds when the commands carry it more than 4 m from its spawn.
+- The policy: ``--envs`` flat level-0 episodes of the whole episode length, as training
+  runs them (sampled actions, the teacher path unless ``--student``). Per episode it
+  records the outcome, the commands and the mean velocity error per command component, and
+  prints the outcome shares by kind of command (mostly forward, backward, sideways,
+  turning), so that a failure can be told apart: a robot that follows its commands and
+  still counts as failed would mean the rule misjudges it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from common.config import STUDENT, TEACHER, TRAIN_TASKS, load_config  # noqa: E402
+from evaluation.episodes import load_policy  # noqa: E402
+from services.actor.collector import RolloutCollector  # noqa: E402
+from services.actor.sim.env import Go1VecEnv  # noqa: E402
+
+
+def perfect_follower(cfg, episodes: int, rng: np.random.Generator) -> np.ndarray:
+    """Distance from the spawn (m) at the end of ``episodes`` episodes of exact command
+    following, commands resampled as the env does."""
+    c, dt = cfg.env.commands, cfg.env.sim.policy_dt
+    steps = round(cfg.env.sim.episode_length_s / dt)
+    every = round(c.resample_interval_s / dt)
+    pos, yaw = np.zeros((episodes, 2)), rng.uniform(-np.pi, np.pi, episodes)
+    for k in range(steps):
+        if k % every == 0:
+            vx = rng.uniform(*c.velocity_vx, episodes)
+            vy = rng.uniform(*c.velocity_vy, episodes)
+            wz = rng.uniform(*c.velocity_wz, episodes)
+        co, si = np.cos(yaw), np.sin(yaw)
+        pos[:, 0] += (co * vx - si * vy) * dt
+        pos[:, 1] += (si * vx + co * vy) * dt
+        yaw += wz * dt
+    return np.linalg.norm(pos, axis=1)
+
+
+def kind_of(cmd: np.ndarray) -> str:
+    """The dominant part of a command (v_x, v_y, w_z), speeds in m/s, w_z as 0.3 m * w_z."""
+    vx, vy, wz = cmd
+    parts = {"forward": max(vx, 0), "backward": max(-vx, 0), "sideways": abs(vy),
+             "turning": 0.3 * abs(wz)}  # fmt: skip
+    return max(parts, key=parts.get)
+
+
+def run_policy(cfg, checkpoint: Path, envs: int, student: bool, seed: int) -> list[dict]:
+    """The first episode of each of ``envs`` flat level-0 envs, one row each."""
+    policy, _ = load_policy(checkpoint, cfg)
+    env = Go1VecEnv(cfg.env, seed=seed, num_envs=envs)
+    env.assign(np.arange(envs), TRAIN_TASKS.index("flat"), 0, STUDENT if student else TEACHER)
+    steps = env.max_episode_steps
+    collector = RolloutCollector(env, policy, steps, "cpu")  # its reset applies the assignment
+    cmds = np.zeros((steps, envs, 3), np.float32)  # the command in force at each step
+    err = np.zeros((steps, envs, 3), np.float32)  # the base velocity's error against it
+    first: dict[int, object] = {}
+    t = [0]
+    env_step = env.step
+
+    def step(actions: np.ndarray):
+        cmds[t[0]] = env.commands
+        res = env_step(actions)
+        err[t[0], :, :2] = res.base_lin_vel[:, :2] - cmds[t[0], :, :2]
+        err[t[0], :, 2] = res.base_ang_vel[:, 2] - cmds[t[0], :, 2]
+        for o in res.outcomes:
+            first.setdefault(o.slot, o)
+        t[0] += 1
+        return res
+
+    env.step = step
+    with torch.no_grad():
+        collector.collect()
+    rows = []
+    for i, o in sorted(first.items()):
+        n = o.length
+        rows.append({
+            "kind": kind_of(cmds[0, i]), "success": o.success, "failure": o.failure,
+            "terminated": o.terminated, "distance": o.distance,
+            "commanded": o.commanded_distance, "err": np.abs(err[:n, i]).mean(0),
+        })  # fmt: skip
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", type=Path, required=True)
+    parser.add_argument("--config", type=Path, default=ROOT / "configs" / "compact_cpu.yaml")
+    parser.add_argument("--envs", type=int, default=64)
+    parser.add_argument("--student", action="store_true")
+    parser.add_argument("--seed", type=int, default=7)
+    args = parser.parse_args()
+    cfg = load_config(args.config)
+    d = perfect_follower(cfg, 50_000, np.random.default_rng(args.seed))
+    bound = float((d > cfg.env.terrain.tile_size / 2).mean())
+    print(f"perfect follower: success {100 * bound:.1f} %, failure 0 % "
+          f"(median distance {np.median(d):.2f} m)")  # fmt: skip
+    rows = run_policy(cfg, args.checkpoint, args.envs, args.student, args.seed)
+    succ = np.mean([r["success"] for r in rows])
+    fail = np.mean([r["failure"] for r in rows])
+    fell = np.mean([r["terminated"] for r in rows])
+    print(f"policy ({'student' if args.student else 'teacher'} path, {len(rows)} episodes): "
+          f"success {100 * succ:.1f} % ({succ / bound:.2f} of the bound), failure "
+          f"{100 * fail:.1f} %, fell {100 * fell:.1f} %")  # fmt: skip
+    print(
+        "| first command | episodes | success | failure | fell | mean abs error v_x / v_y "
+        "/ w_z | distance / commanded |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for kind in ("forward", "backward", "sideways", "turning"):
+        sel = [r for r in rows if r["kind"] == kind]
+        if not sel:
+            continue
+        e = np.mean([r["err"] for r in sel], axis=0)
+        ratio = np.median([r["distance"] / max(r["commanded"], 1e-6) for r in sel])
+        print(f"| {kind} | {len(sel)} | {100 * np.mean([r['success'] for r in sel]):.0f} % | "
+              f"{100 * np.mean([r['failure'] for r in sel]):.0f} % | "
+              f"{100 * np.mean([r['terminated'] for r in sel]):.0f} % | "
+              f"{e[0]:.2f} / {e[1]:.2f} / {e[2]:.2f} | {ratio:.2f} |")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
