@@ -118,8 +118,7 @@ class AssignRequest(_Msg):
 
 
 class Assignments(_Msg):
-    """Slots leased to an actor (the reply to ``AssignRequest``), or new levels for some of
-    its slots (pushed after outcomes)."""
+    """Slots leased to an actor, with their levels: the reply to ``AssignRequest``."""
 
     actor: ActorId = Field(pattern=_ID)
     slots: list[SlotAssignment]
