@@ -86,8 +86,8 @@ class WeightsHeader(_Msg):
     )
     chunks_done: dict[Annotated[str, Field(pattern=_ID)], int] = Field(
         default_factory=dict,
-        description="per actor, the number of the last of its chunks the learner has used "
-        "or dropped (an actor's chunks sent after it are still in flight)",
+        description="per actor, its last chunk received less those still queued: the "
+        "chunks it sent after that number are in flight (not yet used or dropped)",
     )
 
 

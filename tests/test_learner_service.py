@@ -59,7 +59,7 @@ def test_a_chunk_with_unknown_task_ids_is_dropped_and_counted_when_taken(tmp_pat
 
     # ids up to 9 pass the numpy checks on arrival, then fail the learner's own
     for payload in (message(tasks=10), message(tasks=6)):
-        learner.chunks.put(decode_chunk(payload, cfg))
+        learner._arrive(decode_chunk(payload, cfg))
     chunks, batch = learner.next_batch(timeout_s=0.1)
     assert len(chunks) == 1 and int(batch.task.max()) == 5
     assert learner.metrics.dropped.counts() == {("rollout", "unknown_task"): 1}
@@ -91,3 +91,50 @@ def test_the_highest_curriculum_level_held_is_kept_in_checkpoints_for_the_evalua
     # a restarted learner continues from the checkpoint's record
     again = LearnerService(cfg, tmp_path, "tcp/127.0.0.1:1", metrics_port=0)
     assert again.max_level == {"gap": 3, "flat": 1}
+
+
+def test_chunks_done_counts_queued_and_unarrived_chunks_as_in_flight_and_dropped_ones_not(
+    tmp_path,
+) -> None:
+    """What the actors' pacing window reads: last received less still queued."""
+    from batches import random_batch
+
+    steps, envs = 8, 6
+    cfg = small_config(
+        trainer={"steps_per_env": steps}, cluster={"learner_batch_env_steps": steps * envs}
+    )
+    learner = LearnerService(cfg, tmp_path, "tcp/127.0.0.1:1", metrics_port=0)
+    batch = random_batch(cfg, t=steps, n=envs, s=1)
+    arrays = {f: getattr(batch, f).numpy() for f in batch.__dataclass_fields__}
+
+    def arrive(number: int, version: int = 0) -> None:
+        header = RolloutHeader(
+            actor="a", chunk=number, policy_version=version, num_steps=steps, num_envs=envs,
+            num_students=1, seconds=1.0,
+        )  # fmt: skip
+        learner._arrive(Chunk(header, arrays))
+
+    assert learner.chunks_done() == {}  # nothing received: the actor counts nothing
+    for n in range(3):
+        arrive(n)
+    assert learner.chunks_done() == {"a": -1}  # chunks 0-2 all queued: all in flight
+    chunks, _ = learner.next_batch(timeout_s=0.1)  # one chunk is a batch
+    assert [c.header.chunk for c in chunks] == [0]
+    assert learner.chunks_done() == {"a": 0}
+    arrive(3, version=5)  # made by weights newer than the learner's: dropped on arrival
+    assert learner.metrics.dropped.counts() == {("rollout", "future_version"): 1}
+    assert learner.chunks_done() == {"a": 1}  # 2 queued, 3 dropped: 2 in flight of 0..3
+    learner.next_batch(timeout_s=0.1)
+    learner.next_batch(timeout_s=0.1)
+    assert learner.chunks_done() == {"a": 3}  # the actor has nothing in flight
+    arrive(0)  # the actor restarted: its numbers begin again
+    assert learner.chunks_done() == {"a": -1}
+
+
+def test_a_share_fills_the_batch_when_actors_send_chunks_of_different_sizes(tmp_path) -> None:
+    steps = 8
+    cfg = small_config(trainer={"steps_per_env": steps}, cluster={"learner_batch_env_steps": 520})
+    learner = LearnerService(cfg, tmp_path, "tcp/127.0.0.1:1", metrics_port=0)
+    chunks = [chunk("big", 12, steps)] * 3 + [chunk("small", 1, steps)]  # 96 and 8 env-steps
+    share = learner._chunks_per_actor(chunks)
+    assert share * (96 + 8) >= 520 and share == 5  # a share from each actor fills it

@@ -2,8 +2,9 @@
 
 A chunk is in flight from the moment the actor sends it until the learner has used it in a
 batch or dropped it. Each weights message carries the actor's share of a batch
-(``WeightsHeader.chunks_per_actor``) and, per actor, the number of the last chunk the
-learner has done with (``chunks_done``). The actor sends while fewer than its share plus
+(``WeightsHeader.chunks_per_actor``) and, per actor, a chunk number up to which the
+learner is done with its chunks (``chunks_done``: its last chunk received less those
+still queued). The actor sends while fewer than its share plus
 ``ahead`` chunks are in flight, and otherwise waits for the next weights. With ``ahead`` = 1
 (``cluster.max_policy_lag`` > 0) the actors collect the next batch while the learner
 updates on this one, so a chunk waits about one update and is used one version old; with
@@ -25,7 +26,7 @@ class ChunkWindow:
         self.ahead = ahead
         self.share = 0  # the learner's wish; 0: no limit
         self.last_sent = -1  # number of the last chunk sent
-        self.done = -1  # number of the last chunk the learner has done with
+        self.done = -1  # the learner is done with this actor's chunks up to this number
 
     def on_weights(self, share: int, done: int | None) -> None:
         """Weights swapped in with the learner's ``share`` and its ``done`` for this actor.

@@ -251,9 +251,9 @@ class ActorService:
         except DecodeError as err:
             self.metrics.dropped.drop("weights", err.reason, err.detail)
             return
-        with self._lock:
+        with self._lock:  # set under the lock: set exactly while weights are pending
             self._pending_weights = (header.version, state, header)
-        self._new_weights.set()
+            self._new_weights.set()
 
     def _on_learner(self, sample: zenoh.Sample) -> None:
         """A (re)started learner: ask for its weights after this chunk, whatever their
@@ -282,8 +282,7 @@ class ActorService:
     def _swap_weights(self) -> None:
         with self._lock:
             pending, self._pending_weights = self._pending_weights, None
-            if pending is not None:
-                self._new_weights.clear()
+            self._new_weights.clear()
         if pending is None:
             return
         version, state, header = pending

@@ -240,7 +240,9 @@ class LearnerService:
         self._queue_limit = (lag + 2) * cfg.cluster.learner_batch_env_steps
         self._queued_steps = 0
         self._queue_lock = threading.Lock()
-        self._done: dict[str, int] = {}  # actor -> its last chunk used or dropped
+        self._received: dict[str, int] = {}  # actor -> number of its last chunk received
+        self._queued_of: dict[str, int] = {}  # actor -> its chunks waiting in the queue
+        self._share = 0  # chunks per actor asked for in the last weights
         self.stop = threading.Event()
         self._weights = weights_message(self.alg.policy, self.iteration)
         self._weights_lock = threading.Lock()
@@ -294,15 +296,19 @@ class LearnerService:
         except DecodeError as err:
             self.metrics.dropped.drop("rollout", err.reason, err.detail)
             return
+        self._arrive(chunk)
+
+    def _arrive(self, chunk: Chunk) -> None:
+        """A decoded chunk: queued, or dropped (too old, too new, queue full) and counted."""
         h = chunk.header
         reason = self._lag_reason(h.policy_version)
         steps = h.num_steps * h.num_envs
         with self._queue_lock:
+            self._received[h.actor] = h.chunk
             full = not reason and self._queued_steps + steps > self._queue_limit
-            if reason or full:
-                self._done[h.actor] = h.chunk
-            else:
+            if not (reason or full):
                 self._queued_steps += steps
+                self._queued_of[h.actor] = self._queued_of.get(h.actor, 0) + 1
         if reason:
             detail = f"version {h.policy_version}, learner {self.iteration}"
             self.metrics.dropped.drop("rollout", reason, detail)
@@ -349,8 +355,12 @@ class LearnerService:
             if self.stop.is_set():
                 return None
             if time.monotonic() - last_publish > REPUBLISH_S:  # e.g. actors that missed it
+                payload = weights_message(
+                    self.alg.policy, self.iteration, self._share, self.chunks_done()
+                )  # with what is in flight now: chunks may have been dropped since
                 with self._weights_lock:
-                    self._pub_weights.put(self._weights)
+                    self._weights = payload
+                self._pub_weights.put(payload)
                 last_publish = time.monotonic()
             try:
                 chunk = self.chunks.get(timeout=timeout_s)
@@ -358,7 +368,7 @@ class LearnerService:
                 continue
             with self._queue_lock:
                 self._queued_steps -= chunk.header.num_steps * chunk.header.num_envs
-                self._done[chunk.header.actor] = chunk.header.chunk  # used or dropped below
+                self._queued_of[chunk.header.actor] -= 1  # used or dropped below
             reason = self._lag_reason(chunk.header.policy_version)
             if reason:  # went stale while queued
                 self.metrics.dropped.drop("rollout", reason, "while queued")
@@ -382,11 +392,8 @@ class LearnerService:
         stats = self.alg.update(batch)
         update_s = time.perf_counter() - t0
         self.iteration += 1
-        with self._queue_lock:
-            done = dict(self._done)
-        payload = weights_message(
-            self.alg.policy, self.iteration, self._chunks_per_actor(chunks), done
-        )
+        self._share = self._chunks_per_actor(chunks)
+        payload = weights_message(self.alg.policy, self.iteration, self._share, self.chunks_done())
         with self._weights_lock:
             self._weights = payload
         self._pub_weights.put(payload)
@@ -466,9 +473,19 @@ class LearnerService:
         filled. An actor keeps at most its share and one more chunk in flight (sent, not
         yet used or dropped here; ``services/actor/pacing.py``), or its share alone when
         ``max_policy_lag`` is 0 (the hand-off)."""
-        actors = {c.header.actor for c in chunks}
-        steps = sum(c.header.num_steps * c.header.num_envs for c in chunks) / len(chunks)
-        return math.ceil(self.cfg.cluster.learner_batch_env_steps / (steps * len(actors)))
+        per_actor: dict[str, list[int]] = {}
+        for c in chunks:
+            per_actor.setdefault(c.header.actor, []).append(c.header.num_steps * c.header.num_envs)
+        one_each = sum(sum(v) / len(v) for v in per_actor.values())  # env-steps, one chunk each
+        return math.ceil(self.cfg.cluster.learner_batch_env_steps / one_each)
+
+    def chunks_done(self) -> dict[str, int]:
+        """Per actor, the chunk number up to which the learner is done with its chunks, as
+        the actors' pacing counts them (``services/actor/pacing.py``): its last chunk
+        received less those still queued, so that every chunk still to arrive or waiting in
+        the queue counts as in flight, and a dropped one does not."""
+        with self._queue_lock:
+            return {a: n - self._queued_of.get(a, 0) for a, n in self._received.items()}
 
     def save(self) -> Path:
         state = learner_state(self.cfg, self.iteration, self.alg)
