@@ -123,3 +123,13 @@ def test_local_paper_config_differs_from_the_default_only_in_the_hand_off() -> N
     base = _leaves(RunConfig().model_dump())
     diff = {k: v for k, v in _leaves(cfg.model_dump()).items() if base[k] != v}
     assert diff == {("cluster", "max_policy_lag"): 0}
+
+
+def test_a_file_that_sets_one_reward_term_keeps_every_other_term(tmp_path: Path) -> None:
+    p = tmp_path / "one_term.yaml"
+    p.write_text("env:\n  rewards:\n    weights:\n      collision: [-2, -2, -2, -2, -2, -2]\n")
+    weights = load_config(p).env.rewards.weights
+    assert weights["collision"] == (-2.0,) * 6
+    assert {k: v for k, v in weights.items() if k != "collision"} == {
+        k: v for k, v in PAPER_REWARD_WEIGHTS.items() if k != "collision"
+    }
