@@ -62,7 +62,7 @@ def scrape(port: int, name: str) -> float:
 
 def run_in_process(cfg, iterations: int) -> tuple[float, float]:
     """Env-steps/s, and the mean seconds per iteration outside collection (the update)."""
-    from services.learner.trainer import Trainer
+    from services.learner.inprocess import Trainer
 
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):
         tr = Trainer(cfg, Path(tmp), resume=False)

@@ -56,7 +56,7 @@ def run_env(cfg, steps: int) -> dict:
 
 
 def run_trainer(cfg, iterations: int) -> dict:
-    from services.learner.trainer import Trainer
+    from services.learner.inprocess import Trainer
 
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):
         tr = Trainer(cfg, Path(tmp), resume=False)

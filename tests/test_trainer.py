@@ -17,8 +17,8 @@ from services.learner.checkpoint import (
     list_checkpoints,
     load_checkpoint,
 )
-from services.learner.train import main as train_main
-from services.learner.trainer import Trainer
+from services.learner.inprocess import Trainer
+from services.learner.inprocess import main as train_main
 
 
 def tiny_run(**over: dict) -> RunConfig:

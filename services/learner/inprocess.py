@@ -1,4 +1,9 @@
-"""In-process trainer: the batched Go1 env and the CTS-MoE update in one process.
+"""In-process training: the batched Go1 env and the CTS-MoE update in one process.
+
+    python -m services.learner.inprocess --config FILE [--iterations N] [--run-dir DIR] [--fresh]
+
+writes checkpoints and TensorBoard scalars under ``<trainer.log_dir>/<name>/`` (or
+``--run-dir``) and resumes from the newest checkpoint there unless ``--fresh`` is given.
 
 Each iteration collects T policy steps of all N envs (teacher envs act through the teacher
 encoder, student envs through the student encoder and its GRU), runs ``CTSPPO.update`` on
@@ -19,6 +24,7 @@ episodes.
 
 from __future__ import annotations
 
+import argparse
 import time
 from pathlib import Path
 
@@ -26,7 +32,7 @@ import numpy as np
 import torch
 from torch.utils.tensorboard import SummaryWriter
 
-from common.config import TRAIN_TASKS, RunConfig
+from common.config import TRAIN_TASKS, RunConfig, load_config, make_config
 from common.messages import Outcomes
 from common.models.cts_policy import CTSPolicy
 from common.rollout import RolloutBatch
@@ -182,3 +188,26 @@ class Trainer:
         # new episodes from a new random stream, not a replay of the first iterations'
         self.env.rng = np.random.default_rng([self.cfg.seed, self.iteration])
         print(f"resumed from {path} at iteration {self.iteration}", flush=True)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description="Train CTS-MoE in one process.")
+    parser.add_argument("--config", type=Path, help="YAML overrides (default: the paper's run)")
+    parser.add_argument("--iterations", type=int, help="iterations to run (default: config)")
+    parser.add_argument("--run-dir", type=Path, help="default: <trainer.log_dir>/<name>")
+    parser.add_argument("--fresh", action="store_true", help="ignore existing checkpoints")
+    args = parser.parse_args(argv)
+    cfg = load_config(args.config) if args.config else make_config()
+    run_dir = args.run_dir or Path(cfg.trainer.log_dir) / cfg.name
+    trainer = Trainer(cfg, run_dir, resume=not args.fresh)
+    total = cfg.trainer.iterations if args.iterations is None else args.iterations
+    print(
+        f"training {cfg.name}: {cfg.env.num_envs} envs x {cfg.trainer.steps_per_env} steps per "
+        f"iteration on {cfg.trainer.device}, writing to {run_dir}",
+        flush=True,
+    )
+    trainer.train(max(total - trainer.iteration, 0) if args.iterations is None else total)
+
+
+if __name__ == "__main__":
+    main()
