@@ -401,6 +401,21 @@ def make_config(overrides: dict[str, Any] | None = None) -> RunConfig:
         raise ConfigError(_format_errors(err)) from None
 
 
+def config_differences(a: RunConfig, b: RunConfig) -> list[str]:
+    """Dotted paths of the fields whose values differ between two configs, sorted."""
+
+    def leaves(d: Any, prefix: str) -> dict[str, Any]:
+        if not isinstance(d, dict):
+            return {prefix: d}
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            out.update(leaves(v, f"{prefix}.{k}" if prefix else k))
+        return out
+
+    la, lb = leaves(a.model_dump(mode="json"), ""), leaves(b.model_dump(mode="json"), "")
+    return sorted(k for k in la.keys() | lb.keys() if la.get(k) != lb.get(k))
+
+
 def load_config(path: str | Path) -> RunConfig:
     """Load a YAML file of overrides on top of the defaults; errors name the field."""
     path = Path(path)

@@ -9,6 +9,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 from collections.abc import Callable, Iterator
@@ -369,3 +370,53 @@ def test_cli_flags_override_the_environment(monkeypatch: pytest.MonkeyPatch) -> 
     monkeypatch.setenv("CTS_METRICS_PORT", "nope")
     with pytest.raises(SystemExit):
         parse_args(["--config", "x.yaml"])
+
+
+def test_a_config_other_than_the_learners_is_refused_with_the_fields_named(
+    cluster: Cluster,
+) -> None:
+    """A learner appears whose config differs in two fields: the service stops, exit 3."""
+    from common.config import load_config
+    from common.messages import CONFIG, ConfigReply
+
+    c, keys = cluster, cluster.keys
+    ours = load_config(c.service.config)
+    theirs = ours.model_copy(update={"student_fraction": 0.5, "seed": ours.seed + 1})
+    reply = encode(CONFIG, ConfigReply(config=theirs.model_dump(mode="json")))
+    queryable = c.client.declare_queryable(keys.config, lambda q: q.reply(q.key_expr, reply))
+    token = c.client.liveliness().declare_token(keys.alive("learner", "0"))
+    try:
+        proc = c.service.proc
+        assert proc is not None
+        assert proc.wait(timeout=15) == 3
+    finally:
+        token.undeclare()
+        queryable.undeclare()
+    log = c.service_log()
+    assert "differs from this service's in seed, student_fraction: refusing to run" in log
+
+
+def test_the_learners_own_config_is_accepted(cluster: Cluster) -> None:
+    from common.config import load_config
+    from common.messages import CONFIG, ConfigReply
+
+    c, keys = cluster, cluster.keys
+    reply = encode(
+        CONFIG, ConfigReply(config=load_config(c.service.config).model_dump(mode="json"))
+    )
+    asked = threading.Event()
+
+    def answer(q: zenoh.Query) -> None:
+        asked.set()
+        q.reply(q.key_expr, reply)
+
+    queryable = c.client.declare_queryable(keys.config, answer)
+    token = c.client.liveliness().declare_token(keys.alive("learner", "0"))
+    try:
+        assert asked.wait(10), "the service never asked for the learner's config"
+        time.sleep(1.0)
+        assert c.service.proc is not None and c.service.proc.poll() is None
+        assert len(c.assign("a1", 2).slots) == 2  # still serving
+    finally:
+        token.undeclare()
+        queryable.undeclare()

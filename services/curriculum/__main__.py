@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg, run_dir, router, metrics_port=args.metrics_port, lease_grace_s=args.lease_grace_s
     )
     service.run_forever()
-    return 0
+    return 3 if service.refused else 0
 
 
 if __name__ == "__main__":

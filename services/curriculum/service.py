@@ -7,6 +7,12 @@ curriculum rule to their episode outcomes, over Zenoh.
     cts/<run>/curriculum/state                queryable: CurriculumStateMsg (kind CURRICULUM_STATE)
     cts/<run>/curriculum/summary              pub: CurriculumSummary, every ~2 s and after changes
     cts/<run>/alive/curriculum/0              liveliness token of this service
+    cts/<run>/alive/learner/*                 liveliness (history): PUT -> query config
+
+Whenever a learner shows up, the service asks for the run's config (``config``) and refuses
+to run on if it differs from its own: it logs every differing field and stops, and
+``python -m services.curriculum`` exits with status 3. Slots laid out under another task
+list or student fraction than the learner's would train the wrong envs without a sign.
 
 The state (``state.CurriculumState``) is persisted to ``run_dir / cluster.curriculum_state``
 at most every 0.5 s while it changes, and on exit; it is restored at start, with restored
@@ -39,16 +45,19 @@ from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metri
 from prometheus_client.registry import Collector
 from pydantic import BaseModel
 
-from common.config import TRAIN_TASKS, RunConfig
+from common import transport
+from common.config import TRAIN_TASKS, RunConfig, config_differences
 from common.keys import Keys
 from common.messages import (
     ASSIGN_REQUEST,
     ASSIGNMENTS,
+    CONFIG,
     CURRICULUM_STATE,
     CURRICULUM_SUMMARY,
     OUTCOMES,
     Assignments,
     AssignRequest,
+    ConfigReply,
     Outcomes,
 )
 from common.metrics import DropCounter, serve_metrics
@@ -70,6 +79,7 @@ SUMMARY_INTERVAL_S = 2.0  # a summary at least this often
 SUMMARY_MIN_INTERVAL_S = 0.25  # and after changes, at most this often
 SAVE_INTERVAL_S = 0.5  # the state file is rewritten at most this often
 TICK_S = 0.05
+CONFIG_BYTES = 1 << 20  # the largest config reply taken
 ERROR_LOG_INTERVAL_S = 60.0  # a handler's traceback is logged at most this often
 
 
@@ -114,6 +124,8 @@ class CurriculumService:
         self._stop = threading.Event()  # stops the ticker
         self._shutdown = threading.Event()  # ends run_forever
         self._closed = False
+        self._learner_seen = threading.Event()  # a learner appeared: compare configs
+        self.refused: list[str] = []  # fields in which the learner's config differs
         self._make_metrics()
 
     # ------------------------------------------------------------------ setup
@@ -159,7 +171,11 @@ class CurriculumService:
             s.liveliness().declare_subscriber(
                 k.actors_alive, self._guard("liveliness", self._on_alive), history=True
             ),
-        ]
+            s.liveliness().declare_subscriber(
+                f"{k.root}/alive/learner/*", self._guard("liveliness", self._on_learner),
+                history=True,
+            ),
+        ]  # fmt: skip
         self._token = s.liveliness().declare_token(k.alive("curriculum", "0"))
         self._ticker = threading.Thread(target=self._tick_loop, name="curriculum-tick", daemon=True)
         self._ticker.start()
@@ -279,6 +295,32 @@ class CurriculumService:
             if self.state.apply(msg):
                 self._changed()
 
+    def _on_learner(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._learner_seen.set()
+
+    def _check_learner_config(self) -> None:
+        """On the ticker thread: compare the learner's config with ours; on a difference,
+        log it and stop. Without an answer, ask again at the next tick."""
+        got = transport.query(self._session, self.keys.config, None, 2.0)
+        if got is None:
+            return
+        self._learner_seen.clear()
+        try:
+            reply, _ = decode(got, CONFIG, ConfigReply, CONFIG_BYTES)
+            theirs = RunConfig.model_validate(reply.config)
+        except (DecodeError, ValueError) as err:
+            self.drops.drop("config", "bad_config", repr(err)[:200])
+            return
+        diffs = config_differences(self.cfg, theirs)
+        if diffs:
+            self.refused = diffs
+            log.error(
+                "the learner's config differs from this service's in %s: refusing to run "
+                "(start the curriculum service with the learner's config)", ", ".join(diffs)
+            )  # fmt: skip
+            self._shutdown.set()
+
     def _on_alive(self, sample: zenoh.Sample) -> None:
         actor = Keys.last_chunk(str(sample.key_expr))
         with self._lock:
@@ -311,6 +353,8 @@ class CurriculumService:
                     log.exception("error in the curriculum's periodic work")
 
     def _tick(self) -> None:
+        if self._learner_seen.is_set():
+            self._check_learner_config()
         now = time.monotonic()
         # the grace period of restored leases starts once the router is reachable
         waiting = self._grace_deadline is None and bool(self.state.unconfirmed)  # racy read: ok
