@@ -19,7 +19,13 @@ from common.obs_spec import NUM_ACTIONS, obs_shapes
 
 
 class BatchError(ValueError):
-    """A rollout batch is malformed; the message names the field and the problem."""
+    """A rollout batch is malformed; the message names the field and the problem, and
+    ``reason`` classifies it for drop counters: "shape", "dtype", "non_finite",
+    "unknown_task", "student_columns" or "invalid" (any other rule)."""
+
+    def __init__(self, message: str, reason: str = "invalid") -> None:
+        super().__init__(message)
+        self.reason = reason
 
 
 @dataclass
@@ -83,28 +89,32 @@ class RolloutBatch:
         for name, shape in want.items():
             x = getattr(self, name)
             if tuple(x.shape) != shape:
-                raise BatchError(f"{name}: shape {tuple(x.shape)}, expected {shape}")
+                raise BatchError(f"{name}: shape {tuple(x.shape)}, expected {shape}", "shape")
             if name in ints and x.dtype != ints[name]:
-                raise BatchError(f"{name}: dtype {x.dtype}, expected {ints[name]}")
+                raise BatchError(f"{name}: dtype {x.dtype}, expected {ints[name]}", "dtype")
             if name in bools and x.dtype != torch.bool:
-                raise BatchError(f"{name}: dtype {x.dtype}, expected torch.bool")
+                raise BatchError(f"{name}: dtype {x.dtype}, expected torch.bool", "dtype")
             if name not in ints and name not in bools:
                 if x.dtype != torch.float32:
-                    raise BatchError(f"{name}: dtype {x.dtype}, expected torch.float32")
+                    raise BatchError(f"{name}: dtype {x.dtype}, expected torch.float32", "dtype")
                 if not torch.isfinite(x).all():
                     bad = int((~torch.isfinite(x)).sum())
-                    raise BatchError(f"{name}: {bad} non-finite values")
+                    raise BatchError(f"{name}: {bad} non-finite values", "non_finite")
         if ((self.task < 0) | (self.task >= NUM_TASKS)).any():
             bad = self.task[(self.task < 0) | (self.task >= NUM_TASKS)].unique().tolist()
-            raise BatchError(f"task: ids {bad} are not training tasks (0..{NUM_TASKS - 1})")
+            raise BatchError(
+                f"task: ids {bad} are not training tasks (0..{NUM_TASKS - 1})", "unknown_task"
+            )
         if s and ((self.student_ids < 0) | (self.student_ids >= n)).any():
-            raise BatchError(f"student_ids: outside the {n} env columns")
+            raise BatchError(f"student_ids: outside the {n} env columns", "student_columns")
         if s != int(torch.unique(self.student_ids).numel()):
-            raise BatchError("student_ids: repeated env columns")
+            raise BatchError("student_ids: repeated env columns", "student_columns")
         others = torch.ones(n, dtype=torch.bool, device=self.student.device)
         others[self.student_ids] = False
         if self.student[:, others].any():
-            raise BatchError("student: student-group samples outside the student_ids columns")
+            raise BatchError(
+                "student: student-group samples outside the student_ids columns", "student_columns"
+            )
         if (self.timeouts & ~self.dones).any():
             raise BatchError("timeouts: a timed-out step must also be done")
         if (self.action_std <= 0).any():

@@ -230,8 +230,11 @@ def test_bad_batches_are_rejected_before_the_optimiser(field: str, corrupt, mess
     b = random_batch(alg.cfg)
     corrupt(b)
     before = snapshot(alg.policy), snapshot(alg.critic)
-    with pytest.raises(BatchError, match=message.replace("[", r"\[").replace("]", r"\]")):
+    with pytest.raises(BatchError, match=message.replace("[", r"\[").replace("]", r"\]")) as err:
         alg.update(b)
+    reasons = {"rewards": "non_finite", "depth": "shape", "task": "unknown_task",
+               "actions": "dtype", "student": "student_columns"}  # fmt: skip
+    assert err.value.reason == reasons[field]
     assert same(before[0], snapshot(alg.policy)) and same(before[1], snapshot(alg.critic))
 
 

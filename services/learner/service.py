@@ -122,8 +122,7 @@ def chunk_batch(chunk: Chunk, cfg: RunConfig) -> RolloutBatch:
     try:
         batch.validate(cfg)
     except BatchError as err:
-        reason = "unknown_task" if str(err).startswith("task:") else "invalid"
-        raise DecodeError(reason, str(err)) from None
+        raise DecodeError(err.reason, str(err)) from None
     return batch
 
 
