@@ -44,7 +44,8 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-END_CAUSES = ("trunk_contact", "leg_contact", "tilt", "fall", "blow_up", "timeout")
+from services.actor.sim.env import END_CAUSES  # noqa: E402
+
 FIELDS = ["wall_s", "env_steps", "iteration", "terrain", "level_mean", "episodes",
           "successes", "failures", "success_rate", "failure_rate", "episode_length",
           "tracking_fraction",

@@ -219,6 +219,8 @@ def test_cluster_trains_and_every_service_serves_curriculum_levels(cluster, sess
     )
     # the actors draw each next level as the episode ends: the service records every
     # outcome at the level the actor ran, none is stale and no level had to be resynced
+    samples = scrape(cp)
+    assert ("curriculum_level_resyncs_total", (("run", RUN),)) in samples  # the series exists
     assert metric(cp, "curriculum_outcomes_ignored_total") == 0
     assert metric(cp, "curriculum_level_resyncs_total") == 0
     for name, port in cluster.ports.items():

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.config import NUM_LEVELS, TRAIN_TASKS
+from common.config import TRAIN_TASKS
 from common.curriculum_rule import next_level
 from common.messages import Outcome
 from services.actor.sim.env import EpisodeOutcome, Go1VecEnv
@@ -32,7 +32,7 @@ def advance_levels(
     episodes on evaluation terrains keep their level and give no outcome."""
     records = []
     for o in outcomes:
-        if o.task >= len(TRAIN_TASKS) or not 0 <= o.level < NUM_LEVELS:
+        if o.task >= len(TRAIN_TASKS):
             continue
         level = next_level(o.level, o.success, o.failure, rng)
         if keep is None or not keep[o.slot]:
