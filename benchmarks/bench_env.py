@@ -35,8 +35,8 @@ WARMUP_STEPS = 50
 
 def _make_env(num_envs: int, student_fraction: float):
     from common.config import RunConfig
-    from services.actor.sim.demo import spread_assignments
-    from services.actor.sim.env import Go1VecEnv
+    from sim.demo import spread_assignments
+    from sim.env import Go1VecEnv
 
     cfg = RunConfig()
     env = Go1VecEnv(cfg.env, seed=0, num_envs=num_envs)
@@ -94,8 +94,8 @@ def run(num_envs: int, steps: int, chunk: int, student_fraction: float) -> dict:
     """The env and its replayed physics, interleaved chunk by chunk."""
     import mujoco
 
-    from services.actor.sim import env as env_module
-    from services.actor.sim.demo import trot_actions
+    from sim import env as env_module
+    from sim.demo import trot_actions
 
     env = _make_env(num_envs, student_fraction)
     actions = [trot_actions(s, num_envs, env.policy_dt) for s in range(WARMUP_STEPS + steps)]

@@ -30,7 +30,7 @@ from common.config import STUDENT, TERRAINS, load_config
 from common.models.cts_policy import CTSPolicy
 from evaluation.episodes import EpisodeRunner
 from evaluation.protocol import protocol_grid
-from services.actor.sim.env import Go1VecEnv
+from sim.env import Go1VecEnv
 
 
 @torch.no_grad()

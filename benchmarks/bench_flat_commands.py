@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT))
 from common.config import STUDENT, TEACHER, TRAIN_TASKS, load_config  # noqa: E402
 from evaluation.episodes import load_policy  # noqa: E402
 from services.actor.collector import RolloutCollector  # noqa: E402
-from services.actor.sim.env import Go1VecEnv  # noqa: E402
+from sim.env import Go1VecEnv  # noqa: E402
 
 
 def perfect_follower(cfg, episodes: int, rng: np.random.Generator) -> np.ndarray:

@@ -44,7 +44,7 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from services.actor.sim.env import END_CAUSES  # noqa: E402
+from sim.env import END_CAUSES  # noqa: E402
 
 FIELDS = ["wall_s", "env_steps", "iteration", "terrain", "level_mean", "episodes",
           "successes", "failures", "success_rate", "failure_rate", "episode_length",

@@ -40,7 +40,7 @@ def _pin(threads: int) -> None:
 
 def run_env(cfg, steps: int) -> dict:
     from services.actor.assignments import fixed_assignments
-    from services.actor.sim.env import Go1VecEnv
+    from sim.env import Go1VecEnv
 
     env = Go1VecEnv(cfg.env, seed=cfg.seed)
     env.assign(np.arange(env.num_envs), *fixed_assignments(cfg, env.rng))

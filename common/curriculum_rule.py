@@ -5,7 +5,7 @@
     level. After a failed episode it is reset completely to the first level with
     probability 10 %, and otherwise downgraded by one level."
 
-Success and failure are decided by the env (``services.actor.sim.env.classify_episode``);
+Success and failure are decided by the env (``sim.env.classify_episode``);
 an episode that is neither (it travelled at least half the commanded distance without
 reaching the goal) keeps its level.
 

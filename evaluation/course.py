@@ -19,9 +19,9 @@ import torch
 
 from common.config import STUDENT, RunConfig
 from common.models.cts_policy import CTSPolicy
-from services.actor.sim.env import Go1VecEnv
-from services.actor.sim.math_utils import quat_to_rot, yaw_of
-from services.actor.sim.terrain import build_course_map
+from sim.env import Go1VecEnv
+from sim.math_utils import quat_to_rot, yaw_of
+from sim.terrain import build_course_map
 
 # protocol label of each course terrain ("descend" is the stairs pyramid: up, then down)
 LABELS = {

@@ -27,13 +27,13 @@ from common.config import NUM_LEVELS, STUDENT, TEACHER, TERRAINS, TRAIN_TASKS, R
 from common.models.cts_policy import CTSPolicy
 from evaluation.figures import expert_cosine_similarity
 from evaluation.protocol import PROTOCOL_TERRAINS, EpisodeRecord, EpisodeSpec
-from services.actor.sim.env import Go1VecEnv
-from services.actor.sim.terrain import build_terrain_map
 from services.learner.checkpoint import (
     IncompatibleCheckpointError,
     check_compatible,
     load_checkpoint,
 )
+from sim.env import Go1VecEnv
+from sim.terrain import build_terrain_map
 
 
 @dataclass

@@ -28,8 +28,8 @@ import torch
 from common.config import STUDENT, TEACHER, TERRAINS, TRAIN_TASKS, load_config, make_config
 from common.models.cts_policy import CTSPolicy
 from evaluation.episodes import load_policy
-from services.actor.sim.env import Go1VecEnv
 from services.learner.checkpoint import CheckpointError
+from sim.env import Go1VecEnv
 
 POLICY_STEPS_PER_FRAME = 2  # 50 Hz policy -> 25 frames/s
 

@@ -3,8 +3,8 @@
 import numpy as np
 
 from common.config import TERRAINS, CommandConfig
-from services.actor.sim.actuator import DelayedPDActuator
-from services.actor.sim.commands import WaypointTracker, sample_commands
+from sim.actuator import DelayedPDActuator
+from sim.commands import WaypointTracker, sample_commands
 
 LIMIT = np.array([23.7, 23.7, 35.55] * 4, np.float32)
 

@@ -25,11 +25,11 @@ from batches import random_batch
 from prometheus_client.parser import text_string_to_metric_families
 
 from common.config import load_config
+from common.curriculum_state import CurriculumState, CurriculumStateMsg
 from common.keys import Keys
 from common.messages import CURRICULUM_STATE, OUTCOMES, ROLLOUT, RolloutHeader
 from common.transport import RELIABLE, open_client, query
 from common.wire import SCHEMA_VERSION, decode, encode
-from services.curriculum.state import CurriculumState, CurriculumStateMsg
 
 RUN = "cluster-test"
 CONFIG = """

@@ -13,14 +13,14 @@ import pytest
 
 from common.config import NUM_LEVELS, STUDENT, TEACHER, TRAIN_TASKS, make_config
 from common.curriculum_rule import is_allowed, next_level
-from common.messages import Outcome, Outcomes
-from services.curriculum.state import (
+from common.curriculum_state import (
     CurriculumState,
     CurriculumStateMsg,
     PoolFullError,
     StateError,
     slot_layout,
 )
+from common.messages import Outcome, Outcomes
 
 DRAWS = 20_000
 TOL = 0.015

@@ -20,6 +20,7 @@ import msgpack
 import pytest
 import zenoh
 
+from common.curriculum_state import CurriculumStateMsg
 from common.keys import Keys
 from common.messages import (
     ASSIGN_REQUEST,
@@ -36,7 +37,6 @@ from common.messages import (
 )
 from common.transport import open_client, query, router_config, wait_for
 from common.wire import SCHEMA_VERSION, decode, encode
-from services.curriculum.state import CurriculumStateMsg
 
 REPO = Path(__file__).resolve().parents[1]
 RUN = "curriculum-test"

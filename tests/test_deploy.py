@@ -34,6 +34,19 @@ def test_project_services_point_at_real_modules_and_files() -> None:
         assert svc["environment"]["CTS_ROUTER"] == "tcp/router:7447"
 
 
+def test_image_holds_every_package_the_project_installs() -> None:
+    """A package left out of the image would only show as an ImportError in a container."""
+    import tomllib
+
+    include = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    packages = {p.rstrip("*") for p in include["packages"]["find"]["include"]}
+    build = SERVICES["actor"]["build"]
+    dockerfile = ((COMPOSE.parent / build["context"]) / build["dockerfile"]).read_text()
+    copied = {line.split()[1] for line in dockerfile.splitlines() if line.startswith("COPY ")}
+    runtime = packages - {"evaluation"}
+    assert runtime <= copied, f"not copied into the image: {sorted(runtime - copied)}"
+
+
 def test_prometheus_scrapes_the_ports_the_services_serve() -> None:
     prom = SERVICES["prometheus"]["volumes"][0].split(":")[0]
     conf = yaml.safe_load((COMPOSE.parent / prom).read_text())

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from common.config import DepthConfig, ObsNoiseConfig
-from services.actor.sim.depth_camera import DepthCamera
-from services.actor.sim.height_grid import HeightGrid
+from sim.depth_camera import DepthCamera
+from sim.height_grid import HeightGrid
 
 CELL = 0.02
 HALF = 4.0  # m: the test grids span [-HALF, HALF) on both axes

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from common.config import STUDENT, TEACHER, TERRAINS, make_config
-from services.actor.sim.env import Go1VecEnv, classify_episode
-from services.actor.sim.observations import HEIGHT_SCAN_POINTS
+from sim.env import Go1VecEnv, classify_episode
+from sim.observations import HEIGHT_SCAN_POINTS
 
 FLAT, ASCEND, GAP = TERRAINS.index("flat"), TERRAINS.index("ascend"), TERRAINS.index("gap")
 
@@ -387,7 +387,7 @@ def test_domain_randomization_covers_every_parameter() -> None:
 
 
 def test_fixed_commands_hold_for_the_episode_and_robots_face_the_course() -> None:
-    from services.actor.sim.math_utils import quat_to_rot, yaw_of
+    from sim.math_utils import quat_to_rot, yaw_of
 
     env = make_env(n=3, commands={"resample_interval_s": 0.1})  # 5 policy steps
     assign_all(env, TERRAINS.index("flat"))  # a velocity task: random headings when sampled
@@ -458,7 +458,7 @@ def test_the_waypoint_term_rewards_a_straight_walk_from_the_spawn(seed: int) -> 
     # the physics) over the whole tile to its goal
     from test_rewards import make_state
 
-    from services.actor.sim import rewards as rw
+    from sim import rewards as rw
 
     env = make_env(1, seed=seed)
     assign_all(env, GAP, level=2)

@@ -4,7 +4,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from services.actor.sim import go1
+from sim import go1
 
 FLOOR = '<geom type="box" size="20 20 0.5" pos="0 0 -0.5"/>'
 

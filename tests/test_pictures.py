@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from services.actor.sim.pictures import write_pictures
+from sim.pictures import write_pictures
 
 
 def test_writes_terrain_map_and_stairs_depth(tmp_path: Path) -> None:

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from common.config import PAPER_REWARD_WEIGHTS, TERRAINS, TRAIN_TASKS, RewardConfig
-from services.actor.sim import rewards as rw
-from services.actor.sim.rewards import TERMS, RewardManager, RewardState
+from sim import rewards as rw
+from sim.rewards import TERMS, RewardManager, RewardState
 
 CFG = RewardConfig()
 DT = 0.02

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from common.config import NUM_LEVELS, TERRAINS, TerrainConfig
-from services.actor.sim.go1 import scene_xml
-from services.actor.sim.height_grid import HeightGrid
-from services.actor.sim.terrain import TerrainMap, build_terrain_map
+from sim.go1 import scene_xml
+from sim.height_grid import HeightGrid
+from sim.terrain import TerrainMap, build_terrain_map
 
 CFG = TerrainConfig()
 CELL = CFG.horizontal_scale

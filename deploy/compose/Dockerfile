@@ -9,6 +9,7 @@ COPY requirements/cpu.lock ./requirements/
 RUN scripts/install-lock python requirements/cpu.lock
 COPY pyproject.toml README.md ./
 COPY common ./common
+COPY sim ./sim
 COPY services ./services
 COPY configs ./configs
 RUN pip install --no-deps --no-build-isolation .

@@ -9,7 +9,7 @@ from fractions import Fraction
 import numpy as np
 
 from common.config import TRAIN_TASKS, RunConfig
-from services.curriculum.state import slot_layout
+from common.curriculum_state import slot_layout
 
 
 def fixed_assignments(cfg: RunConfig, rng: np.random.Generator) -> tuple[np.ndarray, ...]:

@@ -19,8 +19,8 @@ import torch
 from common.config import STUDENT, TRAIN_TASKS
 from common.models.cts_policy import CTSPolicy
 from common.rollout import RolloutBatch
-from services.actor.sim.env import EpisodeOutcome, Go1VecEnv
-from services.actor.sim.observations import Observations
+from sim.env import EpisodeOutcome, Go1VecEnv
+from sim.observations import Observations
 
 
 @dataclass

@@ -58,9 +58,9 @@ from common.transport import RELIABLE, open_client, query, wait_for
 from common.wire import DecodeError, decode, encode
 from services.actor.assignments import fixed_assignments
 from services.actor.collector import RolloutCollector
-from services.actor.curriculum_step import advance_levels
 from services.actor.pacing import ChunkWindow
-from services.actor.sim.env import END_CAUSES, EpisodeOutcome, Go1VecEnv
+from sim.curriculum_step import advance_levels
+from sim.env import END_CAUSES, EpisodeOutcome, Go1VecEnv
 
 log = logging.getLogger("actor")
 MAX_CONFIG_BYTES = 1 << 20

@@ -47,6 +47,13 @@ from pydantic import BaseModel
 
 from common import transport
 from common.config import TRAIN_TASKS, RunConfig, config_differences
+from common.curriculum_state import (
+    CurriculumState,
+    PoolFullError,
+    StateError,
+    TaskCounters,
+    save_json_atomic,
+)
 from common.keys import Keys
 from common.messages import (
     ASSIGN_REQUEST,
@@ -63,13 +70,6 @@ from common.messages import (
 from common.metrics import DropCounter, serve_metrics
 from common.transport import open_client
 from common.wire import DecodeError, decode, encode
-from services.curriculum.state import (
-    CurriculumState,
-    PoolFullError,
-    StateError,
-    TaskCounters,
-    save_json_atomic,
-)
 
 log = logging.getLogger(__name__)
 

@@ -33,19 +33,19 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 
 from common.config import TRAIN_TASKS, RunConfig, load_config, make_config
+from common.curriculum_state import CurriculumState, StateError
 from common.messages import Outcomes
 from common.models.cts_policy import CTSPolicy
 from common.rollout import RolloutBatch
 from services.actor.collector import RolloutCollector, RolloutInfo
-from services.actor.curriculum_step import advance_levels
-from services.actor.sim.env import EpisodeOutcome, Go1VecEnv
-from services.curriculum.state import CurriculumState, StateError
 from services.learner.checkpoint import (
     learner_state,
     restore_newest,
     save_checkpoint,
 )
 from services.learner.cts_ppo import CTSPPO, UpdateStats
+from sim.curriculum_step import advance_levels
+from sim.env import EpisodeOutcome, Go1VecEnv
 
 TRAINER = "trainer"  # the in-process curriculum's one lease holder
 

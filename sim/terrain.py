@@ -24,7 +24,7 @@ from itertools import pairwise
 import numpy as np
 
 from common.config import NUM_LEVELS, POINT_TRACKING_TASKS, TERRAINS, TerrainConfig
-from services.actor.sim.height_grid import HeightGrid
+from sim.height_grid import HeightGrid
 
 BORDER = 3.0  # flat margin around the map, m
 GOAL_MARGIN = 0.5  # goal this far before the tile end, m

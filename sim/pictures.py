@@ -1,6 +1,6 @@
 """PNG pictures for a person to check the terrains and the depth camera.
 
-``python -m services.actor.sim.pictures --out DIR`` writes ``terrain_map.png`` (a shaded
+``python -m sim.pictures --out DIR`` writes ``terrain_map.png`` (a shaded
 height image of the whole map: one row per terrain, levels 0-5 left to right) and
 ``depth_stairs.png`` (a student's depth image on the ascending stairs).
 """
@@ -14,7 +14,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from common.config import STUDENT, TERRAINS, RunConfig
-from services.actor.sim.height_grid import HeightGrid
+from sim.height_grid import HeightGrid
 
 # A perceptually ordered colour ramp (dark blue -> teal -> yellow), 5 anchors.
 _RAMP = np.array(
@@ -65,7 +65,7 @@ def depth_image(depth: np.ndarray, scale: int = 6) -> Image.Image:
 
 def write_pictures(out: Path, cfg: RunConfig | None = None) -> list[Path]:
     """Build a small env, write the terrain map and a depth image on stairs; return paths."""
-    from services.actor.sim.env import Go1VecEnv
+    from sim.env import Go1VecEnv
 
     cfg = cfg or RunConfig()
     out.mkdir(parents=True, exist_ok=True)

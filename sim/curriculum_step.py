@@ -15,7 +15,7 @@ import numpy as np
 from common.config import TRAIN_TASKS
 from common.curriculum_rule import next_level
 from common.messages import Outcome
-from services.actor.sim.env import EpisodeOutcome, Go1VecEnv
+from sim.env import EpisodeOutcome, Go1VecEnv
 
 
 def advance_levels(

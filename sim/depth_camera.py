@@ -23,7 +23,7 @@ import numba
 import numpy as np
 
 from common.config import DepthConfig, ObsNoiseConfig
-from services.actor.sim.height_grid import HeightGrid
+from sim.height_grid import HeightGrid
 
 F32 = np.float32
 BLOCK = 8  # cells per side of the empty-space blocks (16 cm at 2 cm cells)

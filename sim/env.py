@@ -20,14 +20,14 @@ import numpy as np
 
 from common.config import NUM_LEVELS, STUDENT, TERRAINS, EnvConfig
 from common.obs_spec import PROPRIO_DIM
-from services.actor.sim import go1
-from services.actor.sim import observations as obs_terms
-from services.actor.sim.actuator import DelayedPDActuator
-from services.actor.sim.commands import WaypointTracker, is_point_task, sample_commands
-from services.actor.sim.depth_camera import DepthCamera
-from services.actor.sim.math_utils import quat_to_rot, to_body, yaw_of, yaw_quat
-from services.actor.sim.rewards import RewardManager, RewardState
-from services.actor.sim.terrain import TerrainMap, build_terrain_map
+from sim import go1
+from sim import observations as obs_terms
+from sim.actuator import DelayedPDActuator
+from sim.commands import WaypointTracker, is_point_task, sample_commands
+from sim.depth_camera import DepthCamera
+from sim.math_utils import quat_to_rot, to_body, yaw_of, yaw_quat
+from sim.rewards import RewardManager, RewardState
+from sim.terrain import TerrainMap, build_terrain_map
 
 _log = logging.getLogger(__name__)
 ACTION_CLIP = 100.0

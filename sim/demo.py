@@ -1,6 +1,6 @@
 """Simulation demo: steps a batch of Go1 envs across all training terrains.
 
-``python -m services.actor.sim.demo [--config run.yaml] [--envs N] [--steps 1100] [--out out]``
+``python -m sim.demo [--config run.yaml] [--envs N] [--steps 1100] [--out out]``
 prints
 env-steps/s, episode outcomes per terrain, and writes the terrain map and a depth image
 (see ``pictures``). Actions are a small open-loop trot around the default pose, so the
@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from common.config import NUM_LEVELS, STUDENT, TEACHER, TRAIN_TASKS, RunConfig, load_config
-from services.actor.sim.env import Go1VecEnv
-from services.actor.sim.pictures import write_pictures
+from sim.env import Go1VecEnv
+from sim.pictures import write_pictures
 
 
 def spread_assignments(
