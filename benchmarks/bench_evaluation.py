@@ -5,7 +5,7 @@
 Both step ``--envs`` student-group envs on flat ground with a held forward command through
 the deployable student path (depth, history, GRU) of an untrained policy at the config's
 network sizes, ``--steps`` policy steps each:
-  (a) bound: ``student_latent`` + ``action_mean`` + ``Go1VecEnv.step``, nothing recorded;
+  (a) bound: ``CTSPolicy.act`` + ``Go1VecEnv.step``, nothing recorded;
   (b) ours:  ``EpisodeRunner.run`` on ``--envs`` protocol episodes whose time limit is
       ``--steps`` policy steps (an untrained robot stands until then), recording tracking
       errors, router weights and expert similarity.
@@ -39,14 +39,13 @@ def bound(cfg, policy: CTSPolicy, envs: int, steps: int) -> float:
     env.assign(np.arange(envs), TERRAINS.index("flat"), 0, STUDENT)
     env.fix_commands(np.tile(np.array([[0.75, 0.0, 0.0]], np.float32), (envs, 1)))
     obs = env.reset()
+    students = np.arange(envs)
     hidden = policy.initial_hidden(envs)
     t0 = time.perf_counter()
     for _ in range(steps):
-        proprio = torch.as_tensor(obs.proprio)
-        z, hidden = policy.student_latent(torch.as_tensor(obs.proprio_history),
-                                          torch.as_tensor(obs.depth), proprio, hidden)  # fmt: skip
-        mean, _, _ = policy.action_mean(z, proprio)
-        obs = env.step(mean.numpy()).obs
+        a = policy.act(obs, students, hidden)
+        hidden = a.hidden
+        obs = env.step(a.mean.numpy()).obs
     return envs * steps / (time.perf_counter() - t0)
 
 

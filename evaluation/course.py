@@ -86,10 +86,8 @@ def run_course(
     distance, weights = [], []
     completed = False
     while True:
-        proprio = torch.as_tensor(obs.proprio)
-        z, hidden = policy.student_latent(torch.as_tensor(obs.proprio_history),
-                                          torch.as_tensor(obs.depth), proprio, hidden)  # fmt: skip
-        mean, logits, _ = policy.action_mean(z, proprio)
+        a = policy.act(obs, np.arange(1), hidden)
+        hidden, mean, logits = a.hidden, a.mean, a.logits
         distance.append(float(env.qpos[0, 0]))
         weights.append(torch.softmax(logits, -1)[0].numpy())
         res = env.step(mean.numpy())

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common.config import NUM_LEVELS, STUDENT, TEACHER, TERRAINS, TRAIN_TASKS, RunConfig
+from common.config import NUM_LEVELS, STUDENT, TEACHER, TERRAINS, RunConfig
 from common.models.cts_policy import CTSPolicy
 from evaluation.figures import expert_cosine_similarity
 from evaluation.protocol import PROTOCOL_TERRAINS, EpisodeRecord, EpisodeSpec
@@ -126,7 +126,8 @@ class EpisodeRunner:
             if current[slot] is not None and pending:
                 following[slot] = pending.pop()
                 assign(slot, following[slot])
-        hidden = p.initial_hidden(n)
+        students = np.arange(n) if self.student else np.arange(0)
+        hidden = p.initial_hidden(students.size)
         lin_err, ang_err = np.zeros(n), np.zeros(n)
         samples = np.zeros(n, np.int64)
         restarting = np.zeros(n, bool)  # ended by us: its next step belongs to no spec
@@ -135,24 +136,14 @@ class EpisodeRunner:
             spec_of = [c if c is not None else specs[-1] for c in current]
             vx_cmd = np.array([c.vx for c in spec_of])
             finish = np.array([self.finish_x[c.terrain_id, c.level] for c in spec_of])
-            proprio = torch.as_tensor(obs.proprio)
-            if self.student:
-                z, hidden = p.student_latent(
-                    torch.as_tensor(obs.proprio_history), torch.as_tensor(obs.depth),
-                    proprio, hidden,
-                )  # fmt: skip
-            else:
-                task = np.where(obs.task_id < len(TRAIN_TASKS), obs.task_id, 0)
-                z = p.teacher_latent(
-                    torch.as_tensor(obs.privileged), torch.as_tensor(obs.heightmap),
-                    torch.as_tensor(task),
-                )  # fmt: skip
-            mean, logits, experts = p.action_mean(z, proprio)
+            a = p.act(obs, students, hidden)
+            hidden = a.hidden
+            mean, logits, experts = a.mean, a.logits, a.experts
             labels = [c.terrain for c in spec_of]
             self._accumulate(result, labels, active, torch.softmax(logits, -1), experts)
             res = env.step(mean.numpy())
             done = res.terminated | res.timed_out
-            hidden[torch.as_tensor(done)] = 0.0
+            hidden[torch.as_tensor(done[students])] = 0.0
             # tracking error of the velocity reached this step, before any reset
             v, w = res.base_lin_vel, res.base_ang_vel
             lin_err[active] += np.hypot(v[active, 0] - vx_cmd[active], v[active, 1])

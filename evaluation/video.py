@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common.config import STUDENT, TEACHER, TERRAINS, TRAIN_TASKS, load_config, make_config
+from common.config import STUDENT, TEACHER, TERRAINS, load_config, make_config
 from common.models.cts_policy import CTSPolicy
 from evaluation.episodes import load_policy
 from services.learner.checkpoint import CheckpointError
@@ -42,18 +42,12 @@ def walk(
     Returns the base's world xy path [K, 2] and how the walk ended."""
     obs = env.reset()
     finish = env.terrain.waypoints(int(env.task[0]), int(env.level[0]))[-1, 0]
-    hidden = policy.initial_hidden(1)
+    students = np.arange(1) if student else np.arange(0)
+    hidden = policy.initial_hidden(students.size)
     path = [env.qpos[0, 0:2].copy()]
     for k in range(round(seconds / env.policy_dt)):
-        proprio = torch.as_tensor(obs.proprio)
-        if student:
-            history, depth = torch.as_tensor(obs.proprio_history), torch.as_tensor(obs.depth)
-            z, hidden = policy.student_latent(history, depth, proprio, hidden)
-        else:
-            task = np.where(obs.task_id < len(TRAIN_TASKS), obs.task_id, 0)
-            e, h = torch.as_tensor(obs.privileged), torch.as_tensor(obs.heightmap)
-            z = policy.teacher_latent(e, h, torch.as_tensor(task))
-        mean, _, _ = policy.action_mean(z, proprio)
+        a = policy.act(obs, students, hidden)
+        hidden, mean = a.hidden, a.mean
         res = env.step(mean.numpy())
         if res.terminated[0]:
             return np.array(path), "fell"

@@ -13,6 +13,11 @@ privileged 56, heightmap 187, depth [48, 64] normalised to [-0.5, 0.5], E expert
 
 from __future__ import annotations
 
+import functools
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
 import torch
 from rsl_rl.modules import CNN, MLP, EmpiricalNormalization, GaussianDistribution
 from rsl_rl.utils import resolve_nn_activation
@@ -28,7 +33,8 @@ NUM_TASKS = len(TRAIN_TASKS)
 
 class TeacherEncoder(nn.Module):
     """psi_t: (e [B, 56], h [B, 187], task [B] int64) -> z_t [B, latent]. Task ids outside the
-    training tasks (the evaluation terrains) get an all-zero task embedding."""
+    training tasks (the evaluation terrains) are read as flat (task 0), a one-hot the teacher
+    has seen."""
 
     def __init__(self, cfg: PolicyConfig) -> None:
         super().__init__()
@@ -41,7 +47,6 @@ class TeacherEncoder(nn.Module):
     def forward(self, e: torch.Tensor, h: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
         known = (task >= 0) & (task < NUM_TASKS)
         onehot = F.one_hot(torch.where(known, task, 0), NUM_TASKS).to(e.dtype)
-        onehot = onehot * known.unsqueeze(-1)
         return self.out(torch.cat([self.privileged(e), self.heightmap(h), onehot], dim=-1))
 
 
@@ -129,6 +134,34 @@ class MoEActor(nn.Module):
         return (g * means).sum(0), logits, means
 
 
+class ObservationArrays(Protocol):
+    """One step's observations of B envs as float32 numpy arrays (``sim.observations``)."""
+
+    proprio: np.ndarray  # [B, 45]
+    proprio_history: np.ndarray  # [B, H, 45]
+    depth: np.ndarray  # [B, 48, 64]
+    heightmap: np.ndarray  # [B, 187]
+    task_id: np.ndarray  # [B] int64
+    privileged: np.ndarray  # [B, 56]
+
+
+@dataclass
+class PolicyStep:
+    """One act step of B envs, S of them acting as students (rows ``students``)."""
+
+    proprio: torch.Tensor  # [B, 45], raw
+    privileged: torch.Tensor  # [B, 56], raw
+    heightmap: torch.Tensor  # [B, 187], raw
+    task: torch.Tensor  # [B] int64
+    history: torch.Tensor  # [S, H, 45], raw, the student rows'
+    depth: torch.Tensor  # [S, 48, 64], the student rows'
+    student_latent: torch.Tensor  # [S, latent], z_s
+    hidden: torch.Tensor  # [S, G], the student rows' GRU state after this step
+    mean: torch.Tensor  # [B, 12], action mean
+    logits: torch.Tensor  # [B, E], router logits
+    experts: torch.Tensor  # [E, B, 12], expert means
+
+
 class CTSPolicy(nn.Module):
     """Everything an actor needs to act: observation normalisers, both encoders, the MoE
     actor and the action distribution (state-independent std)."""
@@ -185,6 +218,28 @@ class CTSPolicy(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(mean [B, 12], router logits [B, E], expert means [E, B, 12]) from z and raw o^p."""
         return self.actor(z, self.proprio_norm(proprio))
+
+    def act(self, obs: ObservationArrays, students: np.ndarray, hidden: torch.Tensor) -> PolicyStep:
+        """One policy step: rows ``students`` ([S] int) act through z_s and their GRU state
+        ``hidden`` [S, G], every other row through z_t. The one act path of training
+        (the rollout collector samples around ``mean``), evaluation and video."""
+        t = functools.partial(torch.as_tensor, device=hidden.device)
+        proprio, task = t(obs.proprio), t(obs.task_id)
+        privileged, heightmap = t(obs.privileged), t(obs.heightmap)
+        sid = t(students)
+        history, depth = t(obs.proprio_history[students]), t(obs.depth[students])
+        z = proprio.new_empty(proprio.shape[0], self.cfg.latent_dim)
+        teachers = np.setdiff1d(np.arange(proprio.shape[0]), students)
+        if teachers.size:
+            tid = t(teachers)
+            z[tid] = self.teacher_latent(privileged[tid], heightmap[tid], task[tid])
+        z_s, hidden = self.student_latent(history, depth, proprio[sid], hidden)
+        z[sid] = z_s
+        mean, logits, experts = self.action_mean(z, proprio)
+        return PolicyStep(
+            proprio, privileged, heightmap, task, history, depth, z_s, hidden, mean, logits,
+            experts,
+        )  # fmt: skip
 
     def update_normalization(
         self, proprio: torch.Tensor, privileged: torch.Tensor, heightmap: torch.Tensor

@@ -87,19 +87,14 @@ class RolloutCollector:
             if between_steps is not None:
                 between_steps()
             obs = self.obs
-            o = self._obs(obs)
-            for k, v in o.items():
-                rows.setdefault(k, []).append(v)
             cols = np.flatnonzero(obs.group == STUDENT)
             sid = self._tensor(cols)
-            z = p.teacher_latent(o["privileged"], o["heightmap"], o["task"])
-            hist = self._tensor(obs.proprio_history[cols])
-            depth = self._tensor(obs.depth[cols])
-            z_s, h = p.student_latent(hist, depth, o["proprio"][sid], self.hidden[sid])
-            z[sid] = z_s
-            self.hidden[sid] = h
-            students.append((cols, hist, depth, z_s))
-            mean, _, _ = p.action_mean(z, o["proprio"])
+            a = p.act(obs, cols, self.hidden[sid])
+            self.hidden[sid] = a.hidden
+            for k in ("proprio", "privileged", "heightmap", "task"):
+                rows.setdefault(k, []).append(getattr(a, k))
+            students.append((cols, a.history, a.depth, a.student_latent))
+            mean = a.mean
             p.distribution.update(mean)
             actions = p.distribution.sample()
             res = self.env.step(actions.cpu().numpy())
