@@ -14,6 +14,8 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from sim.reward_terms import REWARD_TERMS
+
 # Terrain / task ids. The six training tasks come first (ids 0-5, one critic head each);
 # the evaluation-only terrains follow (ids 6-8) and never reach a critic.
 TRAIN_TASKS: tuple[str, ...] = ("flat", "ascend", "descend", "gap", "climb_up", "climb_down")
@@ -23,31 +25,6 @@ POINT_TRACKING_TASKS: tuple[str, ...] = ("gap", "climb_up", "climb_down")
 NUM_LEVELS = 6
 TEACHER, STUDENT = 0, 1
 
-# The paper's Table "MTRL Reward Weights by Terrain Task", every entry as printed.
-# None stands for the table's "--" (the term does not apply to that task).
-#                           flat     ascend   descend  gap      climb_up climb_down
-PAPER_REWARD_WEIGHTS: dict[str, tuple[float | None, ...]] = {
-    # shared task components
-    "lin_vel_xy":          (2.0,     1.5,     1.5,     None,    None,    None),
-    "ang_vel_z":           (1.0,     0.75,    0.75,    None,    None,    None),
-    "waypoint":            (None,    None,    None,    1.0,     1.0,     1.0),
-    # shared regularisation
-    "lin_vel_z":           (-1.5,    -0.25,   -1.5,    -1.0,    -0.25,   -1.5),
-    "ang_vel_xy":          (-0.05,   -0.05,   -0.05,   -0.05,   -0.05,   -0.05),
-    "joint_limits":        (-2.0,    -2.0,    -2.0,    -2.0,    -2.0,    -2.0),
-    "joint_acc":           (-2.5e-7, -2.5e-7, -2.5e-7, -2.5e-7, -2.5e-7, -2.5e-7),
-    "torques":             (-1.0e-4, -1.0e-4, -1.0e-4, -1.0e-4, -1.0e-4, -1.0e-4),
-    "power":               (-2e-5,   -2e-5,   -2e-5,   -2e-5,   -2e-5,   -2e-5),
-    "action_rate":         (-0.01,   -0.01,   -0.01,   -0.01,   -0.01,   -0.01),
-    "action_smoothness":   (-0.01,   -0.01,   -0.01,   -0.01,   -0.01,   -0.01),
-    # task-specific stylistic terms
-    "collision":           (-0.5,    -1.0,    -1.0,    -1.0,    -1.0,    -1.0),
-    "hip_pos":             (-0.05,   -0.05,   -0.05,   -0.05,   -0.05,   -0.05),
-    "feet_stumble":        (-0.05,   -0.2,    -0.1,    -0.05,   -0.2,    -0.1),
-    "orientation":         (-1.0,    None,    None,    None,    None,    None),
-    "base_height":         (-10.0,   -10.0,   -10.0,   -10.0,   -10.0,   -10.0),
-    "termination":         (-5.0,    -5.0,    -5.0,    -20.0,   -20.0,   -20.0),
-}  # fmt: skip
 
 
 class ConfigError(ValueError):
@@ -189,10 +166,29 @@ class ObservationConfig(_Model):
     noise_student: ObsNoiseConfig = ObsNoiseConfig()
 
 
+class RewardTermConfig(_Model):
+    """One row of the reward table."""
+
+    weights: tuple[float | None, ...] = Field(
+        description="signed weight per training task (TRAIN_TASKS order); None = unused"
+    )
+    params: dict[str, float] = Field(
+        default_factory=dict, description="the term function's keyword parameters"
+    )
+
+
+def _paper_terms() -> dict[str, RewardTermConfig]:
+    return {
+        name: RewardTermConfig(weights=t.weights, params=dict(t.params))
+        for name, t in REWARD_TERMS.items()
+    }
+
+
 class RewardConfig(_Model):
-    weights: dict[str, tuple[float | None, ...]] = Field(
-        default_factory=lambda: dict(PAPER_REWARD_WEIGHTS),
-        description="term -> weight per training task (TRAIN_TASKS order); None = unused",
+    terms: dict[str, RewardTermConfig] = Field(
+        default_factory=_paper_terms,
+        description="the reward table: term -> weights and parameters (defaults: the paper's "
+        "table, sim.reward_terms.REWARD_TERMS); a file that sets one entry keeps the others",
     )
     shared_reward: bool = Field(False, description="every task uses the Flat column (ablation)")
     scale_by_dt: bool = Field(True, description="multiply weights by the policy dt")
@@ -200,20 +196,22 @@ class RewardConfig(_Model):
         True,
         description="clip each step's summed reward at 0, termination penalty outside the clip",
     )
-    tracking_sigma: float = Field(0.25, gt=0)
-    base_height_target: float = Field(0.30, gt=0, description="m above terrain")
-    soft_joint_limit: float = Field(0.9, gt=0, le=1)
-    contact_force_threshold: float = Field(0.1, ge=0, description="collision term, N")
 
-    @field_validator("weights")
+    @field_validator("terms")
     @classmethod
-    def _table(cls, v: dict[str, tuple[float | None, ...]]) -> dict[str, tuple[float | None, ...]]:
-        unknown = set(v) - set(PAPER_REWARD_WEIGHTS)
-        if unknown:
-            raise ValueError(f"unknown reward terms {sorted(unknown)}")
-        for name, row in v.items():
-            if len(row) != len(TRAIN_TASKS):
-                raise ValueError(f"term {name!r} needs {len(TRAIN_TASKS)} weights, got {len(row)}")
+    def _table(cls, v: dict[str, RewardTermConfig]) -> dict[str, RewardTermConfig]:
+        for name, term in v.items():
+            known = REWARD_TERMS.get(name)
+            if known is None:
+                raise ValueError(f"unknown reward term {name!r}; known: {sorted(REWARD_TERMS)}")
+            if len(term.weights) != len(TRAIN_TASKS):
+                n = len(TRAIN_TASKS)
+                raise ValueError(f"term {name!r} needs {n} weights, got {len(term.weights)}")
+            if set(term.params) != set(known.params):
+                raise ValueError(
+                    f"term {name!r} takes parameters {sorted(known.params)}, "
+                    f"got {sorted(term.params)}"
+                )
         return v
 
 
@@ -374,7 +372,7 @@ class RunConfig(_Model):
 
 def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     """``over`` on top of ``base``, mapping by mapping (the reward table term by term: a
-    file that sets one term's weights keeps every other term's)."""
+    file that sets one term's weights keeps that term's parameters and every other term)."""
     out = dict(base)
     for key, value in over.items():
         if isinstance(value, dict) and isinstance(out.get(key), dict):

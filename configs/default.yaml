@@ -75,34 +75,31 @@ env:
       depth_dropout: 0.0
   rewards:
     # Paper Table 'MTRL Reward Weights by Terrain Task'; null is the table's '--'.
-    #                   [    flat,   ascend,  descend,      gap, climb_up, climb_down]
-    weights:
-      lin_vel_xy:        [     2.0,      1.5,      1.5,     null,     null,     null]
-      ang_vel_z:         [     1.0,     0.75,     0.75,     null,     null,     null]
-      waypoint:          [    null,     null,     null,      1.0,      1.0,      1.0]
-      lin_vel_z:         [    -1.5,    -0.25,     -1.5,     -1.0,    -0.25,     -1.5]
-      ang_vel_xy:        [   -0.05,    -0.05,    -0.05,    -0.05,    -0.05,    -0.05]
-      joint_limits:      [    -2.0,     -2.0,     -2.0,     -2.0,     -2.0,     -2.0]
-      joint_acc:         [ -2.5e-7,  -2.5e-7,  -2.5e-7,  -2.5e-7,  -2.5e-7,  -2.5e-7]
-      torques:           [ -1.0e-4,  -1.0e-4,  -1.0e-4,  -1.0e-4,  -1.0e-4,  -1.0e-4]
-      power:             [ -2.0e-5,  -2.0e-5,  -2.0e-5,  -2.0e-5,  -2.0e-5,  -2.0e-5]
-      action_rate:       [   -0.01,    -0.01,    -0.01,    -0.01,    -0.01,    -0.01]
-      action_smoothness: [   -0.01,    -0.01,    -0.01,    -0.01,    -0.01,    -0.01]
-      collision:         [    -0.5,     -1.0,     -1.0,     -1.0,     -1.0,     -1.0]
-      hip_pos:           [   -0.05,    -0.05,    -0.05,    -0.05,    -0.05,    -0.05]
-      feet_stumble:      [   -0.05,     -0.2,     -0.1,    -0.05,     -0.2,     -0.1]
-      orientation:       [    -1.0,     null,     null,     null,     null,     null]
-      base_height:       [   -10.0,    -10.0,    -10.0,    -10.0,    -10.0,    -10.0]
-      termination:       [    -5.0,     -5.0,     -5.0,    -20.0,    -20.0,    -20.0]
+    # Each term: its weight per task and its function's parameters.
+    #                               [    flat,   ascend,  descend,      gap, climb_up, climb_down]
+    terms:
+      lin_vel_xy:        {weights: [     2.0,      1.5,      1.5,     null,     null,     null], params: {sigma: 0.25}}
+      ang_vel_z:         {weights: [     1.0,     0.75,     0.75,     null,     null,     null], params: {sigma: 0.25}}
+      waypoint:          {weights: [    null,     null,     null,      1.0,      1.0,      1.0], params: {min_speed: 0.1}}
+      lin_vel_z:         {weights: [    -1.5,    -0.25,     -1.5,     -1.0,    -0.25,     -1.5]}
+      ang_vel_xy:        {weights: [   -0.05,    -0.05,    -0.05,    -0.05,    -0.05,    -0.05]}
+      joint_limits:      {weights: [    -2.0,     -2.0,     -2.0,     -2.0,     -2.0,     -2.0], params: {soft_fraction: 0.9}}
+      joint_acc:         {weights: [ -2.5e-7,  -2.5e-7,  -2.5e-7,  -2.5e-7,  -2.5e-7,  -2.5e-7]}
+      torques:           {weights: [ -1.0e-4,  -1.0e-4,  -1.0e-4,  -1.0e-4,  -1.0e-4,  -1.0e-4]}
+      power:             {weights: [ -2.0e-5,  -2.0e-5,  -2.0e-5,  -2.0e-5,  -2.0e-5,  -2.0e-5]}
+      action_rate:       {weights: [   -0.01,    -0.01,    -0.01,    -0.01,    -0.01,    -0.01]}
+      action_smoothness: {weights: [   -0.01,    -0.01,    -0.01,    -0.01,    -0.01,    -0.01]}
+      collision:         {weights: [    -0.5,     -1.0,     -1.0,     -1.0,     -1.0,     -1.0], params: {threshold: 0.1}}
+      hip_pos:           {weights: [   -0.05,    -0.05,    -0.05,    -0.05,    -0.05,    -0.05]}
+      feet_stumble:      {weights: [   -0.05,     -0.2,     -0.1,    -0.05,     -0.2,     -0.1], params: {ratio: 4.0}}
+      orientation:       {weights: [    -1.0,     null,     null,     null,     null,     null]}
+      base_height:       {weights: [   -10.0,    -10.0,    -10.0,    -10.0,    -10.0,    -10.0], params: {target: 0.3}}
+      termination:       {weights: [    -5.0,     -5.0,     -5.0,    -20.0,    -20.0,    -20.0]}
     shared_reward: false
     scale_by_dt: true
     # legged_gym's only_positive_rewards: each step's sum of every term but termination is
     # clipped at 0, so that ending an episode never pays more than living through it
     only_positive_rewards: true
-    tracking_sigma: 0.25
-    base_height_target: 0.3
-    soft_joint_limit: 0.9
-    contact_force_threshold: 0.1
   termination:
     contact_force: 1.0
     # legged_gym's rule: trunk contact ends an episode, hip and thigh contacts are only

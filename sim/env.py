@@ -26,7 +26,8 @@ from sim.actuator import DelayedPDActuator
 from sim.commands import WaypointTracker, is_point_task, sample_commands
 from sim.depth_camera import DepthCamera
 from sim.math_utils import quat_to_rot, to_body, yaw_of, yaw_quat
-from sim.rewards import RewardManager, RewardState
+from sim.reward_terms import RewardState
+from sim.rewards import RewardManager
 from sim.terrain import TerrainMap, build_terrain_map
 
 _log = logging.getLogger(__name__)

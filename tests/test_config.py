@@ -2,7 +2,7 @@ from pathlib import Path
 
 import pytest
 
-from common.config import PAPER_REWARD_WEIGHTS, ConfigError, RunConfig, load_config, make_config
+from common.config import ConfigError, RewardConfig, RunConfig, load_config, make_config
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -41,8 +41,16 @@ def test_yaml_overrides_only_what_it_names(tmp_path: Path) -> None:
         ("env:\n  terrain:\n    gap_width: [0.5, 0.1]\n", "env.terrain.gap_width"),
         ("env:\n  robot:\n    default_pose: [0, 1]\n", "env.robot.default_pose"),
         (
-            "env:\n  rewards:\n    weights:\n      bogus: [1, 1, 1, 1, 1, 1]\n",
-            "env.rewards.weights",
+            "env:\n  rewards:\n    terms:\n      bogus: {weights: [1, 1, 1, 1, 1, 1]}\n",
+            "env.rewards.terms",
+        ),
+        (
+            "env:\n  rewards:\n    terms:\n      collision: {params: {thresh: 1.0}}\n",
+            "env.rewards.terms",
+        ),
+        (
+            "env:\n  rewards:\n    terms:\n      collision: {weights: [1, 1]}\n",
+            "env.rewards.terms",
         ),
         ("env:\n  observations:\n    depth:\n      near: 3.0\n", "env.observations.depth"),
         ("student_fraction: 1.5\n", "student_fraction"),
@@ -70,7 +78,7 @@ def test_not_a_mapping_and_not_yaml(tmp_path: Path) -> None:
 
 def test_make_config_merges_nested_overrides() -> None:
     c = make_config({"env": {"rewards": {"shared_reward": True}}})
-    assert c.env.rewards.shared_reward and c.env.rewards.weights == PAPER_REWARD_WEIGHTS
+    assert c.env.rewards.shared_reward and c.env.rewards.terms == RewardConfig().terms
 
 
 EXPERIMENTS = {
@@ -89,7 +97,7 @@ ABLATION_TASKS = {("trainer", "tasks"): ("flat", "climb_up")}
 def _leaves(d: dict, prefix: tuple = ()) -> dict[tuple, object]:
     out = {}
     for k, v in d.items():
-        if isinstance(v, dict) and k != "weights":
+        if isinstance(v, dict):
             out.update(_leaves(v, (*prefix, k)))
         else:
             out[(*prefix, k)] = v
@@ -127,9 +135,19 @@ def test_local_paper_config_differs_from_the_default_only_in_the_hand_off() -> N
 
 def test_a_file_that_sets_one_reward_term_keeps_every_other_term(tmp_path: Path) -> None:
     p = tmp_path / "one_term.yaml"
-    p.write_text("env:\n  rewards:\n    weights:\n      collision: [-2, -2, -2, -2, -2, -2]\n")
-    weights = load_config(p).env.rewards.weights
-    assert weights["collision"] == (-2.0,) * 6
-    assert {k: v for k, v in weights.items() if k != "collision"} == {
-        k: v for k, v in PAPER_REWARD_WEIGHTS.items() if k != "collision"
+    p.write_text("env:\n  rewards:\n    terms:\n      collision: {weights: [-2,-2,-2,-2,-2,-2]}")
+    terms = load_config(p).env.rewards.terms
+    paper = RewardConfig().terms
+    assert terms["collision"].weights == (-2.0,) * 6
+    assert terms["collision"].params == paper["collision"].params == {"threshold": 0.1}
+    assert {k: v for k, v in terms.items() if k != "collision"} == {
+        k: v for k, v in paper.items() if k != "collision"
     }
+
+
+def test_a_file_that_sets_one_parameter_keeps_the_terms_weights(tmp_path: Path) -> None:
+    p = tmp_path / "one_param.yaml"
+    p.write_text("env:\n  rewards:\n    terms:\n      base_height: {params: {target: 0.28}}\n")
+    term = load_config(p).env.rewards.terms["base_height"]
+    assert term.params == {"target": 0.28}
+    assert term.weights == RewardConfig().terms["base_height"].weights

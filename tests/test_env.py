@@ -456,9 +456,7 @@ def test_the_waypoint_term_rewards_a_straight_walk_from_the_spawn(seed: int) -> 
     # the env's waypoints for a robot spawned off the centreline (up to 0.3 m), walked
     # straight along +x at the command's speed by script (the tracker and the term, not
     # the physics) over the whole tile to its goal
-    from test_rewards import make_state
-
-    from sim import rewards as rw
+    from test_rewards import call, make_state
 
     env = make_env(1, seed=seed)
     assign_all(env, GAP, level=2)
@@ -469,7 +467,7 @@ def test_the_waypoint_term_rewards_a_straight_walk_from_the_spawn(seed: int) -> 
         env.waypoints.update(pos)
         s = make_state(1, commands=[[vx, 0.0, 0.0]], lin_vel_world=[[vx, 0.0, 0.0]],
                        base_pos=[[pos[0, 0], pos[0, 1], 0.3]], waypoint=env.waypoints.target())
-        values.append(float(rw.waypoint(s, env.cfg.rewards)[0]))
+        values.append(float(call("waypoint", s)[0]))
         pos[0, 0] += vx * env.policy_dt
         assert len(values) < 2000, "the walk never reached the goal"
     assert min(values) > 0.99, f"a step of the walk {offset:+.2f} m off was not fully rewarded"

@@ -7,9 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from common.config import PAPER_REWARD_WEIGHTS, TERRAINS, TRAIN_TASKS, RewardConfig
-from sim import rewards as rw
-from sim.rewards import TERMS, RewardManager, RewardState
+from common.config import TERRAINS, TRAIN_TASKS, RewardConfig
+from sim import reward_terms as rw
+from sim import rewards
+from sim.reward_terms import REWARD_TERMS, RewardState, RewardTerm
+from sim.rewards import RewardManager
 
 CFG = RewardConfig()
 DT = 0.02
@@ -40,6 +42,12 @@ PAPER_TABLE = {
 PAPER_COLUMNS = ("flat", "ascend", "descend", "gap", "climb_up", "climb_down")
 
 
+def call(name: str, s: RewardState) -> np.ndarray:
+    """The term ``name`` at its registry parameters."""
+    term = REWARD_TERMS[name]
+    return term.func(s, **term.params)
+
+
 def make_state(n: int = 1, **over: object) -> RewardState:
     """A neutral state: standing upright at the target height, everything else zero."""
     z3 = np.zeros((n, 3), np.float32)
@@ -60,7 +68,7 @@ def make_state(n: int = 1, **over: object) -> RewardState:
         last_actions=z12.copy(),
         last_last_actions=z12.copy(),
         episode_step=np.full(n, 10, np.int64),
-        base_height=np.full(n, CFG.base_height_target, np.float32),
+        base_height=np.full(n, REWARD_TERMS["base_height"].params["target"], np.float32),
         body_contact_force=np.zeros((n, 9), np.float32),
         foot_force=np.zeros((n, 4, 3), np.float32),
         terminated=np.zeros(n, bool),
@@ -82,28 +90,33 @@ def test_task_order_matches_table_columns() -> None:
 
 
 def test_weight_table_matches_paper() -> None:
-    assert list(PAPER_REWARD_WEIGHTS) == list(PAPER_TABLE)
+    assert list(REWARD_TERMS) == list(PAPER_TABLE)
     for name, row in PAPER_TABLE.items():
-        got = PAPER_REWARD_WEIGHTS[name]
+        got = REWARD_TERMS[name].weights
         assert len(got) == len(TRAIN_TASKS), name
         for task, want, have in zip(TRAIN_TASKS, row, got, strict=True):
             if want is None:
                 assert have is None, (name, task)
             else:
                 assert have == pytest.approx(want), (name, task)
-    assert CFG.weights == PAPER_REWARD_WEIGHTS
+    assert {n: t.weights for n, t in CFG.terms.items()} == {
+        n: t.weights for n, t in REWARD_TERMS.items()
+    }
+    assert {n: t.params for n, t in CFG.terms.items()} == {
+        n: dict(t.params) for n, t in REWARD_TERMS.items()
+    }
 
 
 def test_registry_names_and_order() -> None:
-    assert list(TERMS) == list(PAPER_TABLE)
-    for name, fn in TERMS.items():
-        assert fn is getattr(rw, name)
+    assert list(REWARD_TERMS) == list(PAPER_TABLE)
+    for name, term in REWARD_TERMS.items():
+        assert term.func is getattr(rw, name)
 
 
 def test_every_term_shape_and_dtype() -> None:
     s = make_state(5)
-    for name, fn in TERMS.items():
-        out = fn(s, CFG)
+    for name in REWARD_TERMS:
+        out = call(name, s)
         assert out.shape == (5,), name
         assert out.dtype == np.float32, name
 
@@ -113,14 +126,14 @@ def test_every_term_shape_and_dtype() -> None:
 
 def test_lin_vel_xy() -> None:
     s = make_state(2, commands=[[1.0, 0.5, 0.0]] * 2, lin_vel=[[1.0, 0.5, 0.3], [0.5, 0.5, 0.0]])
-    out = rw.lin_vel_xy(s, CFG)
+    out = call("lin_vel_xy", s)
     assert out[0] == pytest.approx(1.0)
     assert out[1] == pytest.approx(math.exp(-0.25 / 0.25))
 
 
 def test_ang_vel_z() -> None:
     s = make_state(2, commands=[[0.0, 0.0, 0.8]] * 2, ang_vel=[[0.3, 0.2, 0.8], [0.0, 0.0, 0.2]])
-    out = rw.ang_vel_z(s, CFG)
+    out = call("ang_vel_z", s)
     assert out[0] == pytest.approx(1.0)
     assert out[1] == pytest.approx(math.exp(-(0.6**2) / 0.25), rel=1e-5)
 
@@ -138,7 +151,7 @@ def test_waypoint() -> None:
             [0.8, -0.6, 0.0],  # perpendicular
         ],
     )
-    out = rw.waypoint(s, CFG)
+    out = call("waypoint", s)
     assert out[0] == pytest.approx(1.0, abs=1e-4)
     assert out[1] == pytest.approx(1.0, abs=1e-4)
     assert out[2] == pytest.approx(-1.0, abs=1e-4)
@@ -148,8 +161,8 @@ def test_waypoint() -> None:
 
 def test_lin_vel_z_and_ang_vel_xy() -> None:
     s = make_state(1, lin_vel=[[1.0, 2.0, 0.5]], ang_vel=[[0.3, -0.4, 2.0]])
-    assert rw.lin_vel_z(s, CFG)[0] == pytest.approx(0.25)
-    assert rw.ang_vel_xy(s, CFG)[0] == pytest.approx(0.25)
+    assert call("lin_vel_z", s)[0] == pytest.approx(0.25)
+    assert call("ang_vel_xy", s)[0] == pytest.approx(0.25)
 
 
 def test_joint_limits_soft_violation() -> None:
@@ -161,9 +174,9 @@ def test_joint_limits_soft_violation() -> None:
     q[0, 1] = 0.0  # soft lower 0.1 -> 0.1
     q[0, 2] = -0.85  # inside the soft range -> 0
     s = make_state(1, dof_pos=q, joint_lower=lower, joint_upper=upper)
-    assert rw.joint_limits(s, CFG)[0] == pytest.approx(0.15, abs=1e-6)
+    assert call("joint_limits", s)[0] == pytest.approx(0.15, abs=1e-6)
     inside = make_state(1, dof_pos=np.full((1, 12), 0.89))
-    assert rw.joint_limits(inside, CFG)[0] == 0.0
+    assert call("joint_limits", inside)[0] == 0.0
 
 
 def test_joint_acc_torques_power() -> None:
@@ -174,9 +187,9 @@ def test_joint_acc_torques_power() -> None:
     vel = np.zeros((1, 12), np.float32)
     vel[0, :3] = [2.0, 1.0, -5.0]
     s = make_state(1, dof_acc=acc, torques=tau, dof_vel=vel)
-    assert rw.joint_acc(s, CFG)[0] == pytest.approx(50000.0)
-    assert rw.torques(s, CFG)[0] == pytest.approx(26.0)
-    assert rw.power(s, CFG)[0] == pytest.approx(6.0 + 4.0 + 5.0)
+    assert call("joint_acc", s)[0] == pytest.approx(50000.0)
+    assert call("torques", s)[0] == pytest.approx(26.0)
+    assert call("power", s)[0] == pytest.approx(6.0 + 4.0 + 5.0)
 
 
 def test_action_rate_and_smoothness_masked_after_reset() -> None:
@@ -184,8 +197,8 @@ def test_action_rate_and_smoothness_masked_after_reset() -> None:
     a1 = np.full((3, 12), 0.5, np.float32)
     a2 = np.full((3, 12), 0.5, np.float32)
     s = make_state(3, actions=a, last_actions=a1, last_last_actions=a2, episode_step=[0, 1, 2])
-    rate = rw.action_rate(s, CFG)
-    smooth = rw.action_smoothness(s, CFG)
+    rate = call("action_rate", s)
+    smooth = call("action_smoothness", s)
     np.testing.assert_allclose(rate, [0.0, 12 * 0.25, 12 * 0.25])
     # a - 2 a1 + a2 = 0.5 per joint
     np.testing.assert_allclose(smooth, [0.0, 0.0, 12 * 0.25])
@@ -196,7 +209,7 @@ def test_collision_counts_above_threshold_only() -> None:
     f[0] = [0.0, 0.05, 0.1, 0.11, 5.0, 0.0, 0.0, 30.0, 0.0]  # 0.1 is not above 0.1
     f[1] = 1.0
     s = make_state(2, body_contact_force=f)
-    np.testing.assert_allclose(rw.collision(s, CFG), [3.0, 9.0])
+    np.testing.assert_allclose(call("collision", s), [3.0, 9.0])
 
 
 def test_hip_pos() -> None:
@@ -206,7 +219,7 @@ def test_hip_pos() -> None:
     q[0, 9] -= 0.2
     q[0, 1] += 1.0  # thigh: ignored
     s = make_state(1, dof_pos=q, default_pose=default)
-    assert rw.hip_pos(s, CFG)[0] == pytest.approx(0.05, abs=1e-6)
+    assert call("hip_pos", s)[0] == pytest.approx(0.05, abs=1e-6)
 
 
 def test_feet_stumble() -> None:
@@ -216,15 +229,15 @@ def test_feet_stumble() -> None:
     f[0, 2] = [3.0, 4.0, 20.0]  # normal stance: 5 < 80
     f[0, 3] = [0.0, 0.0, 0.0]  # in the air
     s = make_state(1, foot_force=f)
-    assert rw.feet_stumble(s, CFG)[0] == 2.0
+    assert call("feet_stumble", s)[0] == 2.0
 
 
 def test_orientation_base_height_termination() -> None:
     g = np.array([[0.0, 0.0, -1.0], [0.6, 0.0, -0.8]], np.float32)
     s = make_state(2, projected_gravity=g, base_height=[0.30, 0.20], terminated=[False, True])
-    np.testing.assert_allclose(rw.orientation(s, CFG), [0.0, 0.36], atol=1e-6)
-    np.testing.assert_allclose(rw.base_height(s, CFG), [0.0, 0.01], atol=1e-6)
-    np.testing.assert_array_equal(rw.termination(s, CFG), [0.0, 1.0])
+    np.testing.assert_allclose(call("orientation", s), [0.0, 0.36], atol=1e-6)
+    np.testing.assert_allclose(call("base_height", s), [0.0, 0.01], atol=1e-6)
+    np.testing.assert_array_equal(call("termination", s), [0.0, 1.0])
 
 
 # --- manager --------------------------------------------------------------------------------
@@ -382,17 +395,19 @@ def test_non_integer_task_ids_raise() -> None:
 
 
 def test_all_zero_terms_skipped(monkeypatch: pytest.MonkeyPatch) -> None:
-    weights = dict(PAPER_REWARD_WEIGHTS)
-    weights["joint_acc"] = (0.0,) * 6
-    weights["power"] = (None,) * 6
-    del weights["hip_pos"]
+    terms = dict(CFG.terms)
+    terms["joint_acc"] = terms["joint_acc"].model_copy(update={"weights": (0.0,) * 6})
+    terms["power"] = terms["power"].model_copy(update={"weights": (None,) * 6})
+    del terms["hip_pos"]
 
-    def boom(s: RewardState, cfg: RewardConfig) -> np.ndarray:
+    def boom(s: RewardState) -> np.ndarray:
         raise AssertionError("skipped term was computed")
 
+    registry = dict(REWARD_TERMS)
     for name in ("joint_acc", "power", "hip_pos"):
-        monkeypatch.setitem(TERMS, name, boom)
-    mgr = RewardManager(RewardConfig(weights=weights), DT)
+        registry[name] = RewardTerm(boom, REWARD_TERMS[name].weights)
+    monkeypatch.setattr(rewards, "REWARD_TERMS", registry)
+    mgr = RewardManager(RewardConfig(terms=terms), DT)
     assert not {"joint_acc", "power", "hip_pos"} & set(mgr.term_names)
     _, parts = mgr.compute(make_state(3), np.array([0, 1, 2]))
     assert "power" not in parts
@@ -401,8 +416,8 @@ def test_all_zero_terms_skipped(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_tracking_fraction_reads_the_velocity_term_or_the_waypoint_term_by_task() -> None:
     mgr = RewardManager(CFG, DT)
     flat, gap = TRAIN_TASKS.index("flat"), TRAIN_TASKS.index("gap")
-    w_vel = PAPER_REWARD_WEIGHTS["lin_vel_xy"][flat] * DT
-    w_wp = PAPER_REWARD_WEIGHTS["waypoint"][gap] * DT
+    w_vel = REWARD_TERMS["lin_vel_xy"].weights[flat] * DT
+    w_wp = REWARD_TERMS["waypoint"].weights[gap] * DT
     half = {"lin_vel_xy": 0.5 * w_vel * 100, "waypoint": 0.25 * w_wp * 100}
     assert mgr.tracking_fraction(flat, half, 100) == pytest.approx(0.5)
     assert mgr.tracking_fraction(gap, half, 100) == pytest.approx(0.25)
