@@ -15,14 +15,17 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from sim.reward_terms import REWARD_TERMS
+from sim.terrains import NUM_LEVELS, TERRAIN_SPECS
 
-# Terrain / task ids. The six training tasks come first (ids 0-5, one critic head each);
-# the evaluation-only terrains follow (ids 6-8) and never reach a critic.
-TRAIN_TASKS: tuple[str, ...] = ("flat", "ascend", "descend", "gap", "climb_up", "climb_down")
-EVAL_TERRAINS: tuple[str, ...] = ("rough", "slope_up", "slope_down")
+# Terrain / task ids, from the terrain registry (sim.terrains.TERRAIN_SPECS). The training
+# tasks come first (one critic head each); the evaluation-only terrains follow and never reach
+# a critic.
+TRAIN_TASKS: tuple[str, ...] = tuple(s.name for s in TERRAIN_SPECS if s.train)
+EVAL_TERRAINS: tuple[str, ...] = tuple(s.name for s in TERRAIN_SPECS if not s.train)
 TERRAINS: tuple[str, ...] = TRAIN_TASKS + EVAL_TERRAINS
-POINT_TRACKING_TASKS: tuple[str, ...] = ("gap", "climb_up", "climb_down")
-NUM_LEVELS = 6
+POINT_TRACKING_TASKS: tuple[str, ...] = tuple(
+    s.name for s in TERRAIN_SPECS if s.train and s.point_tracking
+)
 TEACHER, STUDENT = 0, 1
 
 

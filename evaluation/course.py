@@ -21,13 +21,11 @@ from common.config import STUDENT, RunConfig
 from common.models.cts_policy import CTSPolicy
 from sim.env import Go1VecEnv
 from sim.math_utils import quat_to_rot, yaw_of
-from sim.terrain import build_course_map
+from sim.terrain_map import build_course_map
+from sim.terrains import TERRAIN_SPECS
 
-# protocol label of each course terrain ("descend" is the stairs pyramid: up, then down)
-LABELS = {
-    "flat": "F", "descend": "A+D", "gap": "G", "climb_up": "CU", "climb_down": "CD",
-    "slope_up": "SL* up", "slope_down": "SL* down", "rough": "R*",
-}  # fmt: skip
+# label of each course terrain ("descend" is the stairs pyramid: up, then down)
+LABELS = {s.name: s.course_label or s.label for s in TERRAIN_SPECS}
 
 
 def course_tiles(level: int) -> list[tuple[str, int]]:

@@ -33,7 +33,7 @@ from services.learner.checkpoint import (
     load_checkpoint,
 )
 from sim.env import Go1VecEnv
-from sim.terrain import build_terrain_map
+from sim.terrain_map import build_terrain_map
 
 
 @dataclass

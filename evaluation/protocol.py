@@ -20,18 +20,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.config import NUM_LEVELS, TERRAINS
+from sim.terrains import TERRAIN_SPECS
 
-# protocol label -> the env terrains its episodes run on (cycled over episodes)
-PROTOCOL_TERRAINS: dict[str, tuple[str, ...]] = {
-    "F": ("flat",),
-    "A": ("ascend",),
-    "D": ("descend",),
-    "G": ("gap",),
-    "CU": ("climb_up",),
-    "CD": ("climb_down",),
-    "SL*": ("slope_up", "slope_down"),
-    "R*": ("rough",),
-}
+# protocol label -> the env terrains its episodes run on (cycled over episodes), in registry
+# order: the terrains sharing a label (SL*: slope up and down) are one protocol terrain
+PROTOCOL_TERRAINS: dict[str, tuple[str, ...]] = {}
+for _spec in TERRAIN_SPECS:
+    PROTOCOL_TERRAINS[_spec.label] = (*PROTOCOL_TERRAINS.get(_spec.label, ()), _spec.name)
 COMMANDS_VX: tuple[float, ...] = (0.5, 0.75, 1.0)  # m/s
 LEVEL_BUCKETS: dict[str, tuple[int, ...]] = {"0-1": (0, 1), "2-3": (2, 3), "4-5": (4, 5)}
 

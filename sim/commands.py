@@ -2,21 +2,23 @@
 
 Velocity tasks sample (v_x, v_y, w_z) uniformly over the broad ranges; point-tracking tasks
 (gap, climb up, climb down) sample forward v_x only, the others 0 (paper appendix,
-"Task-Dependent Commands"). Evaluation terrains are driven with forward commands too.
+"Task-Dependent Commands"). Evaluation terrains are driven with forward commands too. Which
+terrain is which is its registry entry's ``point_tracking`` (``sim.terrains``).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from common.config import POINT_TRACKING_TASKS, TERRAINS, TRAIN_TASKS, CommandConfig
+from common.config import CommandConfig
+from sim.terrains import TERRAIN_SPECS
 
-_POINT_IDS = np.array([TERRAINS.index(t) for t in POINT_TRACKING_TASKS])
+_POINT_IDS = np.array([i for i, s in enumerate(TERRAIN_SPECS) if s.point_tracking])
 
 
 def is_point_task(task_ids: np.ndarray) -> np.ndarray:
-    """True where the task is a point-tracking task (or an evaluation terrain)."""
-    return np.isin(task_ids, _POINT_IDS) | (task_ids >= len(TRAIN_TASKS))
+    """True where the terrain is walked as a course to waypoints (point tracking)."""
+    return np.isin(task_ids, _POINT_IDS)
 
 
 def sample_commands(

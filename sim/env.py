@@ -28,12 +28,12 @@ from sim.depth_camera import DepthCamera
 from sim.math_utils import quat_to_rot, to_body, yaw_of, yaw_quat
 from sim.reward_terms import RewardState
 from sim.rewards import RewardManager
-from sim.terrain import TerrainMap, build_terrain_map
+from sim.terrain_map import TerrainMap, build_terrain_map
+from sim.terrains import TERRAIN_SPECS
 
 _log = logging.getLogger(__name__)
 ACTION_CLIP = 100.0
 RUNAWAY_SPEED = 1e3  # |qvel| above this counts as a physics blow-up
-GAP_ID = TERRAINS.index("gap")
 
 
 def _mujoco_warning(message: str) -> None:
@@ -221,7 +221,7 @@ class Go1VecEnv:
                     g.shape[1],
                 )
                 low = float(g.heights[i : i + cells, j : j + cells].min())
-                ref[t, lv] = low + self.cfg.terrain.floor_depth if t == GAP_ID else low
+                ref[t, lv] = low + self.cfg.terrain.floor_depth if TERRAIN_SPECS[t].pits else low
         return ref
 
     def _alloc_buffers(self) -> None:

@@ -174,7 +174,7 @@ def test_pure_pursuit_turns_robots_towards_the_centreline() -> None:
 
 def test_the_course_chains_its_tiles_with_matching_heights_at_the_joins() -> None:
     from evaluation.course import course_tiles
-    from sim.terrain import build_course_map
+    from sim.terrain_map import build_course_map
 
     cfg = small_config().env.terrain
     for level in range(NUM_LEVELS):
@@ -239,7 +239,7 @@ def test_the_course_geometry_matches_its_height_grid_along_the_centreline(level)
 
     from evaluation.course import course_tiles
     from sim.env import Go1VecEnv
-    from sim.terrain import build_course_map
+    from sim.terrain_map import build_course_map
 
     cfg = small_config()
     course, segments = build_course_map(cfg.env.terrain, course_tiles(level))

@@ -13,7 +13,7 @@ import pytest
 from common.config import NUM_LEVELS, TERRAINS, TerrainConfig
 from sim.go1 import scene_xml
 from sim.height_grid import HeightGrid
-from sim.terrain import TerrainMap, build_terrain_map
+from sim.terrain_map import TerrainMap, build_terrain_map
 
 CFG = TerrainConfig()
 CELL = CFG.horizontal_scale
@@ -297,3 +297,48 @@ def test_block_bounds_cover_every_cell_including_a_ragged_edge() -> None:
         for j in range(3):
             win = h[4 * i : 4 * i + 4, 4 * j : 4 * j + 4]
             assert (lo[i, j], hi[i, j]) == (win.min(), win.max())
+
+
+# --- registry -------------------------------------------------------------------------------
+
+
+def test_every_terrain_difficulty_names_a_terrain_config_range() -> None:
+    from sim.terrains import TERRAIN_SPECS
+
+    assert tuple(s.name for s in TERRAIN_SPECS) == TERRAINS
+    for spec in TERRAIN_SPECS:
+        if spec.difficulty is not None:
+            lo, hi = getattr(CFG, spec.difficulty)
+            assert lo <= hi, spec.name
+    assert {s.name for s in TERRAIN_SPECS if s.difficulty is None} == {"flat"}
+
+
+def test_a_registry_entry_builds_its_tile_at_its_levels_parameter() -> None:
+    from sim.terrains import TerrainSpec, TileSpec, level_parameter, tile_spec
+
+    calls = []
+
+    def ridge(cfg: TerrainConfig, value: float, level: int, rng: np.random.Generator) -> TileSpec:
+        calls.append((value, level, rng.uniform()))
+        n = round(cfg.tile_size / cfg.horizontal_scale)
+        surface = np.zeros((n, n))
+        surface[n // 2] = value
+        return TileSpec(surface=surface, box_tops=surface)
+
+    spec = TerrainSpec("ridge", "RI", ridge, "obstacle_height", "1 1 1 1", train=False)
+    tiles = [tile_spec(CFG, spec, 9, lv, seed=4) for lv in LEVELS]
+    assert [c[:2] for c in calls] == [(level_parameter(CFG, spec, lv), lv) for lv in LEVELS]
+    assert calls[0][0] == CFG.obstacle_height[0] and calls[-1][0] == CFG.obstacle_height[1]
+    assert tiles[-1].surface.max() == pytest.approx(CFG.obstacle_height[1])
+    tile_spec(CFG, spec, 9, 0, seed=4)
+    assert calls[-1] == calls[0]  # the tile's generator is seeded by (seed, terrain, level)
+    assert len({c[2] for c in calls[:NUM_LEVELS]}) == NUM_LEVELS
+
+
+def test_width_parameters_are_realised_in_whole_cells() -> None:
+    from sim.terrains import TERRAIN_SPECS, level_parameter
+
+    gap = TERRAIN_SPECS[TID["gap"]]
+    for lv in LEVELS:
+        cells = level_parameter(CFG, gap, lv) / CELL
+        assert cells == pytest.approx(round(cells), abs=1e-9)

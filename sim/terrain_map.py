@@ -23,290 +23,42 @@ from itertools import pairwise
 
 import numpy as np
 
-from common.config import NUM_LEVELS, POINT_TRACKING_TASKS, TERRAINS, TerrainConfig
+from common.config import TERRAINS, TerrainConfig
 from sim.height_grid import HeightGrid
+from sim.terrains import (
+    BORDER_COLOUR,
+    NUM_LEVELS,
+    SLAB_MARGIN,
+    TERRAIN_SPECS,
+    TerrainSpec,
+    TileSpec,
+    level_parameter,
+    normalised_vertices,
+    obstacle_positions,
+    platform_span,
+    tile_spec,
+    to_cells,
+)
+
+SPEC = {s.name: s for s in TERRAIN_SPECS}
 
 BORDER = 3.0  # flat margin around the map, m
 GOAL_MARGIN = 0.5  # goal this far before the tile end, m
-FIRST_OBSTACLE = 1.0  # first obstacle this far after the start platform, m
-OBSTACLE_END_MARGIN = 0.5  # no obstacle within this distance of the tile end, m
-ROUGH_BLEND = 0.5  # rough noise fades in over this distance from the platform, m
-ROUGH_OCTAVE2 = 0.35  # amplitude of the second (double-frequency) noise octave
-SLAB_MARGIN = 0.02  # extra ramp-box thickness below the fill depth, m
 FLOOR_MARGIN = 0.5  # box bottoms this far below the lowest surface, m
 
-VELOCITY_TASKS: tuple[str, ...] = ("flat", "ascend", "descend")
-_RGBA: dict[str, str] = {
-    "flat": "0.55 0.58 0.62 1",
-    "ascend": "0.62 0.55 0.45 1",
-    "descend": "0.52 0.47 0.40 1",
-    "gap": "0.45 0.55 0.62 1",
-    "climb_up": "0.60 0.50 0.55 1",
-    "climb_down": "0.52 0.43 0.48 1",
-    "rough": "0.45 0.58 0.45 1",
-    "slope_up": "0.62 0.60 0.45 1",
-    "slope_down": "0.55 0.52 0.38 1",
-    "border": "0.40 0.42 0.45 1",
-}
+
+# --------------------------------------------------------------------------- course
 
 
-# --------------------------------------------------------------------------- parameters
-
-
-def level_value(bounds: tuple[float, float], level: int) -> float:
-    """Linear curriculum value ``lo + (hi - lo) * level / (NUM_LEVELS - 1)``."""
-    lo, hi = bounds
-    return lo + (hi - lo) * level / (NUM_LEVELS - 1)
-
-
-def to_cells(length: float, cell: float) -> int:
-    """Length (m) rounded to a whole number of cells (halves round up)."""
-    return math.floor(length / cell + 0.5 + 1e-9)
-
-
-def level_parameter(cfg: TerrainConfig, terrain: str, level: int) -> float:
-    """The level's realised parameter: step/obstacle height or gap width (m), slope (deg),
-    rough peak-to-peak height (m); 0.0 for flat. Gap widths are rounded to the grid cell."""
-    if terrain in ("ascend", "descend"):
-        return level_value(cfg.step_height, level)
-    if terrain == "gap":
-        cell = cfg.horizontal_scale
-        return to_cells(level_value(cfg.gap_width, level), cell) * cell
-    if terrain in ("climb_up", "climb_down"):
-        return level_value(cfg.obstacle_height, level)
-    if terrain == "rough":
-        return level_value(cfg.rough_height, level)
-    if terrain in ("slope_up", "slope_down"):
-        return level_value(cfg.slope_deg, level)
-    return 0.0
-
-
-def obstacle_positions(cfg: TerrainConfig) -> np.ndarray:
-    """Tile-local x of the course obstacles (gap centres / risers), m, rounded to cells [K]."""
-    cell = cfg.horizontal_scale
-    xs = []
-    x = cfg.platform_size + FIRST_OBSTACLE
-    while x < cfg.tile_size - OBSTACLE_END_MARGIN:
-        xs.append(to_cells(x, cell) * cell)
-        x += cfg.obstacle_spacing
-    return np.asarray(xs, dtype=np.float64)
-
-
-def course_waypoints_x(cfg: TerrainConfig, terrain: str) -> np.ndarray:
+def course_waypoints_x(cfg: TerrainConfig, spec: TerrainSpec) -> np.ndarray:
     """Tile-local x of the waypoints, m [K]: landings midway between consecutive obstacles
-    for point-tracking tasks, then the goal at ``tile_size - GOAL_MARGIN``."""
+    for terrains with obstacles, then the goal at ``tile_size - GOAL_MARGIN``."""
     goal = cfg.tile_size - GOAL_MARGIN
-    if terrain not in POINT_TRACKING_TASKS:
+    if not spec.obstacles:
         return np.array([goal])
     obs = obstacle_positions(cfg)
     mids = 0.5 * (obs[:-1] + obs[1:])
     return np.append(mids[mids < goal], goal)
-
-
-# --------------------------------------------------------------------------- tile surfaces
-
-
-@dataclass
-class TileSpec:
-    """Tile-local description; cell ``(i, j)`` centre is at ``((i + .5) h, (j + .5) h)``.
-
-    surface: [n, n] collision height at cell centres, m.
-    box_tops: [n, n] tops of the axis-aligned boxes (merged into rectangles), or None.
-    ramp: ``(x0, x1, z0, z1)``: plane from (x0, z0) to (x1, z1) over the tile width, or None.
-    hfield: [nv, nv] height-field vertex heights indexed (x, y), m, or None.
-    """
-
-    surface: np.ndarray
-    box_tops: np.ndarray | None = None
-    ramp: tuple[float, float, float, float] | None = None
-    hfield: np.ndarray | None = None
-
-
-def _boxes_only(surface: np.ndarray) -> TileSpec:
-    return TileSpec(surface=surface, box_tops=surface)
-
-
-def _platform_span(n: int, platform_cells: int) -> tuple[int, int]:
-    """Cell range [a, b) of a platform centred in a tile of n cells."""
-    a = (n - platform_cells) // 2
-    return a, a + platform_cells
-
-
-def stairs_surface(
-    n: int, platform_cells: int, tread_cells: int, step: float, up: bool
-) -> np.ndarray:
-    """Pyramid stairs [n, n]: square rings of ``tread_cells`` around a centred platform.
-
-    up: platform at 0, ring k at k*step. Otherwise ring k at (rings - k)*step (outer ring 0).
-    """
-    a, b = _platform_span(n, platform_cells)
-    idx = np.arange(n)
-    d1 = np.maximum(np.maximum(a - idx, idx - (b - 1)), 0)  # cells outside the platform
-    dist = np.maximum(d1[:, None], d1[None, :])
-    ring = (dist + tread_cells - 1) // max(tread_cells, 1)
-    level = ring if up else ring.max() - ring
-    return level.astype(np.float64) * step
-
-
-def _obstacle_cells(cfg: TerrainConfig) -> np.ndarray:
-    return np.rint(obstacle_positions(cfg) / cfg.horizontal_scale).astype(np.int64)
-
-
-def gap_surface(cfg: TerrainConfig, n: int, width: float) -> np.ndarray:
-    """Course of full-width pits [n, n]: surface 0, pit floors at ``-floor_depth``."""
-    cell = cfg.horizontal_scale
-    w = to_cells(width, cell)
-    surf = np.zeros((n, n))
-    for c in _obstacle_cells(cfg):
-        start = math.floor(c - w / 2 + 0.5)
-        surf[max(start, 0) : min(start + w, n), :] = -cfg.floor_depth
-    return surf
-
-
-def climb_surface(cfg: TerrainConfig, n: int, height: float, up: bool) -> np.ndarray:
-    """Staircase of big steps along x [n, n]: each obstacle raises (up) or lowers the surface
-    by ``height``; climb_down starts at ``K * height`` and ends at 0."""
-    cells = _obstacle_cells(cfg)
-    section = np.searchsorted(cells, np.arange(n), side="right")
-    level = section if up else len(cells) - section
-    return np.repeat((level * height)[:, None], n, axis=1).astype(np.float64)
-
-
-def value_noise(
-    xs: np.ndarray, ys: np.ndarray, spacing: float, rng: np.random.Generator
-) -> np.ndarray:
-    """Cosine-interpolated random lattice in [-1, 1] at points xs [nx] x ys [ny] -> [nx, ny]."""
-    off = rng.uniform(0.0, spacing, size=2)
-    gx, gy = (xs + off[0]) / spacing, (ys + off[1]) / spacing
-    lattice = rng.uniform(-1.0, 1.0, size=(int(gx.max()) + 2, int(gy.max()) + 2))
-    ix, iy = np.floor(gx).astype(np.int64), np.floor(gy).astype(np.int64)
-    wx = (0.5 - 0.5 * np.cos(np.pi * (gx - ix)))[:, None]
-    wy = (0.5 - 0.5 * np.cos(np.pi * (gy - iy)))[None, :]
-    i0, i1, j0, j1 = ix[:, None], ix[:, None] + 1, iy[None, :], iy[None, :] + 1
-    lo = lattice[i0, j0] * (1 - wy) + lattice[i0, j1] * wy
-    hi = lattice[i1, j0] * (1 - wy) + lattice[i1, j1] * wy
-    return lo * (1 - wx) + hi * wx
-
-
-def _smoothstep(t: np.ndarray) -> np.ndarray:
-    t = np.clip(t, 0.0, 1.0)
-    return t * t * (3.0 - 2.0 * t)
-
-
-def rough_vertices(
-    cfg: TerrainConfig, height: float, frequency: float, rng: np.random.Generator
-) -> np.ndarray:
-    """Height-field vertex heights [nv, nv] (x, y), m: two octaves of value noise with lattice
-    spacing ``100 / frequency`` m, peak-to-peak exactly ``height``, 0 on the start platform
-    (x in [0, platform], centred in y), blended in over ``ROUGH_BLEND``."""
-    nv = max(to_cells(cfg.tile_size, cfg.rough_cell), 1) + 1
-    v = np.linspace(0.0, cfg.tile_size, nv)
-    spacing = 100.0 / frequency
-    noise = value_noise(v, v, spacing, rng) + ROUGH_OCTAVE2 * value_noise(v, v, spacing / 2, rng)
-    p = cfg.platform_size
-    y0, y1 = 0.5 * (cfg.tile_size - p), 0.5 * (cfg.tile_size + p)
-    dx = np.maximum(v - p, 0.0)[:, None]
-    dy = np.maximum(np.maximum(y0 - v, v - y1), 0.0)[None, :]
-    z = noise * _smoothstep(np.hypot(dx, dy) / ROUGH_BLEND)
-    ptp = float(z.max() - z.min())
-    return z * (height / ptp) if ptp > 0 else np.zeros_like(z)
-
-
-def hfield_surface(
-    vertices: np.ndarray, size: float, pts_x: np.ndarray, pts_y: np.ndarray
-) -> np.ndarray:
-    """MuJoCo height-field surface at points pts_x [nx] x pts_y [ny] -> [nx, ny], m.
-
-    ``vertices`` [nv, nv] (x, y) span a square of side ``size`` from the origin; each lattice
-    cell is split along its (i, j)-(i+1, j+1) diagonal, as MuJoCo triangulates it.
-    """
-    nv = vertices.shape[0]
-    step = size / (nv - 1)
-    gx = np.clip(pts_x / step, 0, nv - 1 - 1e-9)[:, None]
-    gy = np.clip(pts_y / step, 0, nv - 1 - 1e-9)[None, :]
-    i, j = np.floor(gx).astype(np.int64), np.floor(gy).astype(np.int64)
-    u, w = gx - i, gy - j
-    h00, h11 = vertices[i, j], vertices[i + 1, j + 1]
-    h10, h01 = vertices[i + 1, j], vertices[i, j + 1]
-    lower = (1 - u) * h00 + (u - w) * h10 + w * h11  # u >= w
-    upper = (1 - w) * h00 + (w - u) * h01 + u * h11
-    return np.where(u >= w, lower, upper)
-
-
-def _normalised(vertices: np.ndarray) -> tuple[np.ndarray, float, float]:
-    """Vertex heights rounded as written to MJCF: (normalised [0, 1], min, range)."""
-    lo, hi = float(vertices.min()), float(vertices.max())
-    norm = np.round((vertices - lo) / (hi - lo), 6)
-    return norm, lo, hi - lo
-
-
-def rough_tile(
-    cfg: TerrainConfig, n: int, height: float, frequency: float, rng: np.random.Generator
-) -> TileSpec:
-    """Rough tile: height-field vertices and the surface they define at the cell centres."""
-    verts = rough_vertices(cfg, height, frequency, rng)
-    if float(verts.max() - verts.min()) <= 1e-6:
-        return _boxes_only(np.zeros((n, n)))
-    norm, lo, span = _normalised(verts)
-    verts = lo + norm * span
-    c = (np.arange(n) + 0.5) * cfg.horizontal_scale
-    return TileSpec(surface=hfield_surface(verts, cfg.tile_size, c, c), hfield=verts)
-
-
-def slope_tile(cfg: TerrainConfig, n: int, angle_deg: float, up: bool) -> TileSpec:
-    """Platform then a plane ramp along +x at ``angle_deg``.
-
-    up: platform at 0, ramp rising to the top. Down: platform raised, ramp falling to 0.
-    The ramp box must fill down to height 0 without poking out of the tile, which bounds its
-    run: slope_up keeps a short top landing where a steep ramp would otherwise overhang the
-    next tile (at 30 deg the ramp spans about 4.8 of the 6 m after the platform).
-    """
-    cell = cfg.horizontal_scale
-    if angle_deg <= 0:
-        return _boxes_only(np.zeros((n, n)))
-    th = math.radians(angle_deg)
-    s, tan = math.sin(th), math.tan(th)
-    x0 = to_cells(cfg.platform_size, cell) * cell
-    room = n * cell - x0
-    if up:
-        run = (room - SLAB_MARGIN * s) / (1 + s * s)
-    else:
-        run = min(room, (x0 - SLAB_MARGIN * s) / (s * s))
-    run_cells = max(math.floor(run / cell + 1e-9), 1)
-    x1 = x0 + run_cells * cell
-    rise = run_cells * cell * tan
-    xc = (np.arange(n) + 0.5) * cell
-    ramp = np.clip(xc - x0, 0.0, x1 - x0) * tan
-    profile = ramp if up else rise - ramp
-    tops = np.where(xc < x1, 0.0, rise) if up else np.where(xc < x0, rise, 0.0)
-    z0, z1 = (0.0, rise) if up else (rise, 0.0)
-    return TileSpec(
-        surface=np.repeat(profile[:, None], n, axis=1),
-        box_tops=np.repeat(tops[:, None], n, axis=1),
-        ramp=(x0, x1, z0, z1),
-    )
-
-
-def tile_spec(cfg: TerrainConfig, terrain: str, level: int, seed: int) -> TileSpec:
-    """Tile-local surface and collision description of one (terrain, level) tile."""
-    cell = cfg.horizontal_scale
-    n = to_cells(cfg.tile_size, cell)
-    platform = to_cells(cfg.platform_size, cell)
-    value = level_parameter(cfg, terrain, level)
-    if terrain in ("ascend", "descend"):
-        tread = max(to_cells(cfg.step_width, cell), 1)
-        return _boxes_only(stairs_surface(n, platform, tread, value, terrain == "ascend"))
-    if terrain == "gap":
-        return _boxes_only(gap_surface(cfg, n, value))
-    if terrain in ("climb_up", "climb_down"):
-        return _boxes_only(climb_surface(cfg, n, value, terrain == "climb_up"))
-    if terrain == "rough":
-        rng = np.random.default_rng([seed, TERRAINS.index(terrain), level])
-        freq = level_value(cfg.rough_frequency, level)
-        return rough_tile(cfg, n, value, freq, rng)
-    if terrain in ("slope_up", "slope_down"):
-        return slope_tile(cfg, n, value, terrain == "slope_up")
-    return _boxes_only(np.zeros((n, n)))
 
 
 # --------------------------------------------------------------------------- geometry
@@ -374,14 +126,14 @@ def ramp_xml(
 
 
 def hfield_xml(
-    name: str, vertices: np.ndarray, ox: float, oy: float, side: float, bottom: float
+    name: str, vertices: np.ndarray, ox: float, oy: float, side: float, bottom: float, rgba: str
 ) -> tuple[str, str]:
     """(asset, geom) MJCF for a square height field with lower corner (ox, oy).
 
     MuJoCo rescales ``elevation`` to [0, 1] by its min and max, lists rows from +y down to -y,
     and places the surface at ``pos_z + elevation * size[2]`` above a base ``size[3]`` deep.
     """
-    norm, lo, span = _normalised(vertices)
+    norm, lo, span = normalised_vertices(vertices)
     nv = vertices.shape[0]
     rows = norm.T[::-1]  # MJCF rows: y descending, each over x ascending
     elevation = " ".join(format(v, ".6f") for v in rows.ravel())
@@ -392,7 +144,7 @@ def hfield_xml(
     )
     geom = (
         f'<geom name="{name}" type="hfield" hfield="{name}" '
-        f'pos="{_vec((ox + half, oy + half, lo))}" rgba="{_RGBA["rough"]}"/>'
+        f'pos="{_vec((ox + half, oy + half, lo))}" rgba="{rgba}"/>'
     )
     return asset, geom
 
@@ -407,7 +159,7 @@ def tile_geoms(
 ) -> tuple[list[str], list[str]]:
     """(geoms, assets) MJCF strings of one tile at world ``origin``; box bottoms at ``bottom``."""
     ox, oy = origin
-    rgba = _RGBA[terrain]
+    rgba = SPEC[terrain].colour
     geoms: list[str] = []
     assets: list[str] = []
     if spec.box_tops is not None:
@@ -419,7 +171,7 @@ def tile_geoms(
     if spec.ramp is not None:
         geoms.append(ramp_xml(spec.ramp, ox, oy, side, rgba))
     if spec.hfield is not None:
-        asset, geom = hfield_xml(f"{terrain}_{level}", spec.hfield, ox, oy, side, bottom)
+        asset, geom = hfield_xml(f"{terrain}_{level}", spec.hfield, ox, oy, side, bottom, rgba)
         assets.append(asset)
         geoms.append(geom)
     return geoms, assets
@@ -427,7 +179,7 @@ def tile_geoms(
 
 def border_geoms(width: float, depth: float, margin: float, bottom: float) -> list[str]:
     """Four flat boxes (top 0) framing the map [0, width] x [0, depth] by ``margin``."""
-    m, rgba = margin, _RGBA["border"]
+    m, rgba = margin, BORDER_COLOUR
     return [
         box_xml(-m, width + m, -m, 0.0, 0.0, bottom, rgba),
         box_xml(-m, width + m, depth, depth + m, 0.0, bottom, rgba),
@@ -502,9 +254,9 @@ def _spawn_local(cfg: TerrainConfig, terrain: str) -> tuple[float, float]:
     """Tile-local platform centre, m (centred for velocity tasks, at the course start else)."""
     cell = cfg.horizontal_scale
     n, p = to_cells(cfg.tile_size, cell), to_cells(cfg.platform_size, cell)
-    a, b = _platform_span(n, p)
+    a, b = platform_span(n, p)
     yc = 0.5 * (a + b) * cell
-    return (yc, yc) if terrain in VELOCITY_TASKS else (0.5 * p * cell, yc)
+    return (0.5 * p * cell, yc) if SPEC[terrain].point_tracking else (yc, yc)
 
 
 def build_terrain_map(cfg: TerrainConfig, seed: int = 0) -> TerrainMap:
@@ -517,9 +269,9 @@ def build_terrain_map(cfg: TerrainConfig, seed: int = 0) -> TerrainMap:
     rows, cols = len(TERRAINS), NUM_LEVELS
     heights = np.zeros((cols * n + 2 * b, rows * n + 2 * b), dtype=np.float32)
     specs: dict[tuple[int, int], TileSpec] = {}
-    for t, name in enumerate(TERRAINS):
+    for t, terrain in enumerate(TERRAIN_SPECS):
         for lv in range(cols):
-            spec = tile_spec(cfg, name, lv, int(seed))
+            spec = tile_spec(cfg, terrain, t, lv, int(seed))
             specs[t, lv] = spec
             i0, j0 = b + lv * n, b + t * n
             heights[i0 : i0 + n, j0 : j0 + n] = spec.surface
@@ -532,7 +284,7 @@ def build_terrain_map(cfg: TerrainConfig, seed: int = 0) -> TerrainMap:
     spawns = np.zeros((rows, cols, 3))
     goals: list[tuple[np.ndarray, ...]] = []
     for t, name in enumerate(TERRAINS):
-        wx_local = course_waypoints_x(cfg, name)
+        wx_local = course_waypoints_x(cfg, TERRAIN_SPECS[t])
         sx, sy = _spawn_local(cfg, name)
         row_goals = []
         for lv in range(cols):
@@ -540,7 +292,7 @@ def build_terrain_map(cfg: TerrainConfig, seed: int = 0) -> TerrainMap:
             g, a = tile_geoms(specs[t, lv], name, lv, origin, cell, bottom)
             geoms += g
             assets += a
-            params[t, lv] = level_parameter(cfg, name, lv)
+            params[t, lv] = level_parameter(cfg, TERRAIN_SPECS[t], lv)
             x, y = origin[0] + sx, origin[1] + sy
             spawns[t, lv] = (x, y, grid.sample(np.array([x]), np.array([y]))[0])
             wx = origin[0] + wx_local
@@ -592,7 +344,7 @@ def build_course_map(
     n, b = to_cells(cfg.tile_size, cell), to_cells(BORDER, cell)
     tile = n * cell
     heights = np.zeros((len(tiles) * n + 2 * b, n + 2 * b), dtype=np.float32)
-    specs = [tile_spec(cfg, name, lv, int(seed)) for name, lv in tiles]
+    specs = [tile_spec(cfg, SPEC[name], TERRAINS.index(name), lv, int(seed)) for name, lv in tiles]
     c = n // 2  # the centreline's cell column
     for k in range(1, len(specs)):  # each tile starts where the one before ends
         specs[k] = shifted(specs[k], float(specs[k - 1].surface[-1, c] - specs[k].surface[0, c]))
@@ -612,7 +364,9 @@ def build_course_map(
     wx = (np.arange(len(tiles)) + 1.0) * tile - GOAL_MARGIN
     wy = np.full_like(wx, y)
     points = np.stack([wx, wy, grid.sample(wx, wy).astype(np.float64)], axis=1)
-    walkable = [s.surface.min() for (name, _), s in zip(tiles, specs, strict=True) if name != "gap"]
+    walkable = [
+        s.surface.min() for (name, _), s in zip(tiles, specs, strict=True) if not SPEC[name].pits
+    ]
     shape = (len(TERRAINS), NUM_LEVELS)
     course = TerrainMap(
         grid=grid,

@@ -1,0 +1,365 @@
+"""The terrains: one ``TerrainSpec`` per terrain in ``TERRAIN_SPECS``, and the tile builders.
+
+A terrain's entry holds everything the rest of the system reads about it: its name, the
+paper's label for it, the builder of its tile, the config range its difficulty parameter
+spans over the levels, whether it is a training task, how it is walked (velocity commands
+from the tile centre, or a course from its start to waypoints), whether its course has
+obstacles and pits, and its colour. ``common.config`` derives ``TERRAINS``, ``TRAIN_TASKS``
+and ``POINT_TRACKING_TASKS`` from the registry; ``sim.terrain_map`` lays the tiles out;
+``evaluation.protocol`` groups the terrains by label. Ids are positions in the registry:
+training tasks first (one critic head each), evaluation terrains after.
+
+A builder is ``(cfg, value, level, rng) -> TileSpec``: the tile of ``cfg.tile_size`` at
+difficulty ``value`` (the level's point of the spec's range); ``rng`` is seeded by (map
+seed, terrain id, level). Heights are in m, tile-local positions in m from the tile's
+lower corner.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from common.config import TerrainConfig
+
+NUM_LEVELS = 6  # curriculum difficulty levels per terrain, 0 (easiest) .. 5
+FIRST_OBSTACLE = 1.0  # first obstacle this far after the start platform, m
+OBSTACLE_END_MARGIN = 0.5  # no obstacle within this distance of the tile end, m
+ROUGH_BLEND = 0.5  # rough noise fades in over this distance from the platform, m
+ROUGH_OCTAVE2 = 0.35  # amplitude of the second (double-frequency) noise octave
+SLAB_MARGIN = 0.02  # extra ramp-box thickness below the fill depth, m
+
+
+# --------------------------------------------------------------------------- parameters
+
+
+def level_value(bounds: tuple[float, float], level: int) -> float:
+    """Linear curriculum value ``lo + (hi - lo) * level / (NUM_LEVELS - 1)``."""
+    lo, hi = bounds
+    return lo + (hi - lo) * level / (NUM_LEVELS - 1)
+
+
+def to_cells(length: float, cell: float) -> int:
+    """Length (m) rounded to a whole number of cells (halves round up)."""
+    return math.floor(length / cell + 0.5 + 1e-9)
+
+
+def obstacle_positions(cfg: TerrainConfig) -> np.ndarray:
+    """Tile-local x of the course obstacles (gap centres / risers), m, rounded to cells [K]."""
+    cell = cfg.horizontal_scale
+    xs = []
+    x = cfg.platform_size + FIRST_OBSTACLE
+    while x < cfg.tile_size - OBSTACLE_END_MARGIN:
+        xs.append(to_cells(x, cell) * cell)
+        x += cfg.obstacle_spacing
+    return np.asarray(xs, dtype=np.float64)
+
+
+@dataclass
+class TileSpec:
+    """Tile-local description; cell ``(i, j)`` centre is at ``((i + .5) h, (j + .5) h)``.
+
+    surface: [n, n] collision height at cell centres, m.
+    box_tops: [n, n] tops of the axis-aligned boxes (merged into rectangles), or None.
+    ramp: ``(x0, x1, z0, z1)``: plane from (x0, z0) to (x1, z1) over the tile width, or None.
+    hfield: [nv, nv] height-field vertex heights indexed (x, y), m, or None.
+    """
+
+    surface: np.ndarray
+    box_tops: np.ndarray | None = None
+    ramp: tuple[float, float, float, float] | None = None
+    hfield: np.ndarray | None = None
+
+
+def _boxes_only(surface: np.ndarray) -> TileSpec:
+    return TileSpec(surface=surface, box_tops=surface)
+
+
+def platform_span(n: int, platform_cells: int) -> tuple[int, int]:
+    """Cell range [a, b) of a platform centred in a tile of n cells."""
+    a = (n - platform_cells) // 2
+    return a, a + platform_cells
+
+
+def stairs_surface(
+    n: int, platform_cells: int, tread_cells: int, step: float, up: bool
+) -> np.ndarray:
+    """Pyramid stairs [n, n]: square rings of ``tread_cells`` around a centred platform.
+
+    up: platform at 0, ring k at k*step. Otherwise ring k at (rings - k)*step (outer ring 0).
+    """
+    a, b = platform_span(n, platform_cells)
+    idx = np.arange(n)
+    d1 = np.maximum(np.maximum(a - idx, idx - (b - 1)), 0)  # cells outside the platform
+    dist = np.maximum(d1[:, None], d1[None, :])
+    ring = (dist + tread_cells - 1) // max(tread_cells, 1)
+    level = ring if up else ring.max() - ring
+    return level.astype(np.float64) * step
+
+
+def _obstacle_cells(cfg: TerrainConfig) -> np.ndarray:
+    return np.rint(obstacle_positions(cfg) / cfg.horizontal_scale).astype(np.int64)
+
+
+def gap_surface(cfg: TerrainConfig, n: int, width: float) -> np.ndarray:
+    """Course of full-width pits [n, n]: surface 0, pit floors at ``-floor_depth``."""
+    cell = cfg.horizontal_scale
+    w = to_cells(width, cell)
+    surf = np.zeros((n, n))
+    for c in _obstacle_cells(cfg):
+        start = math.floor(c - w / 2 + 0.5)
+        surf[max(start, 0) : min(start + w, n), :] = -cfg.floor_depth
+    return surf
+
+
+def climb_surface(cfg: TerrainConfig, n: int, height: float, up: bool) -> np.ndarray:
+    """Staircase of big steps along x [n, n]: each obstacle raises (up) or lowers the surface
+    by ``height``; climb_down starts at ``K * height`` and ends at 0."""
+    cells = _obstacle_cells(cfg)
+    section = np.searchsorted(cells, np.arange(n), side="right")
+    level = section if up else len(cells) - section
+    return np.repeat((level * height)[:, None], n, axis=1).astype(np.float64)
+
+
+def value_noise(
+    xs: np.ndarray, ys: np.ndarray, spacing: float, rng: np.random.Generator
+) -> np.ndarray:
+    """Cosine-interpolated random lattice in [-1, 1] at points xs [nx] x ys [ny] -> [nx, ny]."""
+    off = rng.uniform(0.0, spacing, size=2)
+    gx, gy = (xs + off[0]) / spacing, (ys + off[1]) / spacing
+    lattice = rng.uniform(-1.0, 1.0, size=(int(gx.max()) + 2, int(gy.max()) + 2))
+    ix, iy = np.floor(gx).astype(np.int64), np.floor(gy).astype(np.int64)
+    wx = (0.5 - 0.5 * np.cos(np.pi * (gx - ix)))[:, None]
+    wy = (0.5 - 0.5 * np.cos(np.pi * (gy - iy)))[None, :]
+    i0, i1, j0, j1 = ix[:, None], ix[:, None] + 1, iy[None, :], iy[None, :] + 1
+    lo = lattice[i0, j0] * (1 - wy) + lattice[i0, j1] * wy
+    hi = lattice[i1, j0] * (1 - wy) + lattice[i1, j1] * wy
+    return lo * (1 - wx) + hi * wx
+
+
+def _smoothstep(t: np.ndarray) -> np.ndarray:
+    t = np.clip(t, 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def rough_vertices(
+    cfg: TerrainConfig, height: float, frequency: float, rng: np.random.Generator
+) -> np.ndarray:
+    """Height-field vertex heights [nv, nv] (x, y), m: two octaves of value noise with lattice
+    spacing ``100 / frequency`` m, peak-to-peak exactly ``height``, 0 on the start platform
+    (x in [0, platform], centred in y), blended in over ``ROUGH_BLEND``."""
+    nv = max(to_cells(cfg.tile_size, cfg.rough_cell), 1) + 1
+    v = np.linspace(0.0, cfg.tile_size, nv)
+    spacing = 100.0 / frequency
+    noise = value_noise(v, v, spacing, rng) + ROUGH_OCTAVE2 * value_noise(v, v, spacing / 2, rng)
+    p = cfg.platform_size
+    y0, y1 = 0.5 * (cfg.tile_size - p), 0.5 * (cfg.tile_size + p)
+    dx = np.maximum(v - p, 0.0)[:, None]
+    dy = np.maximum(np.maximum(y0 - v, v - y1), 0.0)[None, :]
+    z = noise * _smoothstep(np.hypot(dx, dy) / ROUGH_BLEND)
+    ptp = float(z.max() - z.min())
+    return z * (height / ptp) if ptp > 0 else np.zeros_like(z)
+
+
+def hfield_surface(
+    vertices: np.ndarray, size: float, pts_x: np.ndarray, pts_y: np.ndarray
+) -> np.ndarray:
+    """MuJoCo height-field surface at points pts_x [nx] x pts_y [ny] -> [nx, ny], m.
+
+    ``vertices`` [nv, nv] (x, y) span a square of side ``size`` from the origin; each lattice
+    cell is split along its (i, j)-(i+1, j+1) diagonal, as MuJoCo triangulates it.
+    """
+    nv = vertices.shape[0]
+    step = size / (nv - 1)
+    gx = np.clip(pts_x / step, 0, nv - 1 - 1e-9)[:, None]
+    gy = np.clip(pts_y / step, 0, nv - 1 - 1e-9)[None, :]
+    i, j = np.floor(gx).astype(np.int64), np.floor(gy).astype(np.int64)
+    u, w = gx - i, gy - j
+    h00, h11 = vertices[i, j], vertices[i + 1, j + 1]
+    h10, h01 = vertices[i + 1, j], vertices[i, j + 1]
+    lower = (1 - u) * h00 + (u - w) * h10 + w * h11  # u >= w
+    upper = (1 - w) * h00 + (w - u) * h01 + u * h11
+    return np.where(u >= w, lower, upper)
+
+
+def normalised_vertices(vertices: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Vertex heights rounded as written to MJCF: (normalised [0, 1], min, range)."""
+    lo, hi = float(vertices.min()), float(vertices.max())
+    norm = np.round((vertices - lo) / (hi - lo), 6)
+    return norm, lo, hi - lo
+
+
+def rough_tile(
+    cfg: TerrainConfig, n: int, height: float, frequency: float, rng: np.random.Generator
+) -> TileSpec:
+    """Rough tile: height-field vertices and the surface they define at the cell centres."""
+    verts = rough_vertices(cfg, height, frequency, rng)
+    if float(verts.max() - verts.min()) <= 1e-6:
+        return _boxes_only(np.zeros((n, n)))
+    norm, lo, span = normalised_vertices(verts)
+    verts = lo + norm * span
+    c = (np.arange(n) + 0.5) * cfg.horizontal_scale
+    return TileSpec(surface=hfield_surface(verts, cfg.tile_size, c, c), hfield=verts)
+
+
+def slope_tile(cfg: TerrainConfig, n: int, angle_deg: float, up: bool) -> TileSpec:
+    """Platform then a plane ramp along +x at ``angle_deg``.
+
+    up: platform at 0, ramp rising to the top. Down: platform raised, ramp falling to 0.
+    The ramp box must fill down to height 0 without poking out of the tile, which bounds its
+    run: slope_up keeps a short top landing where a steep ramp would otherwise overhang the
+    next tile (at 30 deg the ramp spans about 4.8 of the 6 m after the platform).
+    """
+    cell = cfg.horizontal_scale
+    if angle_deg <= 0:
+        return _boxes_only(np.zeros((n, n)))
+    th = math.radians(angle_deg)
+    s, tan = math.sin(th), math.tan(th)
+    x0 = to_cells(cfg.platform_size, cell) * cell
+    room = n * cell - x0
+    if up:
+        run = (room - SLAB_MARGIN * s) / (1 + s * s)
+    else:
+        run = min(room, (x0 - SLAB_MARGIN * s) / (s * s))
+    run_cells = max(math.floor(run / cell + 1e-9), 1)
+    x1 = x0 + run_cells * cell
+    rise = run_cells * cell * tan
+    xc = (np.arange(n) + 0.5) * cell
+    ramp = np.clip(xc - x0, 0.0, x1 - x0) * tan
+    profile = ramp if up else rise - ramp
+    tops = np.where(xc < x1, 0.0, rise) if up else np.where(xc < x0, rise, 0.0)
+    z0, z1 = (0.0, rise) if up else (rise, 0.0)
+    return TileSpec(
+        surface=np.repeat(profile[:, None], n, axis=1),
+        box_tops=np.repeat(tops[:, None], n, axis=1),
+        ramp=(x0, x1, z0, z1),
+    )
+
+
+
+
+def tile_cells(cfg: TerrainConfig) -> int:
+    """Cells along a tile's side."""
+    return to_cells(cfg.tile_size, cfg.horizontal_scale)
+
+
+def flat_tile(cfg: TerrainConfig, value: float, level: int, rng: np.random.Generator) -> TileSpec:
+    n = tile_cells(cfg)
+    return _boxes_only(np.zeros((n, n)))
+
+
+def stairs_tile(
+    cfg: TerrainConfig, value: float, level: int, rng: np.random.Generator, up: bool
+) -> TileSpec:
+    cell, n = cfg.horizontal_scale, tile_cells(cfg)
+    platform = to_cells(cfg.platform_size, cell)
+    tread = max(to_cells(cfg.step_width, cell), 1)
+    return _boxes_only(stairs_surface(n, platform, tread, value, up))
+
+
+def gap_tile(cfg: TerrainConfig, value: float, level: int, rng: np.random.Generator) -> TileSpec:
+    return _boxes_only(gap_surface(cfg, tile_cells(cfg), value))
+
+
+def climb_tile(
+    cfg: TerrainConfig, value: float, level: int, rng: np.random.Generator, up: bool
+) -> TileSpec:
+    return _boxes_only(climb_surface(cfg, tile_cells(cfg), value, up))
+
+
+def rough_ground_tile(
+    cfg: TerrainConfig, value: float, level: int, rng: np.random.Generator
+) -> TileSpec:
+    freq = level_value(cfg.rough_frequency, level)
+    return rough_tile(cfg, tile_cells(cfg), value, freq, rng)
+
+
+def ramp_tile(
+    cfg: TerrainConfig, value: float, level: int, rng: np.random.Generator, up: bool
+) -> TileSpec:
+    return slope_tile(cfg, tile_cells(cfg), value, up)
+
+
+# --------------------------------------------------------------------------- registry
+
+Builder = Callable[["TerrainConfig", float, int, np.random.Generator], TileSpec]
+
+
+@dataclass(frozen=True)
+class TerrainSpec:
+    """One terrain. ``difficulty`` names the ``TerrainConfig`` range its parameter spans from
+    level 0 to the last level (None: no parameter, flat)."""
+
+    name: str
+    label: str  # the paper's label (its evaluation tables' columns)
+    build: Builder
+    difficulty: str | None
+    colour: str  # MJCF rgba
+    train: bool = True  # a training task: a curriculum, a reward column, a critic head
+    point_tracking: bool = False  # a course from its start to waypoints (else velocity
+    # commands from the tile centre)
+    obstacles: bool = False  # waypoints on the landings between the course's obstacles
+    pits: bool = False  # pits ``floor_depth`` below its surface: falls count from the surface
+    on_grid: bool = False  # its parameter is a width, realised in whole grid cells
+    course_label: str = ""  # its label on the evaluation course (default: ``label``)
+
+
+_up, _down = {"up": True}, {"up": False}
+TERRAIN_SPECS: tuple[TerrainSpec, ...] = (
+    TerrainSpec("flat", "F", flat_tile, None, "0.55 0.58 0.62 1"),
+    TerrainSpec("ascend", "A", functools.partial(stairs_tile, **_up), "step_height",
+                "0.62 0.55 0.45 1"),
+    TerrainSpec("descend", "D", functools.partial(stairs_tile, **_down), "step_height",
+                "0.52 0.47 0.40 1", course_label="A+D"),  # a pyramid: up, then down
+    TerrainSpec("gap", "G", gap_tile, "gap_width", "0.45 0.55 0.62 1", point_tracking=True,
+                obstacles=True, pits=True, on_grid=True),
+    TerrainSpec("climb_up", "CU", functools.partial(climb_tile, **_up), "obstacle_height",
+                "0.60 0.50 0.55 1", point_tracking=True, obstacles=True),
+    TerrainSpec("climb_down", "CD", functools.partial(climb_tile, **_down), "obstacle_height",
+                "0.52 0.43 0.48 1", point_tracking=True, obstacles=True),
+    # evaluation only: never trained on
+    TerrainSpec("rough", "R*", rough_ground_tile, "rough_height", "0.45 0.58 0.45 1",
+                train=False, point_tracking=True),
+    TerrainSpec("slope_up", "SL*", functools.partial(ramp_tile, **_up), "slope_deg",
+                "0.62 0.60 0.45 1", train=False, point_tracking=True, course_label="SL* up"),
+    TerrainSpec("slope_down", "SL*", functools.partial(ramp_tile, **_down), "slope_deg",
+                "0.55 0.52 0.38 1", train=False, point_tracking=True, course_label="SL* down"),
+)  # fmt: skip
+BORDER_COLOUR = "0.40 0.42 0.45 1"
+
+
+def _check_registry(specs: tuple[TerrainSpec, ...]) -> None:
+    names = [s.name for s in specs]
+    if len(set(names)) != len(names):
+        raise ValueError(f"terrain names must be unique, got {names}")
+    trained = [s.train for s in specs]
+    if trained != sorted(trained, reverse=True):
+        raise ValueError("training terrains must come before evaluation terrains")
+
+
+_check_registry(TERRAIN_SPECS)
+
+
+def level_parameter(cfg: TerrainConfig, spec: TerrainSpec, level: int) -> float:
+    """The level's realised parameter: the point of the spec's range (m, or deg for slopes),
+    rounded to the grid cell where ``on_grid``; 0.0 for a terrain without one."""
+    if spec.difficulty is None:
+        return 0.0
+    value = level_value(getattr(cfg, spec.difficulty), level)
+    if spec.on_grid:
+        cell = cfg.horizontal_scale
+        return to_cells(value, cell) * cell
+    return value
+
+
+def tile_spec(cfg: TerrainConfig, spec: TerrainSpec, terrain_id: int, level: int, seed: int
+              ) -> TileSpec:  # fmt: skip
+    """Tile-local surface and collision description of one (terrain, level) tile."""
+    rng = np.random.default_rng([seed, terrain_id, level])
+    return spec.build(cfg, level_parameter(cfg, spec, level), level, rng)
