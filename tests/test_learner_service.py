@@ -62,7 +62,7 @@ def test_a_chunk_with_unknown_task_ids_is_dropped_and_counted_when_taken(tmp_pat
         learner._arrive(decode_chunk(payload, cfg))
     chunks, batch = learner.next_batch(timeout_s=0.1)
     assert len(chunks) == 1 and int(batch.task.max()) == 5
-    assert learner.metrics.dropped.counts() == {("rollout", "unknown_task"): 1}
+    assert learner.drops.counts() == {("rollout", "unknown_task"): 1}
 
 
 def test_the_highest_curriculum_level_held_is_kept_in_checkpoints_for_the_evaluation(
@@ -122,13 +122,18 @@ def test_chunks_done_counts_queued_and_unarrived_chunks_as_in_flight_and_dropped
     assert [c.header.chunk for c in chunks] == [0]
     assert learner.chunks_done() == {"a": 0}
     arrive(3, version=5)  # made by weights newer than the learner's: dropped on arrival
-    assert learner.metrics.dropped.counts() == {("rollout", "future_version"): 1}
+    assert learner.drops.counts() == {("rollout", "future_version"): 1}
     assert learner.chunks_done() == {"a": 1}  # 2 queued, 3 dropped: 2 in flight of 0..3
     learner.next_batch(timeout_s=0.1)
     learner.next_batch(timeout_s=0.1)
     assert learner.chunks_done() == {"a": 3}  # the actor has nothing in flight
     arrive(0)  # the actor restarted: its numbers begin again
     assert learner.chunks_done() == {"a": -1}
+    learner.forget_actor("a")  # its liveliness token went away, one chunk still queued
+    assert learner.chunks_done() == {}
+    chunks, _ = learner.next_batch(timeout_s=0.1)  # the queued chunk is still learned from
+    assert [c.header.chunk for c in chunks] == [0]
+    assert learner.chunks_done() == {} and learner._queued_of == {}
 
 
 def test_a_share_fills_the_batch_when_actors_send_chunks_of_different_sizes(tmp_path) -> None:

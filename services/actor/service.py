@@ -23,7 +23,6 @@ curriculum service for env slots; nothing about an actor is configured anywhere 
 from __future__ import annotations
 
 import logging
-import signal
 import threading
 import time
 import zlib
@@ -31,10 +30,8 @@ import zlib
 import numpy as np
 import torch
 import zenoh
-from prometheus_client import CollectorRegistry, Counter, Gauge
 
 from common.config import TRAIN_TASKS, RunConfig
-from common.keys import Keys
 from common.messages import (
     ASSIGN_REQUEST,
     ASSIGNMENTS,
@@ -52,9 +49,9 @@ from common.messages import (
     SlotAssignment,
     WeightsHeader,
 )
-from common.metrics import DropCounter, serve_metrics
 from common.models.cts_policy import CTSPolicy
-from common.transport import RELIABLE, open_client, query, wait_for
+from common.service import Service
+from common.transport import RELIABLE, query, wait_for
 from common.wire import DecodeError, decode, encode
 from services.actor.assignments import fixed_assignments
 from services.actor.collector import RolloutCollector
@@ -72,68 +69,42 @@ class ActorStopped(Exception):  # noqa: N818 (a signal, not an error)
 
 
 class ActorMetrics:
-    def __init__(self, run: str, actor: str) -> None:
-        r = self.registry = CollectorRegistry()
-        lab = ["run", "actor"]
-        self.rate = Gauge(
-            "actor_env_steps_per_second", "Env-steps/s of the last chunk", lab, registry=r
-        )
-        self.steps = Counter("actor_env_steps", "Env-steps simulated", lab, registry=r)
-        self.published = Counter(
-            "actor_rollouts_published", "Rollout chunks published", lab, registry=r
-        )
-        self.bytes = Counter(
-            "actor_rollout_bytes", "Bytes of rollout chunks published", lab, registry=r
-        )
-        self.publish_s = Counter(
-            "actor_publish_seconds", "Time spent encoding and publishing", lab, registry=r
-        )
-        self.version = Gauge("actor_policy_version", "Weights version in use", lab, registry=r)
-        self.swaps = Counter("actor_weight_swaps", "Weights swapped in", lab, registry=r)
-        self.weights_delay = Gauge(
+    def __init__(self, svc: Service, run: str, actor: str) -> None:
+        g, c = svc.gauge, svc.counter
+        self.rate = g("actor_env_steps_per_second", "Env-steps/s of the last chunk", "actor")
+        self.steps = c("actor_env_steps", "Env-steps simulated", "actor")
+        self.published = c("actor_rollouts_published", "Rollout chunks published", "actor")
+        self.bytes = c("actor_rollout_bytes", "Bytes of rollout chunks published", "actor")
+        self.publish_s = c("actor_publish_seconds", "Time spent encoding and publishing", "actor")
+        self.version = g("actor_policy_version", "Weights version in use", "actor")
+        self.swaps = c("actor_weight_swaps", "Weights swapped in", "actor")
+        self.weights_delay = g(
             "actor_weights_delay_seconds",
             "From the learner publishing weights to their first use here (last swap)",
-            lab,
-            registry=r,
+            "actor",
         )
-        self.curriculum_up = Gauge(
-            "actor_curriculum_connected",
-            "1 while the curriculum service is reachable",
-            lab,
-            registry=r,
+        self.curriculum_up = g(
+            "actor_curriculum_connected", "1 while the curriculum service is reachable", "actor"
         )
-        self.level = Gauge(
-            "actor_curriculum_level_mean",
-            "Mean level of this actor's envs",
-            ["run", "actor", "terrain"],
-            registry=r,
-        )
-        self.episodes = Counter(
-            "actor_episodes",
-            "Finished episodes",
-            ["run", "actor", "terrain", "outcome"],
-            registry=r,
-        )
-        self.ends = Counter(
+        self.level = g("actor_curriculum_level_mean", "Mean level of this actor's envs", "actor",
+                       "terrain")  # fmt: skip
+        self.episodes = c("actor_episodes", "Finished episodes", "actor", "terrain", "outcome")
+        self.ends = c(
             "actor_episode_ends",
             "Finished episodes by what ended them (" + ", ".join(END_CAUSES) + ")",
-            ["run", "actor", "terrain", "cause"],
-            registry=r,
-        )
-        self.leg_contact = Counter(
+            "actor", "terrain", "cause",
+        )  # fmt: skip
+        self.leg_contact = c(
             "actor_leg_contact_episodes",
             "Finished episodes in which a hip or thigh touched something, by outcome",
-            ["run", "actor", "terrain", "outcome"],
-            registry=r,
-        )
-        self.tracking = Gauge(
+            "actor", "terrain", "outcome",
+        )  # fmt: skip
+        self.tracking = g(
             "actor_tracking_reward_fraction",
             "Tracking return over its maximum (velocity, or waypoint on point-tracking "
             "tasks), over the episodes that ended in the last chunk",
-            ["run", "actor", "terrain"],
-            registry=r,
-        )
-        self.dropped = DropCounter(r, "actor", run)
+            "actor", "terrain",
+        )  # fmt: skip
         self.labels = (run, actor)
 
 
@@ -161,16 +132,15 @@ def decode_weights(
     return header, state
 
 
-class ActorService:
+class ActorService(Service):
     def __init__(
         self, actor: str, run: str, router: str, metrics_port: int = 0, start_timeout_s: float = 120
     ) -> None:
-        self.actor, self.router = actor, router
-        self.keys = Keys(run)
-        self.metrics = ActorMetrics(run, actor)
+        super().__init__("actor", run, router)
+        self.actor = actor
+        self.metrics = ActorMetrics(self, run, actor)
         self.metrics_port = metrics_port
         self.start_timeout_s = start_timeout_s
-        self.stop = threading.Event()
         self._lock = threading.Lock()
         self._pending_weights: tuple[int, dict[str, torch.Tensor], WeightsHeader] | None = None
         self._outbox: list[Outcome] = []  # outcomes of this chunk, sent after it
@@ -183,22 +153,24 @@ class ActorService:
 
     # ------------------------------------------------------------------ start
     def start(self) -> None:
-        s = self.session = open_client(self.router)
+        s = self.open_session(self.actor)
         k = self.keys
-        self._token = s.liveliness().declare_token(k.alive("actor", self.actor))
         self.cfg = self._fetch_config()
         cfg = self.cfg
-        self.metrics.dropped.interval = cfg.cluster.drop_log_s
+        self.drops.interval = cfg.cluster.drop_log_s
         self.window = ChunkWindow(ahead=1 if cfg.cluster.max_policy_lag > 0 else 0)
         self.policy = CTSPolicy(cfg.policy, cfg.env).eval()
         self._shapes = {n: (t.dtype, tuple(t.shape)) for n, t in self.policy.state_dict().items()}
-        self._decls = [
-            s.declare_subscriber(k.weights, self._on_weights),
+        self.declare(
+            s.declare_subscriber(k.weights, self.guard("weights", self._on_weights)),
             s.liveliness().declare_subscriber(
-                f"{k.root}/alive/curriculum/*", self._on_curriculum, history=True
+                f"{k.root}/alive/curriculum/*", self.guard("liveliness", self._on_curriculum),
+                history=True,
             ),
-            s.liveliness().declare_subscriber(f"{k.root}/alive/learner/*", self._on_learner),
-        ]
+            s.liveliness().declare_subscriber(
+                f"{k.root}/alive/learner/*", self.guard("liveliness", self._on_learner)
+            ),
+        )  # fmt: skip
         got = wait_for(s, k.weights_latest, None, self.start_timeout_s)
         if got is None:
             raise RuntimeError(f"no weights from the learner within {self.start_timeout_s} s")
@@ -219,7 +191,8 @@ class ActorService:
         self.collector = RolloutCollector(self.env, self.policy, cfg.trainer.steps_per_env, "cpu")
         self.slot[:] = self.pending_slot  # the collector's reset applied the assignments
         self._pub_rollout = s.declare_publisher(k.rollout(self.actor), **RELIABLE)
-        serve_metrics(self.metrics.registry, self.metrics_port)
+        self.declare(self._pub_rollout)
+        self.serve_metrics(self.metrics_port)
         log.info(
             "actor %s: %d envs, run %s, weights v%d, %s",
             self.actor,
@@ -239,17 +212,14 @@ class ActorService:
     # ------------------------------------------------------------------ callbacks (zenoh threads)
     # No torch ops here, numpy only (see ``decode_weights``).
     def _on_weights(self, sample: zenoh.Sample) -> None:
-        try:
-            self._take_weights(sample.payload.to_bytes())
-        except Exception as err:  # never let a message take the actor down
-            self.metrics.dropped.drop("weights", "handler_error", repr(err))
+        self._take_weights(sample.payload.to_bytes())
 
     def _take_weights(self, payload: bytes) -> None:
         try:
             limit = self.cfg.cluster.max_message_bytes
             header, state = decode_weights(payload, self._shapes, limit)
         except DecodeError as err:
-            self.metrics.dropped.drop("weights", err.reason, err.detail)
+            self.drops.drop("weights", err.reason, err.detail)
             return
         with self._lock:  # set under the lock: set exactly while weights are pending
             self._pending_weights = (header.version, state, header)
@@ -275,7 +245,7 @@ class ActorService:
 
     # ------------------------------------------------------------------ between steps
     def _between_steps(self) -> None:
-        if self.stop.is_set():
+        if self.stopping.is_set():
             raise ActorStopped
         self._swap_weights()
 
@@ -314,7 +284,7 @@ class ActorService:
                     "assignments", f"{len(msg.slots)} slots for {self.env.num_envs} envs"
                 )
         except DecodeError as err:
-            self.metrics.dropped.drop("assignments", err.reason, err.detail)
+            self.drops.drop("assignments", err.reason, err.detail)
             return
         _, level, _ = self.env.next_assignment()
         slots = [
@@ -370,7 +340,7 @@ class ActorService:
             alive = self._curriculum_alive
         if not alive:
             for _ in records:
-                self.metrics.dropped.drop("outcomes", "curriculum_down", "service unreachable")
+                self.drops.drop("outcomes", "curriculum_down", "service unreachable")
             return
         self.session.put(
             self.keys.outcome(self.actor),
@@ -382,7 +352,7 @@ class ActorService:
         """With a full window of chunks in flight (``pacing``), wait for the next weights
         (at most ``MAX_WAIT_S``: without a learner the actor carries on)."""
         end = time.monotonic() + MAX_WAIT_S
-        while not self.window.may_send() and not self.stop.is_set():
+        while not self.window.may_send() and not self.stopping.is_set():
             if time.monotonic() >= end:
                 return
             if self._new_weights.wait(0.2):
@@ -439,18 +409,13 @@ class ActorService:
             if sel.any():
                 self.metrics.level.labels(run, actor, name).set(float(self.env.level[sel].mean()))
 
-    def run_forever(self) -> None:
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda *_: self.stop.set())
+    def serve(self) -> None:
+        """Chunks until SIGTERM/SIGINT; the chunk in progress then is dropped."""
         try:
-            while not self.stop.is_set():
+            while not self.stopping.is_set():
                 self.run_one_chunk()
         except ActorStopped:
             log.info("actor %s stopping: dropped the chunk in progress", self.actor)
-        finally:
-            self.close()
 
-    def close(self) -> None:
-        self._token.undeclare()
-        self.session.close()
+    def on_close(self) -> None:
         log.info("actor %s stopped after %d chunks", self.actor, self.chunk)

@@ -32,15 +32,13 @@ exception in a handler is logged and counted as ``handler_error``.
 from __future__ import annotations
 
 import logging
-import signal
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, TypeVar
 
 import zenoh
-from prometheus_client import CollectorRegistry
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
 from pydantic import BaseModel
@@ -67,8 +65,7 @@ from common.messages import (
     ConfigReply,
     Outcomes,
 )
-from common.metrics import DropCounter, serve_metrics
-from common.transport import open_client
+from common.service import Service
 from common.wire import DecodeError, decode, encode
 
 log = logging.getLogger(__name__)
@@ -80,10 +77,9 @@ SUMMARY_MIN_INTERVAL_S = 0.25  # and after changes, at most this often
 SAVE_INTERVAL_S = 0.5  # the state file is rewritten at most this often
 TICK_S = 0.05
 CONFIG_BYTES = 1 << 20  # the largest config reply taken
-ERROR_LOG_INTERVAL_S = 60.0  # a handler's traceback is logged at most this often
 
 
-class CurriculumService:
+class CurriculumService(Service):
     def __init__(
         self,
         cfg: RunConfig,
@@ -92,18 +88,14 @@ class CurriculumService:
         metrics_port: int | None = None,
         lease_grace_s: float = 10.0,
     ) -> None:
+        super().__init__("curriculum", cfg.name, router, cfg.cluster.drop_log_s)
         self.cfg = cfg
-        self.keys = Keys(cfg.name)
         self.run_dir = Path(run_dir)
         self.state_path = self.run_dir / cfg.cluster.curriculum_state
-        self.router = router
         port = cfg.cluster.metrics_port_curriculum if metrics_port is None else metrics_port
         self.metrics_port = port
         self.lease_grace_s = lease_grace_s
         self.max_bytes = cfg.cluster.max_message_bytes
-
-        self.registry = CollectorRegistry()
-        self.drops = DropCounter(self.registry, "curriculum", cfg.name, cfg.cluster.drop_log_s)
 
         self._lock = threading.Lock()
         self.state, self.restored = self._restore()
@@ -115,15 +107,8 @@ class CurriculumService:
         self._summary_due = True  # state changed since the last summary
         self._last_save = self._last_summary = -1e18
         self._grace_deadline: float | None = None
-        self._error_logged: dict[str, float] = {}
-
-        self._session: zenoh.Session | None = None
-        self._entities: list[Any] = []
-        self._token: Any = None
         self._ticker: threading.Thread | None = None
-        self._stop = threading.Event()  # stops the ticker
-        self._shutdown = threading.Event()  # ends run_forever
-        self._closed = False
+        self._stop_ticker = threading.Event()
         self._learner_seen = threading.Event()  # a learner appeared: compare configs
         self.refused: list[str] = []  # fields in which the learner's config differs
         self._make_metrics()
@@ -161,91 +146,37 @@ class CurriculumService:
             self.cfg.name, self.router, self.state_path, self.restored, actors,
             self.lease_grace_s, self.metrics_port or "off",
         )  # fmt: skip
-        serve_metrics(self.registry, self.metrics_port)
-        self._session = s = open_client(self.router)
+        self.serve_metrics(self.metrics_port)
+        s = self.open_session("0")
         k = self.keys
-        self._entities = [
-            s.declare_queryable(k.assign, self._guard("assign", self._on_assign)),
-            s.declare_queryable(k.curriculum_state, self._guard("state", self._on_state)),
-            s.declare_subscriber(k.outcomes, self._guard("outcomes", self._on_outcomes)),
+        self.declare(
+            s.declare_queryable(k.assign, self.guard("assign", self._on_assign)),
+            s.declare_queryable(k.curriculum_state, self.guard("state", self._on_state)),
+            s.declare_subscriber(k.outcomes, self.guard("outcomes", self._on_outcomes)),
             s.liveliness().declare_subscriber(
-                k.actors_alive, self._guard("liveliness", self._on_alive), history=True
+                k.actors_alive, self.guard("liveliness", self._on_alive), history=True
             ),
             s.liveliness().declare_subscriber(
-                f"{k.root}/alive/learner/*", self._guard("liveliness", self._on_learner),
+                f"{k.root}/alive/learner/*", self.guard("liveliness", self._on_learner),
                 history=True,
             ),
-        ]  # fmt: skip
-        self._token = s.liveliness().declare_token(k.alive("curriculum", "0"))
+        )  # fmt: skip
         self._ticker = threading.Thread(target=self._tick_loop, name="curriculum-tick", daemon=True)
         self._ticker.start()
 
-    def run_forever(self) -> None:
-        """Serve until SIGTERM or SIGINT (or ``stop``), then save the state and close."""
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                signal.signal(sig, self._on_signal)
-        try:
-            if self._session is None:
-                self.start()
-            while not self._shutdown.wait(0.5):
-                pass
-        finally:
-            self.close()
-
-    def stop(self) -> None:
-        """Make ``run_forever`` return (thread-safe)."""
-        self._shutdown.set()
-
-    def _on_signal(self, signum: int, _frame: object) -> None:
-        log.info("received %s, shutting down", signal.Signals(signum).name)
-        self._shutdown.set()
-
-    def close(self) -> None:
-        """Stop serving, save the state and close the session (idempotent)."""
-        if self._closed:
-            return
-        self._closed = True
-        self._shutdown.set()
-        self._stop.set()
+    def on_close(self) -> None:
+        """Stop the ticker and save the state (the handlers are already withdrawn)."""
+        self._stop_ticker.set()
         if self._ticker is not None:
             self._ticker.join(timeout=5.0)
-        for e in self._entities:
-            try:
-                e.undeclare()
-            except Exception:  # a session already gone
-                log.debug("undeclare failed", exc_info=True)
-        self._entities = []
-        if self._token is not None:
-            try:
-                self._token.undeclare()
-            except Exception:
-                log.debug("token undeclare failed", exc_info=True)
-            self._token = None
         with self._lock:
             data = self.state.to_dict()
             self._dirty = False
             n = len(self.state.slots)
         self._write(data)
-        if self._session is not None:
-            self._session.close()
-            self._session = None
         log.info("curriculum service closed; %d slots saved to %s", n, self.state_path)
 
     # ------------------------------------------------------------------ handlers
-    def _guard(self, channel: str, fn: Callable[[Any], None]) -> Callable[[Any], None]:
-        def handler(arg: Any) -> None:
-            try:
-                fn(arg)
-            except Exception as err:
-                self.drops.drop(channel, "handler_error", repr(err)[:200])
-                now = time.monotonic()
-                if now - self._error_logged.get(channel, -1e18) >= ERROR_LOG_INTERVAL_S:
-                    self._error_logged[channel] = now
-                    log.exception("error in the %s handler", channel)
-
-        return handler
-
     def _decode(self, payload: bytes, kind: str, model: type[M]) -> M:
         header, arrays = decode(payload, kind, model, self.max_bytes)
         if arrays:
@@ -302,7 +233,7 @@ class CurriculumService:
     def _check_learner_config(self) -> None:
         """On the ticker thread: compare the learner's config with ours; on a difference,
         log it and stop. Without an answer, ask again at the next tick."""
-        got = transport.query(self._session, self.keys.config, None, 2.0)
+        got = transport.query(self.session, self.keys.config, None, 2.0)
         if got is None:
             return
         self._learner_seen.clear()
@@ -319,7 +250,7 @@ class CurriculumService:
                 "the learner's config differs from this service's in %s: refusing to run "
                 "(start the curriculum service with the learner's config)", ", ".join(diffs)
             )  # fmt: skip
-            self._shutdown.set()
+            self.request_stop()
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         actor = Keys.last_chunk(str(sample.key_expr))
@@ -342,15 +273,11 @@ class CurriculumService:
         self._summary_due = True
 
     def _tick_loop(self) -> None:
-        while not self._stop.wait(TICK_S):
+        while not self._stop_ticker.wait(TICK_S):
             try:
                 self._tick()
             except Exception as err:
-                self.drops.drop("tick", "handler_error", repr(err)[:200])
-                now = time.monotonic()
-                if now - self._error_logged.get("tick", -1e18) >= ERROR_LOG_INTERVAL_S:
-                    self._error_logged["tick"] = now
-                    log.exception("error in the curriculum's periodic work")
+                self.handler_failed("tick", err)
 
     def _tick(self) -> None:
         if self._learner_seen.is_set():
@@ -388,12 +315,12 @@ class CurriculumService:
         if save_data is not None and not self._write(save_data):
             with self._lock:
                 self._dirty = True  # try again at the next interval
-        if summary_payload is not None and self._session is not None:
-            self._session.put(self.keys.curriculum_summary, summary_payload)
+        if summary_payload is not None and self.session is not None:
+            self.session.put(self.keys.curriculum_summary, summary_payload)
 
     def _connected(self) -> bool:
         try:
-            return self._session is not None and bool(self._session.info.routers_zid())
+            return self.session is not None and bool(self.session.info.routers_zid())
         except Exception:
             return False
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 import logging
 import math
 import queue
-import signal
 import threading
 import time
 from dataclasses import dataclass
@@ -34,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import zenoh
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client import Histogram
 
 from common.config import NUM_LEVELS, TRAIN_TASKS, RunConfig
 from common.keys import Keys
@@ -51,9 +50,8 @@ from common.messages import (
     WeightsHeader,
     rollout_specs,
 )
-from common.metrics import DropCounter, serve_metrics
 from common.rollout import BatchError, RolloutBatch
-from common.transport import open_client
+from common.service import Service
 from common.wire import DecodeError, check_arrays, decode, encode
 from services.learner.checkpoint import (
     learner_state,
@@ -156,55 +154,31 @@ def assemble(parts: list[RolloutBatch]) -> RolloutBatch:
 
 
 class LearnerMetrics:
-    def __init__(self, run: str, max_lag: int) -> None:
-        r = self.registry = CollectorRegistry()
-        self.run = run
-        self.iteration = Gauge("learner_iteration", "Learner iteration", ["run"], registry=r)
-        self.update_s = Gauge("learner_update_seconds", "Last update's time", ["run"], registry=r)
-        self.samples = Gauge(
-            "learner_samples_per_second", "Env-steps learned per second", ["run"], registry=r
-        )
-        self.loss = Gauge("learner_loss", "Losses of the last update", ["run", "loss"], registry=r)
-        self.kl = Gauge("learner_kl", "Mean KL of the last update", ["run"], registry=r)
-        self.lr = Gauge("learner_learning_rate", "Learning rate", ["run"], registry=r)
-        self.router_entropy = Gauge(
-            "learner_router_entropy", "Router entropy (nats)", ["run"], registry=r
-        )
-        self.usage = Gauge(
-            "learner_expert_usage",
-            "Mean router weight per terrain",
-            ["run", "terrain", "expert"],
-            registry=r,
-        )
-        self.reward = Gauge(
-            "learner_mean_reward", "Mean reward per env-step", ["run", "terrain"], registry=r
-        )
-        self.ep_len = Gauge(
-            "learner_episode_length_steps", "Mean episode length", ["run", "terrain"], registry=r
-        )
+    def __init__(self, svc: Service, max_lag: int) -> None:
+        g, c = svc.gauge, svc.counter
+        self.iteration = g("learner_iteration", "Learner iteration")
+        self.update_s = g("learner_update_seconds", "Last update's time")
+        self.samples = g("learner_samples_per_second", "Env-steps learned per second")
+        self.loss = g("learner_loss", "Losses of the last update", "loss")
+        self.kl = g("learner_kl", "Mean KL of the last update")
+        self.lr = g("learner_learning_rate", "Learning rate")
+        self.router_entropy = g("learner_router_entropy", "Router entropy (nats)")
+        self.usage = g("learner_expert_usage", "Mean router weight", "terrain", "expert")
+        self.reward = g("learner_mean_reward", "Mean reward per env-step", "terrain")
+        self.ep_len = g("learner_episode_length_steps", "Mean episode length", "terrain")
         self.lag = Histogram(
             "learner_policy_lag_versions",
             "Policy lag of used chunks",
             ["run"],
             buckets=list(range(max_lag + 2)),
-            registry=r,
+            registry=svc.registry,
         )
-        self.received = Counter(
-            "learner_rollouts_received", "Rollout chunks accepted", ["run", "actor"], registry=r
-        )
-        self.env_steps = Counter(
-            "learner_env_steps", "Env-steps used in updates", ["run"], registry=r
-        )
-        self.level = Gauge(
-            "learner_curriculum_level_mean",
-            "Mean curriculum level per terrain",
-            ["run", "terrain"],
-            registry=r,
-        )
-        self.dropped = DropCounter(r, "learner", run)
+        self.received = c("learner_rollouts_received", "Rollout chunks accepted", "actor")
+        self.env_steps = c("learner_env_steps", "Env-steps used in updates")
+        self.level = g("learner_curriculum_level_mean", "Mean curriculum level", "terrain")
 
 
-class LearnerService:
+class LearnerService(Service):
     def __init__(
         self,
         cfg: RunConfig,
@@ -214,8 +188,8 @@ class LearnerService:
         threads: int = 0,
     ) -> None:
         """``threads``: torch threads for the update (0: ``trainer.torch_threads``)."""
-        self.cfg, self.run_dir, self.router = cfg, Path(run_dir), router
-        self.keys = Keys(cfg.name)
+        super().__init__("learner", cfg.name, router, cfg.cluster.drop_log_s)
+        self.cfg, self.run_dir = cfg, Path(run_dir)
         if threads := threads or cfg.trainer.torch_threads:
             torch.set_num_threads(threads)
         torch.manual_seed(cfg.seed)
@@ -229,10 +203,9 @@ class LearnerService:
             self.iteration, path = restored
             self.max_level = dict(load_checkpoint(path).get("curriculum_max_level", {}))
             log.info("resumed from %s at iteration %d", path, self.iteration)
-        self.metrics = LearnerMetrics(cfg.name, cfg.cluster.max_policy_lag)
-        self.metrics.dropped.interval = cfg.cluster.drop_log_s
+        self.metrics = LearnerMetrics(self, cfg.cluster.max_policy_lag)
         port = cfg.cluster.metrics_port_learner if metrics_port is None else metrics_port
-        serve_metrics(self.metrics.registry, port)
+        self.serve_metrics(port)
         self.chunks: queue.Queue[Chunk] = queue.Queue()
         # at most this many env-steps wait: more would be older than the allowed lag anyway
         lag = cfg.cluster.max_policy_lag
@@ -242,26 +215,27 @@ class LearnerService:
         self._received: dict[str, int] = {}  # actor -> number of its last chunk received
         self._queued_of: dict[str, int] = {}  # actor -> its chunks waiting in the queue
         self._share = 0  # chunks per actor asked for in the last weights
-        self.stop = threading.Event()
         self._weights = weights_message(self.alg.policy, self.iteration)
         self._weights_lock = threading.Lock()
         self._config_msg = encode(CONFIG, ConfigReply(config=cfg.model_dump(mode="json")))
-        self.session: zenoh.Session | None = None
 
     # ------------------------------------------------------------------ transport
     def start(self) -> None:
-        s = self.session = open_client(self.router)
+        s = self.open_session("0")
         k = self.keys
-        self._token = s.liveliness().declare_token(k.alive("learner", "0"))
-        self._decls = [
-            s.declare_queryable(k.config, self._guard("config", self._on_config_query)),
-            s.declare_queryable(k.weights_latest, self._guard("weights", self._on_weights_query)),
-            s.declare_subscriber(k.rollouts, self._guard("rollout", self._on_rollout)),
+        self.declare(
+            s.declare_queryable(k.config, self.guard("config", self._on_config_query)),
+            s.declare_queryable(k.weights_latest, self.guard("weights", self._on_weights_query)),
+            s.declare_subscriber(k.rollouts, self.guard("rollout", self._on_rollout)),
             s.declare_subscriber(
-                k.curriculum_summary, self._guard("curriculum_summary", self._on_summary)
+                k.curriculum_summary, self.guard("curriculum_summary", self._on_summary)
             ),
-        ]
+            s.liveliness().declare_subscriber(
+                k.actors_alive, self.guard("liveliness", self._on_actor_alive)
+            ),
+        )
         self._pub_weights = s.declare_publisher(k.weights)
+        self.declare(self._pub_weights)
         self._pub_weights.put(self._weights)
         log.info(
             "learner of run %s at iteration %d, router %s",
@@ -269,17 +243,6 @@ class LearnerService:
             self.iteration,
             self.router,
         )
-
-    def _guard(self, channel: str, handler):
-        """``handler`` for a Zenoh callback: any exception is counted, never raised."""
-
-        def guarded(arg) -> None:
-            try:
-                handler(arg)
-            except Exception as err:  # never let a message take the service down
-                self.metrics.dropped.drop(channel, "handler_error", repr(err))
-
-        return guarded
 
     def _on_config_query(self, query: zenoh.Query) -> None:
         query.reply(query.key_expr, self._config_msg)
@@ -289,11 +252,23 @@ class LearnerService:
             payload = self._weights
         query.reply(query.key_expr, payload)
 
+    def _on_actor_alive(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self.forget_actor(Keys.last_chunk(str(sample.key_expr)))
+
+    def forget_actor(self, actor: str) -> None:
+        """An actor is gone: its chunk count leaves the weights messages (its chunks still
+        queued are used as usual)."""
+        with self._queue_lock:
+            self._received.pop(actor, None)
+            if not self._queued_of.get(actor):
+                self._queued_of.pop(actor, None)
+
     def _on_rollout(self, sample: zenoh.Sample) -> None:
         try:
             chunk = decode_chunk(sample.payload.to_bytes(), self.cfg)
         except DecodeError as err:
-            self.metrics.dropped.drop("rollout", err.reason, err.detail)
+            self.drops.drop("rollout", err.reason, err.detail)
             return
         self._arrive(chunk)
 
@@ -310,9 +285,9 @@ class LearnerService:
                 self._queued_of[h.actor] = self._queued_of.get(h.actor, 0) + 1
         if reason:
             detail = f"version {h.policy_version}, learner {self.iteration}"
-            self.metrics.dropped.drop("rollout", reason, detail)
+            self.drops.drop("rollout", reason, detail)
         elif full:  # actors outpace the learner: what would queue here would go stale
-            self.metrics.dropped.drop("rollout", "queue_full", f"{self._queued_steps} queued")
+            self.drops.drop("rollout", "queue_full", f"{self._queued_steps} queued")
         else:
             self.chunks.put(chunk)
 
@@ -325,7 +300,7 @@ class LearnerService:
                 payload, CURRICULUM_SUMMARY, CurriculumSummary, self.cfg.cluster.max_message_bytes
             )
         except DecodeError as err:
-            self.metrics.dropped.drop("curriculum_summary", err.reason, err.detail)
+            self.drops.drop("curriculum_summary", err.reason, err.detail)
             return
         for terrain, level in summary.mean_level.items():
             if terrain in TRAIN_TASKS:  # labels only for known terrains
@@ -351,7 +326,7 @@ class LearnerService:
         batches: list[RolloutBatch] = []
         last_publish = time.monotonic()
         while sum(c.header.num_steps * c.header.num_envs for c in taken) < want:
-            if self.stop.is_set():
+            if self.stopping.is_set():
                 return None
             if time.monotonic() - last_publish > REPUBLISH_S:  # e.g. actors that missed it
                 payload = weights_message(
@@ -367,15 +342,18 @@ class LearnerService:
                 continue
             with self._queue_lock:
                 self._queued_steps -= chunk.header.num_steps * chunk.header.num_envs
-                self._queued_of[chunk.header.actor] -= 1  # used or dropped below
+                actor = chunk.header.actor
+                self._queued_of[actor] -= 1  # used or dropped below
+                if not self._queued_of[actor] and actor not in self._received:
+                    del self._queued_of[actor]  # a forgotten actor's last queued chunk
             reason = self._lag_reason(chunk.header.policy_version)
             if reason:  # went stale while queued
-                self.metrics.dropped.drop("rollout", reason, "while queued")
+                self.drops.drop("rollout", reason, "while queued")
                 continue
             try:
                 batches.append(chunk_batch(chunk, self.cfg))
             except DecodeError as err:
-                self.metrics.dropped.drop("rollout", err.reason, err.detail)
+                self.drops.drop("rollout", err.reason, err.detail)
                 continue
             taken.append(chunk)
         return taken, assemble(batches)
@@ -445,7 +423,7 @@ class LearnerService:
         for c in chunks:
             m.received.labels(run, c.header.actor).inc()
             m.lag.labels(run).observe(self.iteration - 1 - c.header.policy_version)
-        stale = sum(v for (_, r), v in m.dropped.counts().items() if r == "stale")
+        stale = sum(v for (_, r), v in self.drops.counts().items() if r == "stale")
         progress = Progress(
             iteration=self.iteration,
             samples_per_s=samples / max(wall_s, 1e-9),
@@ -494,22 +472,12 @@ class LearnerService:
             self.ckpt_dir, self.iteration, state, self.cfg.trainer.keep_checkpoints
         )
 
-    def run_forever(self) -> None:
-        """Iterate until SIGTERM/SIGINT (or ``trainer.iterations``), then checkpoint."""
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda *_: self.stop.set())
-        try:
-            while not self.stop.is_set() and self.iteration < self.cfg.trainer.iterations:
-                self.step()
-        finally:
-            self.close()
+    def serve(self) -> None:
+        """Iterate until stopped (SIGTERM/SIGINT) or ``trainer.iterations`` are done."""
+        while not self.stopping.is_set() and self.iteration < self.cfg.trainer.iterations:
+            self.step()
 
-    def close(self) -> None:
-        self.stop.set()
+    def on_close(self) -> None:
         if self.iteration:
             self.save()
-        if self.session is not None:
-            self._token.undeclare()
-            self.session.close()
-            self.session = None
         log.info("learner stopped at iteration %d", self.iteration)

@@ -1,0 +1,160 @@
+"""The skeleton every service shares: its Zenoh session and liveliness token, its metrics
+registry and drop counter, guarded message handlers, signal handling and ``close``.
+
+A service subclasses ``Service`` and writes ``start`` (open the session, declare what it
+serves), ``serve`` (its main loop, until ``stopping`` is set) and, where it keeps state,
+``on_close`` (save it). ``run_forever`` wires them: SIGTERM or SIGINT ends ``serve``, and
+``close`` always runs, in this order: every declared subscriber and queryable is withdrawn
+(no handler runs after it), then ``on_close``, then the liveliness token is withdrawn and
+the session closed.
+
+A handler that raises never takes a service down: ``guard`` counts the message as dropped
+(reason ``handler_error``) and logs its traceback at most once per interval and channel.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+from prometheus_client import CollectorRegistry, Counter, Gauge
+
+from common.keys import Keys
+from common.metrics import DropCounter, serve_metrics
+from common.transport import open_client
+
+ERROR_LOG_INTERVAL_S = 60.0  # a channel's handler traceback is logged at most this often
+
+
+class Service:
+    """Base of the actor, learner and curriculum services. ``name`` is the metric prefix and
+    the liveliness kind (``cts/<run>/alive/<name>/<instance>``)."""
+
+    def __init__(self, name: str, run: str, router: str, drop_log_s: float = 60.0) -> None:
+        self.name, self.router = name, router
+        self.keys = Keys(run)
+        self.log = logging.getLogger(name)
+        self.registry = CollectorRegistry()
+        self.drops = DropCounter(self.registry, name, run, drop_log_s)
+        self.stopping = threading.Event()  # set: the main loop returns
+        self.session: zenoh.Session | None = None
+        self._token: Any = None
+        self._declared: list[Any] = []
+        self._error_logged: dict[str, float] = {}
+        self._error_lock = threading.Lock()
+        self._closed = False
+
+    # ------------------------------------------------------------------ metrics
+    def gauge(self, name: str, doc: str, *labels: str) -> Gauge:
+        """A gauge in this service's registry, labelled by run and ``labels``."""
+        return Gauge(name, doc, ["run", *labels], registry=self.registry)
+
+    def counter(self, name: str, doc: str, *labels: str) -> Counter:
+        """A counter in this service's registry, labelled by run and ``labels``."""
+        return Counter(name, doc, ["run", *labels], registry=self.registry)
+
+    def serve_metrics(self, port: int) -> int:
+        """Serve the registry on ``port`` (0: no endpoint)."""
+        return serve_metrics(self.registry, port)
+
+    # ------------------------------------------------------------------ transport
+    def open_session(self, instance: str) -> zenoh.Session:
+        """Open the client session (waiting for the router while not stopping) and declare
+        this instance's liveliness token."""
+        self.session = open_client(self.router, self.stopping.is_set)
+        self._token = self.session.liveliness().declare_token(self.keys.alive(self.name, instance))
+        return self.session
+
+    def declare(self, *entities: Any) -> None:
+        """Keep Zenoh subscribers, queryables and publishers to undeclare at ``close``."""
+        self._declared.extend(entities)
+
+    def guard(self, channel: str, fn: Callable[[Any], None]) -> Callable[[Any], None]:
+        """``fn`` as a Zenoh callback that counts and logs any exception instead of raising."""
+
+        def guarded(arg: Any) -> None:
+            try:
+                fn(arg)
+            except Exception as err:  # never let a message take the service down
+                self.handler_failed(channel, err)
+
+        return guarded
+
+    def handler_failed(self, channel: str, err: Exception) -> None:
+        """Count a failed handler as a dropped message and log its traceback (rate-limited)."""
+        self.drops.drop(channel, "handler_error", repr(err)[:200])
+        now = time.monotonic()
+        with self._error_lock:
+            due = now - self._error_logged.get(channel, -1e18) >= ERROR_LOG_INTERVAL_S
+            if due:
+                self._error_logged[channel] = now
+        if due:
+            self.log.error("error in the %s handler", channel, exc_info=err)
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        """Open the session and declare what the service serves."""
+        raise NotImplementedError
+
+    def serve(self) -> None:
+        """The main loop; returns once ``stopping`` is set (or its work is done)."""
+        self.stopping.wait()
+
+    def on_close(self) -> None:
+        """Save what must survive a restart; runs in ``close`` once no handler can run."""
+
+    def request_stop(self) -> None:
+        """Make ``serve`` return (thread-safe, and safe in a signal handler)."""
+        self.stopping.set()
+
+    def run_forever(self) -> None:
+        """Start (unless started), serve until SIGTERM or SIGINT, then close (and put the
+        signal handlers back)."""
+        previous = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                previous[sig] = signal.signal(sig, self._on_signal)
+        try:
+            if self.session is None:
+                self.start()
+            self.serve()
+        finally:
+            self.close()
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        self.log.info("received %s, shutting down", signal.Signals(signum).name)
+        self.request_stop()
+
+    def close(self) -> None:
+        """Undeclare the handlers, ``on_close``, then withdraw the token and close the session
+        (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self.stopping.set()
+        self._undeclare(self._declared)
+        self._declared = []
+        try:
+            self.on_close()
+        finally:
+            self._undeclare([self._token])
+            self._token = None
+            if self.session is not None:
+                self.session.close()
+                self.session = None
+
+    def _undeclare(self, entities: list[Any]) -> None:
+        for entity in entities:
+            if entity is None:
+                continue
+            try:
+                entity.undeclare()
+            except Exception:  # the session is already gone
+                self.log.debug("undeclare failed", exc_info=True)

@@ -1,0 +1,79 @@
+"""The service skeleton: guarded handlers, close order, run_forever."""
+
+from __future__ import annotations
+
+import logging
+
+import pytest
+
+from common.service import Service
+
+
+class Recorder:
+    def __init__(self, name: str, log: list[str]) -> None:
+        self.name, self.log = name, log
+
+    def undeclare(self) -> None:
+        self.log.append(f"undeclare {self.name}")
+
+
+class Probe(Service):
+    def __init__(self) -> None:
+        super().__init__("probe", "run", "tcp/127.0.0.1:1")
+        self.events: list[str] = []
+
+    def start(self) -> None:
+        self.declare(Recorder("sub", self.events), Recorder("queryable", self.events))
+        self._token = Recorder("token", self.events)
+        self.session = None  # no router: nothing to open
+
+    def serve(self) -> None:
+        self.events.append("serve")
+
+    def on_close(self) -> None:
+        self.events.append("on_close")
+
+
+def test_a_failing_handler_is_counted_and_its_traceback_logged_once(caplog) -> None:
+    svc = Probe()
+
+    def bad(_: object) -> None:
+        raise RuntimeError("boom")
+
+    handler = svc.guard("rollout", bad)
+    with caplog.at_level(logging.ERROR, logger="probe"):
+        handler(None)
+        handler(None)
+    assert svc.drops.counts() == {("rollout", "handler_error"): 2}
+    tracebacks = [r for r in caplog.records if r.exc_info]
+    assert len(tracebacks) == 1 and "boom" in caplog.text
+
+
+def test_close_withdraws_handlers_then_saves_then_the_token_once() -> None:
+    svc = Probe()
+    svc.run_forever()
+    assert svc.events == [
+        "serve", "undeclare sub", "undeclare queryable", "on_close", "undeclare token",
+    ]  # fmt: skip
+    svc.close()
+    assert svc.events.count("on_close") == 1 and svc.stopping.is_set()
+
+
+def test_run_forever_closes_when_start_fails() -> None:
+    class Broken(Probe):
+        def start(self) -> None:
+            super().start()
+            raise ConnectionError("no router")
+
+    svc = Broken()
+    with pytest.raises(ConnectionError):
+        svc.run_forever()
+    assert "on_close" in svc.events and "serve" not in svc.events
+
+
+def test_run_forever_puts_the_signal_handlers_back() -> None:
+    import signal
+
+    before = signal.getsignal(signal.SIGTERM)
+    Probe().run_forever()
+    assert signal.getsignal(signal.SIGTERM) is before
