@@ -1,6 +1,7 @@
-"""Message headers and small messages (pydantic), and the array specs of the large ones.
+"""Message headers and small messages (pydantic).
 
-Every message is packed by ``common.wire.encode`` under its kind (the constants below).
+Every message is packed by ``common.wire.encode`` under its kind (the constants below). A
+rollout chunk's arrays are the ``RolloutBatch`` fields (specs: ``common.rollout``).
 """
 
 from __future__ import annotations
@@ -9,9 +10,7 @@ from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from common.config import NUM_LEVELS, TRAIN_TASKS, RunConfig
-from common.obs_spec import HEIGHTMAP_DIM, NUM_ACTIONS, PRIVILEGED_DIM, PROPRIO_DIM
-from common.wire import ArraySpec
+from common.config import NUM_LEVELS, TRAIN_TASKS
 
 ROLLOUT, WEIGHTS, OUTCOMES, ASSIGN_REQUEST, ASSIGNMENTS = (
     "rollout", "weights", "outcomes", "assign_request", "assignments",
@@ -44,32 +43,6 @@ class RolloutHeader(_Msg):
     num_students: int = Field(ge=0)
     seconds: float = Field(ge=0, description="wall time the actor spent on the chunk")
     episodes: list[EpisodeSummary] = []
-
-
-def rollout_specs(cfg: RunConfig) -> dict[str, ArraySpec]:
-    """Arrays of a rollout chunk: the ``RolloutBatch`` fields, dims T, T1 = T + 1, N, S."""
-    h = cfg.env.observations.history_length
-    d = cfg.env.observations.depth
-    f, i, b = "float32", "int64", "bool"
-    return {
-        "proprio": ArraySpec(f, ("T1", "N", PROPRIO_DIM)),
-        "privileged": ArraySpec(f, ("T1", "N", PRIVILEGED_DIM)),
-        "heightmap": ArraySpec(f, ("T1", "N", HEIGHTMAP_DIM)),
-        "task": ArraySpec(i, ("T1", "N")),
-        "student": ArraySpec(b, ("T", "N")),
-        "actions": ArraySpec(f, ("T", "N", NUM_ACTIONS)),
-        "log_prob": ArraySpec(f, ("T", "N")),
-        "action_mean": ArraySpec(f, ("T", "N", NUM_ACTIONS)),
-        "action_std": ArraySpec(f, ("T", "N", NUM_ACTIONS)),
-        "rewards": ArraySpec(f, ("T", "N")),
-        "dones": ArraySpec(b, ("T", "N")),
-        "timeouts": ArraySpec(b, ("T", "N")),
-        "student_ids": ArraySpec(i, ("S",)),
-        "history": ArraySpec(f, ("T", "S", h, PROPRIO_DIM)),
-        "depth": ArraySpec(f, ("T", "S", d.height, d.width)),
-        "student_latent": ArraySpec(f, ("T", "S", cfg.policy.latent_dim)),
-        "hidden0": ArraySpec(f, ("S", cfg.policy.gru_hidden)),
-    }
 
 
 class ConfigReply(_Msg):

@@ -5,17 +5,27 @@ T + 1 rows: row T is the observation after the last step, for the bootstrap valu
 student part covers the S env columns ``student_ids`` of student-group slots; their
 depth and proprio history, the student latent z_s the actor used at act time, and the GRU
 state at the rollout's start (for the distillation unroll).
+
+``RolloutBatch``'s fields are the one table of the rollout: each names its dtype, its
+leading axes (T, T1 = T + 1, N, S) and its trailing shape, and the batch's validation, the
+wire specs of a rollout chunk (``rollout_specs``) and the learner's assembly of chunks
+(``concat_envs``) are all read from it.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
+from typing import Any
 
+import numpy as np
 import torch
 
 from common.config import RunConfig
 from common.models.cts_policy import NUM_TASKS
 from common.obs_spec import NUM_ACTIONS, obs_shapes
+from common.wire import ArraySpec
+
+_TORCH = {"float32": torch.float32, "int64": torch.int64, "bool": torch.bool}
 
 
 class BatchError(ValueError):
@@ -28,25 +38,43 @@ class BatchError(ValueError):
         self.reason = reason
 
 
+def _col(dtype: str, axes: str, trailing: str | None = None) -> dict[str, Any]:
+    """A rollout field's metadata: dtype, leading axes (space-separated) and the name of its
+    trailing shape in ``trailing_shapes`` (None: no trailing dims)."""
+    return {"dtype": dtype, "axes": tuple(axes.split()), "trailing": trailing}
+
+
+def trailing_shapes(cfg: RunConfig) -> dict[str, tuple[int, ...]]:
+    """Per-sample shapes of the rollout's fields under ``cfg``."""
+    return {
+        **obs_shapes(cfg.env),
+        "action": (NUM_ACTIONS,),
+        "latent": (cfg.policy.latent_dim,),
+        "gru": (cfg.policy.gru_hidden,),
+    }
+
+
 @dataclass
 class RolloutBatch:
-    proprio: torch.Tensor  # [T + 1, N, 45]
-    privileged: torch.Tensor  # [T + 1, N, 56]
-    heightmap: torch.Tensor  # [T + 1, N, 187]
-    task: torch.Tensor  # [T + 1, N] int64, training task ids
-    student: torch.Tensor  # [T, N] bool, student-group sample
-    actions: torch.Tensor  # [T, N, 12]
-    log_prob: torch.Tensor  # [T, N], of the behaviour policy
-    action_mean: torch.Tensor  # [T, N, 12], of the behaviour policy
-    action_std: torch.Tensor  # [T, N, 12], of the behaviour policy
-    rewards: torch.Tensor  # [T, N]
-    dones: torch.Tensor  # [T, N] bool, episode ended at this step (any reason)
-    timeouts: torch.Tensor  # [T, N] bool, ended by the time limit (bootstrapped)
-    student_ids: torch.Tensor  # [S] int64, env columns of the student slots
-    history: torch.Tensor  # [T, S, H, 45]
-    depth: torch.Tensor  # [T, S, 48, 64]
-    student_latent: torch.Tensor  # [T, S, latent], z_s at act time
-    hidden0: torch.Tensor  # [S, G], GRU state at the rollout's start
+    # fmt: off
+    proprio: torch.Tensor = field(metadata=_col("float32", "T1 N", "proprio"))
+    privileged: torch.Tensor = field(metadata=_col("float32", "T1 N", "privileged"))
+    heightmap: torch.Tensor = field(metadata=_col("float32", "T1 N", "heightmap"))
+    task: torch.Tensor = field(metadata=_col("int64", "T1 N"))  # training task ids
+    student: torch.Tensor = field(metadata=_col("bool", "T N"))  # a student-group sample
+    actions: torch.Tensor = field(metadata=_col("float32", "T N", "action"))
+    log_prob: torch.Tensor = field(metadata=_col("float32", "T N"))  # behaviour policy's
+    action_mean: torch.Tensor = field(metadata=_col("float32", "T N", "action"))  # ditto
+    action_std: torch.Tensor = field(metadata=_col("float32", "T N", "action"))  # ditto
+    rewards: torch.Tensor = field(metadata=_col("float32", "T N"))
+    dones: torch.Tensor = field(metadata=_col("bool", "T N"))  # ended here (any reason)
+    timeouts: torch.Tensor = field(metadata=_col("bool", "T N"))  # by the time limit
+    student_ids: torch.Tensor = field(metadata=_col("int64", "S"))  # their env columns
+    history: torch.Tensor = field(metadata=_col("float32", "T S", "proprio_history"))
+    depth: torch.Tensor = field(metadata=_col("float32", "T S", "depth"))
+    student_latent: torch.Tensor = field(metadata=_col("float32", "T S", "latent"))  # z_s
+    hidden0: torch.Tensor = field(metadata=_col("float32", "S", "gru"))  # GRU state at t=0
+    # fmt: on
 
     @property
     def num_steps(self) -> int:
@@ -64,42 +92,17 @@ class RolloutBatch:
         (non-finite floats, task ids outside the training tasks, bad student columns)."""
         t, n = self.actions.shape[:2]
         s = self.student_ids.shape[0]
-        shapes = obs_shapes(cfg.env)
-        want = {
-            "proprio": (t + 1, n, *shapes["proprio"]),
-            "privileged": (t + 1, n, *shapes["privileged"]),
-            "heightmap": (t + 1, n, *shapes["heightmap"]),
-            "task": (t + 1, n),
-            "student": (t, n),
-            "actions": (t, n, NUM_ACTIONS),
-            "log_prob": (t, n),
-            "action_mean": (t, n, NUM_ACTIONS),
-            "action_std": (t, n, NUM_ACTIONS),
-            "rewards": (t, n),
-            "dones": (t, n),
-            "timeouts": (t, n),
-            "student_ids": (s,),
-            "history": (t, s, *shapes["proprio_history"]),
-            "depth": (t, s, *shapes["depth"]),
-            "student_latent": (t, s, cfg.policy.latent_dim),
-            "hidden0": (s, cfg.policy.gru_hidden),
-        }
-        ints = {"task": torch.int64, "student_ids": torch.int64}
-        bools = ("student", "dones", "timeouts")
-        for name, shape in want.items():
+        dims = {"T": t, "T1": t + 1, "N": n, "S": s}
+        for name, spec in rollout_specs(cfg).items():
             x = getattr(self, name)
+            shape = tuple(dims[d] if isinstance(d, str) else d for d in spec.shape)
             if tuple(x.shape) != shape:
                 raise BatchError(f"{name}: shape {tuple(x.shape)}, expected {shape}", "shape")
-            if name in ints and x.dtype != ints[name]:
-                raise BatchError(f"{name}: dtype {x.dtype}, expected {ints[name]}", "dtype")
-            if name in bools and x.dtype != torch.bool:
-                raise BatchError(f"{name}: dtype {x.dtype}, expected torch.bool", "dtype")
-            if name not in ints and name not in bools:
-                if x.dtype != torch.float32:
-                    raise BatchError(f"{name}: dtype {x.dtype}, expected torch.float32", "dtype")
-                if not torch.isfinite(x).all():
-                    bad = int((~torch.isfinite(x)).sum())
-                    raise BatchError(f"{name}: {bad} non-finite values", "non_finite")
+            if x.dtype != _TORCH[spec.dtype]:
+                raise BatchError(f"{name}: dtype {x.dtype}, expected {_TORCH[spec.dtype]}", "dtype")
+            if x.dtype.is_floating_point and not torch.isfinite(x).all():
+                bad = int((~torch.isfinite(x)).sum())
+                raise BatchError(f"{name}: {bad} non-finite values", "non_finite")
         if ((self.task < 0) | (self.task >= NUM_TASKS)).any():
             bad = self.task[(self.task < 0) | (self.task >= NUM_TASKS)].unique().tolist()
             raise BatchError(
@@ -119,3 +122,28 @@ class RolloutBatch:
             raise BatchError("timeouts: a timed-out step must also be done")
         if (self.action_std <= 0).any():
             raise BatchError("action_std: must be positive")
+
+
+def rollout_specs(cfg: RunConfig) -> dict[str, ArraySpec]:
+    """The wire specs of a rollout chunk's arrays (dims T, T1, N, S), from the table."""
+    shapes = trailing_shapes(cfg)
+    out = {}
+    for f in fields(RolloutBatch):
+        m = f.metadata
+        out[f.name] = ArraySpec(m["dtype"], (*m["axes"], *shapes.get(m["trailing"], ())))
+    return out
+
+
+def concat_envs(parts: list[RolloutBatch]) -> RolloutBatch:
+    """Batches side by side along their env axes (N, or S for the student part), the
+    student columns offset by the envs before them."""
+    offsets = np.cumsum([0] + [b.num_envs for b in parts[:-1]])
+    out = {}
+    for f in fields(RolloutBatch):
+        axes = f.metadata["axes"]
+        axis = axes.index("N") if "N" in axes else axes.index("S")
+        tensors = [getattr(b, f.name) for b in parts]
+        if f.name == "student_ids":
+            tensors = [x + int(o) for x, o in zip(tensors, offsets, strict=True)]
+        out[f.name] = torch.cat(tensors, dim=axis)
+    return RolloutBatch(**out)

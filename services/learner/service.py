@@ -48,9 +48,8 @@ from common.messages import (
     Progress,
     RolloutHeader,
     WeightsHeader,
-    rollout_specs,
 )
-from common.rollout import BatchError, RolloutBatch
+from common.rollout import BatchError, RolloutBatch, concat_envs, rollout_specs
 from common.service import Service
 from common.wire import DecodeError, check_arrays, decode, encode
 from services.learner.checkpoint import (
@@ -122,35 +121,6 @@ def chunk_batch(chunk: Chunk, cfg: RunConfig) -> RolloutBatch:
     except BatchError as err:
         raise DecodeError(err.reason, str(err)) from None
     return batch
-
-
-def assemble(parts: list[RolloutBatch]) -> RolloutBatch:
-    """Chunks' batches side by side along the env axis (student columns offset
-    accordingly)."""
-    env_axis = (
-        "proprio",
-        "privileged",
-        "heightmap",
-        "task",
-        "student",
-        "actions",
-        "log_prob",
-        "action_mean",
-        "action_std",
-        "rewards",
-        "dones",
-        "timeouts",
-        "history",
-        "depth",
-        "student_latent",
-    )
-    out = {k: torch.cat([getattr(b, k) for b in parts], dim=1) for k in env_axis}
-    offsets = np.cumsum([0] + [b.num_envs for b in parts[:-1]])
-    out["student_ids"] = torch.cat(
-        [b.student_ids + int(o) for b, o in zip(parts, offsets, strict=True)]
-    )
-    out["hidden0"] = torch.cat([b.hidden0 for b in parts], dim=0)
-    return RolloutBatch(**out)
 
 
 class LearnerMetrics:
@@ -356,7 +326,7 @@ class LearnerService(Service):
                 self.drops.drop("rollout", err.reason, err.detail)
                 continue
             taken.append(chunk)
-        return taken, assemble(batches)
+        return taken, concat_envs(batches)
 
     def step(self) -> UpdateStats | None:
         """One iteration: wait for a batch, update, publish, checkpoint."""
