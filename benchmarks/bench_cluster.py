@@ -70,7 +70,7 @@ def run_in_process(cfg, iterations: int) -> tuple[float, float]:
         t0 = time.perf_counter()
         history = tr.train(iterations)
         wall = time.perf_counter() - t0
-    collect = sum(info.seconds for info, _ in history)
+    collect = sum(it.info.seconds for it in history)
     rate = iterations * cfg.env.num_envs * cfg.trainer.steps_per_env / wall
     return rate, (wall - collect) / iterations
 

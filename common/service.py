@@ -36,7 +36,7 @@ class Service:
     the liveliness kind (``cts/<run>/alive/<name>/<instance>``)."""
 
     def __init__(self, name: str, run: str, router: str, drop_log_s: float = 60.0) -> None:
-        self.name, self.router = name, router
+        self.name, self.run, self.router = name, run, router
         self.keys = Keys(run)
         self.log = logging.getLogger(name)
         self.registry = CollectorRegistry()

@@ -83,7 +83,9 @@ class EpisodeOutcome:
     distance: float  # m, xy distance from the spawn point
     commanded_distance: float  # m, the commands' displacement over the whole episode length
     length: int  # policy steps
-    returns: dict[str, float] = field(default_factory=dict)  # weighted return per reward term
+    total_return: float = 0.0  # summed reward the env gave (clipped as the learner saw it)
+    returns: dict[str, float] = field(default_factory=dict)  # weighted return per reward
+    # term, each unclipped (with ``only_positive_rewards`` they need not sum to the total)
 
 
 def classify_episode(
@@ -237,6 +239,7 @@ class Go1VecEnv:
         self._spawn_z = np.zeros(n, np.float32)
         self.commanded_disp = np.zeros((n, 2), np.float32)  # world xy, m
         self.episode_returns = np.zeros((n, len(self.rewards.term_names)), np.float64)
+        self.episode_reward = np.zeros(n, np.float64)
         self.foot_force = np.zeros((n, 4, 3), np.float32)
         self.body_force = np.zeros((n, 13), np.float32)
         self.history = np.zeros((n, H, PROPRIO_DIM), np.float32)
@@ -363,6 +366,7 @@ class Go1VecEnv:
         self.episode_step[ids] = 0
         self.commanded_disp[ids] = 0.0
         self.episode_returns[ids] = 0.0
+        self.episode_reward[ids] = 0.0
         self._blown[ids] = False
         self._end[ids] = False
         self._leg_contact[ids] = False
@@ -432,6 +436,7 @@ class Go1VecEnv:
         )  # fmt: skip
         reward, terms = self.rewards.compute(state, self.task)
         reward = np.where(self._blown, 0.0, reward).astype(np.float32)
+        self.episode_reward += reward
         for j, name in enumerate(self.rewards.term_names):
             self.episode_returns[:, j] += terms[name]
         # what the commands asked for: the commanded body velocity turned by the actual heading
@@ -557,7 +562,7 @@ class Go1VecEnv:
                 blew_up=bool(self._blown[i]), ended_by=END_CAUSES[self._cause[i]],
                 leg_contact=bool(self._leg_contact[i]), distance=float(dist[j]),
                 commanded_distance=float(commanded[j]),
-                length=int(self.episode_step[i]),
+                length=int(self.episode_step[i]), total_return=float(self.episode_reward[i]),
                 returns={name: float(self.episode_returns[i, k]) for k, name in enumerate(names)},
             ))  # fmt: skip
         return out

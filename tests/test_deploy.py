@@ -67,8 +67,11 @@ def test_prometheus_scrapes_the_ports_the_services_serve() -> None:
 def test_dashboard_queries_metrics_the_services_export() -> None:
     board = COMPOSE.parent / "grafana" / "dashboards" / "cts-moe.json"
     panels = json.loads(board.read_text())["panels"]
+    from services.learner.report import METRICS
+
     source = "\n".join(p.read_text() for p in (ROOT / "services").rglob("*.py"))
     source += (ROOT / "common" / "metrics.py").read_text()
+    source += "".join(f'"learner_{m}"' for m in METRICS)  # the report's gauges
     for panel in panels:
         expr = panel["targets"][0]["expr"]
         for name in re.findall(r"\b((?:curriculum|learner|actor)_[a-z_]+)", expr):

@@ -506,3 +506,22 @@ def test_each_end_names_its_cause() -> None:
     assert outs[0].ended_by == "tilt" and outs[0].leg_contact
     assert outs[1].ended_by == "trunk_contact"
     assert 2 not in outs
+
+
+def test_an_episodes_total_return_is_the_reward_the_env_gave_not_the_unclipped_terms() -> None:
+    # short episodes under random actions: the clip at 0 of only_positive_rewards bites
+    env = make_env(4, seed=1, sim={"episode_length_s": 1.0})
+    assign_all(env, ASCEND, level=3)
+    env.reset()
+    rng = np.random.default_rng(0)
+    running, ended = np.zeros(4), []
+    for _ in range(120):
+        res = env.step(rng.normal(0.0, 1.0, (4, 12)).astype(np.float32))
+        running += res.reward
+        for o in res.outcomes:
+            ended.append((o.total_return, running[o.slot], sum(o.returns.values())))
+            running[o.slot] = 0.0
+    assert len(ended) >= 4
+    for total, given, _ in ended:
+        assert total == pytest.approx(given, rel=1e-5, abs=1e-5)
+    assert any(abs(total - terms) > 1e-3 for total, _, terms in ended)  # the clip bit

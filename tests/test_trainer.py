@@ -19,6 +19,7 @@ from services.learner.checkpoint import (
 )
 from services.learner.inprocess import Trainer
 from services.learner.inprocess import main as train_main
+from services.learner.report import reward_per_task
 
 
 def tiny_run(**over: dict) -> RunConfig:
@@ -34,15 +35,15 @@ def tiny_run(**over: dict) -> RunConfig:
 def test_collect_builds_a_valid_batch_with_the_student_columns(tmp_path: Path) -> None:
     cfg = tiny_run(env={"num_envs": 8})
     tr = Trainer(cfg, tmp_path, resume=False)
-    batch, info = tr.collect()
+    batch, _ = tr.collect()
     batch.validate(cfg)
     assert batch.proprio.shape == (13, 8, 45) and batch.actions.shape == (12, 8, 12)
     students = np.flatnonzero(tr.collector.obs.group == STUDENT)
     assert batch.student_ids.tolist() == students.tolist() == [6]  # the curriculum's layout
     assert batch.student[:, 6].all() and batch.student.sum() == batch.student[:, 6].sum()
     assert batch.depth.abs().sum() > 0  # the student's camera sees the floor
-    assert set(info.reward_per_task) == {"flat", "ascend", "descend", "gap", "climb_up",
-                                         "climb_down"}  # fmt: skip
+    assert set(reward_per_task(batch)) == {"flat", "ascend", "descend", "gap", "climb_up",
+                                           "climb_down"}  # fmt: skip
 
 
 def flat_rewards(seed: int, run_dir: Path, learn: bool, iterations: int = 30) -> np.ndarray:
@@ -64,8 +65,8 @@ def flat_rewards(seed: int, run_dir: Path, learn: bool, iterations: int = 30) ->
     ).model_copy(update={"seed": seed})
     tr = Trainer(cfg, run_dir, resume=False)
     if learn:
-        return np.array([info.reward_per_task["flat"] for info, _ in tr.train(iterations)])
-    return np.array([tr.collect()[1].reward_per_task["flat"] for _ in range(iterations)])
+        return np.array([it.reward_per_task["flat"] for it in tr.train(iterations)])
+    return np.array([reward_per_task(tr.collect()[0])["flat"] for _ in range(iterations)])
 
 
 def test_training_on_flat_beats_the_same_policy_left_untrained(tmp_path: Path) -> None:

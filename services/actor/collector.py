@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from common.config import STUDENT, TRAIN_TASKS
+from common.messages import EpisodeSummary
 from common.models.cts_policy import CTSPolicy
 from common.rollout import RolloutBatch
 from sim.env import EpisodeOutcome, Go1VecEnv
@@ -28,7 +29,6 @@ class RolloutInfo:
     """What the envs did during one rollout."""
 
     seconds: float = 0.0
-    reward_per_task: dict[str, float] = field(default_factory=dict)  # mean per step
     outcomes: list[EpisodeOutcome] = field(default_factory=list)
 
     @property
@@ -36,12 +36,16 @@ class RolloutInfo:
         return [o.length for o in self.outcomes]
 
     @property
-    def episode_returns(self) -> list[float]:
-        return [sum(o.returns.values()) for o in self.outcomes]
-
-    @property
     def successes(self) -> int:
         return sum(o.success for o in self.outcomes)
+
+    def summaries(self) -> list[EpisodeSummary]:
+        """The finished training-task episodes as the learner reports them."""
+        return [
+            EpisodeSummary(task=o.task, length=o.length, ret=o.total_return)
+            for o in self.outcomes
+            if o.task < len(TRAIN_TASKS)
+        ]
 
 
 class RolloutCollector:
@@ -82,7 +86,6 @@ class RolloutCollector:
         students: list[tuple[np.ndarray, torch.Tensor, torch.Tensor, torch.Tensor]] = []
         hidden0 = self.hidden.clone()
         info = RolloutInfo()
-        reward_sum, reward_n = np.zeros(len(TRAIN_TASKS)), np.zeros(len(TRAIN_TASKS))
         for _ in range(self.steps):
             if between_steps is not None:
                 between_steps()
@@ -112,8 +115,6 @@ class RolloutCollector:
             }
             for k, v in step.items():
                 rows.setdefault(k, []).append(v)
-            np.add.at(reward_sum, obs.task_id, res.reward)
-            np.add.at(reward_n, obs.task_id, 1)
             info.outcomes.extend(res.outcomes)
             self.obs = res.obs
         for k, v in self._obs(self.obs).items():
@@ -122,11 +123,6 @@ class RolloutCollector:
             **{k: torch.stack(v) for k, v in rows.items()},
             **self._student_part(students, hidden0, n),
         )
-        info.reward_per_task = {
-            TRAIN_TASKS[k]: float(reward_sum[k] / reward_n[k])
-            for k in range(len(TRAIN_TASKS))
-            if reward_n[k]
-        }
         info.seconds = time.perf_counter() - t0
         return batch, info
 

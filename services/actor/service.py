@@ -42,7 +42,6 @@ from common.messages import (
     Assignments,
     AssignRequest,
     ConfigReply,
-    EpisodeSummary,
     Outcome,
     Outcomes,
     RolloutHeader,
@@ -366,11 +365,7 @@ class ActorService(Service):
         self._chunk_version = self.version
         batch, info = self.collector.collect(self._between_steps)
         t0 = time.perf_counter()
-        episodes = [
-            EpisodeSummary(task=o.task, length=o.length, ret=sum(o.returns.values()))
-            for o in info.outcomes
-            if o.task < len(TRAIN_TASKS)
-        ]
+        episodes = info.summaries()
         header = RolloutHeader(
             actor=self.actor,
             chunk=self.chunk,

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -44,10 +45,25 @@ from services.learner.checkpoint import (
     save_checkpoint,
 )
 from services.learner.cts_ppo import CTSPPO, UpdateStats
+from services.learner.report import (
+    iteration_scalars,
+    level_scalars,
+    reward_per_task,
+    write_tensorboard,
+)
 from sim.curriculum_step import advance_levels
 from sim.env import EpisodeOutcome, Go1VecEnv
 
 TRAINER = "trainer"  # the in-process curriculum's one lease holder
+
+
+@dataclass
+class Iteration:
+    """What one iteration did."""
+
+    info: RolloutInfo
+    stats: UpdateStats
+    reward_per_task: dict[str, float]  # mean reward per env-step of each task in its batch
 
 
 class Trainer:
@@ -107,8 +123,8 @@ class Trainer:
         return self.collector.collect()
 
     # ------------------------------------------------------------------ loop
-    def train(self, iterations: int) -> list[tuple[RolloutInfo, UpdateStats]]:
-        """Run ``iterations`` more iterations; returns each one's rollout and update stats."""
+    def train(self, iterations: int) -> list[Iteration]:
+        """Run ``iterations`` more iterations; returns what each one did."""
         history = []
         end = self.iteration + iterations
         while self.iteration < end:
@@ -117,32 +133,36 @@ class Trainer:
             stats = self.alg.update(batch)
             update_s = time.perf_counter() - t0
             self.iteration += 1
-            self.log(info, stats, update_s, batch.num_steps * batch.num_envs)
+            done = Iteration(info, stats, reward_per_task(batch))
+            self.log(done, update_s, batch.num_steps * batch.num_envs)
             if self.iteration % self.cfg.trainer.save_interval == 0 or self.iteration == end:
                 self.save()
-            history.append((info, stats))
+            history.append(done)
         self.writer.flush()
         return history
 
-    def log(self, info: RolloutInfo, s: UpdateStats, update_s: float, samples: int) -> None:
-        """One progress block on stdout and the same figures as TensorBoard scalars."""
-        it, w = self.iteration, self.writer
+    def log(self, done: Iteration, update_s: float, samples: int) -> None:
+        """One progress block on stdout and the iteration's report as TensorBoard scalars
+        (the same figures the learner service exports to Prometheus)."""
+        it, info, s, rewards = self.iteration, done.info, done.stats, done.reward_per_task
         rate = samples / (info.seconds + update_s)
-        ep_len = float(np.mean(info.episode_lengths)) if info.episode_lengths else 0.0
+        levels = self.mean_levels()
+        std = float(self.policy.distribution.std_param.detach().mean())
+        scalars = iteration_scalars(s, rewards, info.summaries(), std, update_s, rate)
+        write_tensorboard(self.writer, scalars + level_scalars(levels), it)
         episodes = f"episodes {len(info.episode_lengths)}"
         if info.episode_lengths:
-            episodes += f", mean length {ep_len:.0f}, successes {info.successes}"
-        rewards = "  ".join(f"{k} {v:+.3f}" for k, v in info.reward_per_task.items())
-        levels = self.mean_levels()
+            mean_length = float(np.mean(info.episode_lengths))
+            episodes += f", mean length {mean_length:.0f}, successes {info.successes}"
         usage = "  ".join(
             f"{task} " + "/".join(f"{100 * u:.0f}" for u in s.expert_usage_per_task[k])
             for k, task in enumerate(TRAIN_TASKS)
-            if task in info.reward_per_task
+            if task in rewards
         )
         print(
             f"it {it:5d} | {rate:7.0f} env-steps/s (collect {info.seconds:.2f} s, update "
             f"{update_s:.2f} s) | {episodes}\n"
-            f"   reward/step  {rewards}\n"
+            f"   reward/step  " + "  ".join(f"{k} {v:+.3f}" for k, v in rewards.items()) + "\n"
             f"   value {s.value_loss:.4f}  surrogate t {s.surrogate_teacher:+.4f} "
             f"s {s.surrogate_student:+.4f}  entropy {s.entropy:.3f}  distill "
             f"{s.distill_loss:.4f}  kl {s.kl:.4f}  lr {s.learning_rate:.2e}  router entropy "
@@ -151,29 +171,6 @@ class Trainer:
             f"   level  " + "  ".join(f"{k} {v:.1f}" for k, v in levels.items()),
             flush=True,
         )
-        for k, v in levels.items():
-            w.add_scalar(f"Curriculum/level/{k}", v, it)
-        for k, v in info.reward_per_task.items():
-            w.add_scalar(f"Train/mean_reward/{k}", v, it)
-        if info.episode_lengths:
-            w.add_scalar("Train/mean_episode_length", ep_len, it)
-            w.add_scalar("Train/mean_episode_return", float(np.mean(info.episode_returns)), it)
-        for name in (
-            "value_loss", "surrogate_teacher", "surrogate_student", "entropy", "distill_loss",
-            "router_entropy", "balance_loss", "logit_loss",
-        ):  # fmt: skip
-            w.add_scalar(f"Loss/{name}", getattr(s, name), it)
-        w.add_scalar("Policy/kl", s.kl, it)
-        w.add_scalar("Policy/learning_rate", s.learning_rate, it)
-        w.add_scalar(
-            "Policy/mean_std", float(self.policy.distribution.std_param.detach().mean()), it
-        )
-        w.add_scalar("Perf/env_steps_per_s", rate, it)
-        w.add_scalar("Perf/skipped_steps", s.skipped_steps, it)
-        for k, task in enumerate(TRAIN_TASKS):
-            w.add_scalar(f"Value/loss/{task}", s.value_loss_per_task[k], it)
-            for e, u in enumerate(s.expert_usage_per_task[k]):
-                w.add_scalar(f"Router/usage/{task}/expert_{e}", u, it)
 
     # ------------------------------------------------------------------ checkpoints
     def save(self) -> Path:

@@ -59,6 +59,12 @@ from services.learner.checkpoint import (
     save_checkpoint,
 )
 from services.learner.cts_ppo import CTSPPO, UpdateStats
+from services.learner.report import (
+    PrometheusReport,
+    iteration_scalars,
+    level_scalars,
+    reward_per_task,
+)
 
 log = logging.getLogger("learner")
 REPUBLISH_S = 5.0  # while waiting for a batch, the current weights go out again this often
@@ -124,18 +130,10 @@ def chunk_batch(chunk: Chunk, cfg: RunConfig) -> RolloutBatch:
 
 
 class LearnerMetrics:
+    """The service's own metrics; the per-iteration figures are ``report.METRICS``."""
+
     def __init__(self, svc: Service, max_lag: int) -> None:
-        g, c = svc.gauge, svc.counter
-        self.iteration = g("learner_iteration", "Learner iteration")
-        self.update_s = g("learner_update_seconds", "Last update's time")
-        self.samples = g("learner_samples_per_second", "Env-steps learned per second")
-        self.loss = g("learner_loss", "Losses of the last update", "loss")
-        self.kl = g("learner_kl", "Mean KL of the last update")
-        self.lr = g("learner_learning_rate", "Learning rate")
-        self.router_entropy = g("learner_router_entropy", "Router entropy (nats)")
-        self.usage = g("learner_expert_usage", "Mean router weight", "terrain", "expert")
-        self.reward = g("learner_mean_reward", "Mean reward per env-step", "terrain")
-        self.ep_len = g("learner_episode_length_steps", "Mean episode length", "terrain")
+        self.iteration = svc.gauge("learner_iteration", "Learner iteration")
         self.lag = Histogram(
             "learner_policy_lag_versions",
             "Policy lag of used chunks",
@@ -143,9 +141,9 @@ class LearnerMetrics:
             buckets=list(range(max_lag + 2)),
             registry=svc.registry,
         )
-        self.received = c("learner_rollouts_received", "Rollout chunks accepted", "actor")
-        self.env_steps = c("learner_env_steps", "Env-steps used in updates")
-        self.level = g("learner_curriculum_level_mean", "Mean curriculum level", "terrain")
+        self.received = svc.counter("learner_rollouts_received", "Rollout chunks accepted", "actor")
+        self.env_steps = svc.counter("learner_env_steps", "Env-steps used in updates")
+        self.report = PrometheusReport(svc)
 
 
 class LearnerService(Service):
@@ -272,9 +270,7 @@ class LearnerService(Service):
         except DecodeError as err:
             self.drops.drop("curriculum_summary", err.reason, err.detail)
             return
-        for terrain, level in summary.mean_level.items():
-            if terrain in TRAIN_TASKS:  # labels only for known terrains
-                self.metrics.level.labels(self.cfg.name, terrain).set(level)
+        self.metrics.report.write(level_scalars(summary.mean_level))  # known terrains only
         with self._max_level_lock:
             for terrain, counts in summary.level_counts.items():
                 held = [lv for lv, c in enumerate(counts[:NUM_LEVELS]) if c > 0]
@@ -360,43 +356,19 @@ class LearnerService(Service):
         m, run = self.metrics, self.cfg.name
         samples = batch.num_steps * batch.num_envs
         m.iteration.labels(run).set(self.iteration)
-        m.update_s.labels(run).set(update_s)
-        m.samples.labels(run).set(samples / max(wall_s, 1e-9))
         m.env_steps.labels(run).inc(samples)
-        for name in (
-            "surrogate_teacher",
-            "surrogate_student",
-            "value_loss",
-            "entropy",
-            "distill_loss",
-            "balance_loss",
-            "logit_loss",
-        ):
-            m.loss.labels(run, name).set(getattr(s, name))
-        m.kl.labels(run).set(s.kl)
-        m.lr.labels(run).set(s.learning_rate)
-        m.router_entropy.labels(run).set(s.router_entropy)
-        task = batch.task[:-1]
-        rewards = {}
-        for k, name in enumerate(TRAIN_TASKS):
-            sel = task == k
-            if sel.any():
-                rewards[name] = float(batch.rewards[sel].mean())
-                m.reward.labels(run, name).set(rewards[name])
-                for e, u in enumerate(s.expert_usage_per_task[k]):
-                    m.usage.labels(run, name, str(e)).set(u)
+        rewards = reward_per_task(batch)
         episodes = [e for c in chunks for e in c.header.episodes]
-        for k, name in enumerate(TRAIN_TASKS):
-            lengths = [e.length for e in episodes if e.task == k]
-            if lengths:
-                m.ep_len.labels(run, name).set(float(np.mean(lengths)))
+        std = float(self.alg.policy.distribution.std_param.detach().mean())
+        rate = samples / max(wall_s, 1e-9)
+        m.report.write(iteration_scalars(s, rewards, episodes, std, update_s, rate))
         for c in chunks:
             m.received.labels(run, c.header.actor).inc()
             m.lag.labels(run).observe(self.iteration - 1 - c.header.policy_version)
         stale = sum(v for (_, r), v in self.drops.counts().items() if r == "stale")
         progress = Progress(
             iteration=self.iteration,
-            samples_per_s=samples / max(wall_s, 1e-9),
+            samples_per_s=rate,
             update_s=update_s,
             mean_reward=float(batch.rewards.mean()),
             reward_per_task=rewards,
