@@ -34,7 +34,6 @@ sys.path.insert(0, str(ROOT))
 
 from common.config import STUDENT, TEACHER, TRAIN_TASKS, load_config  # noqa: E402
 from evaluation.episodes import load_policy  # noqa: E402
-from services.actor.collector import RolloutCollector  # noqa: E402
 from sim.env import Go1VecEnv  # noqa: E402
 
 
@@ -65,32 +64,32 @@ def kind_of(cmd: np.ndarray) -> str:
     return max(parts, key=parts.get)
 
 
+@torch.no_grad()
 def run_policy(cfg, checkpoint: Path, envs: int, student: bool, seed: int) -> list[dict]:
-    """The first episode of each of ``envs`` flat level-0 envs, one row each."""
+    """The first episode of each of ``envs`` flat level-0 envs, one row each, with actions
+    sampled around the policy's mean as training samples them."""
     policy, _ = load_policy(checkpoint, cfg)
     env = Go1VecEnv(cfg.env, seed=seed, num_envs=envs)
     env.assign(np.arange(envs), TRAIN_TASKS.index("flat"), 0, STUDENT if student else TEACHER)
     steps = env.max_episode_steps
-    collector = RolloutCollector(env, policy, steps, "cpu")  # its reset applies the assignment
     cmds = np.zeros((steps, envs, 3), np.float32)  # the command in force at each step
     err = np.zeros((steps, envs, 3), np.float32)  # the base velocity's error against it
+    students = np.arange(envs) if student else np.arange(0)
+    hidden = policy.initial_hidden(students.size)
     first: dict[int, object] = {}
-    t = [0]
-    env_step = env.step
-
-    def step(actions: np.ndarray):
-        cmds[t[0]] = env.commands
-        res = env_step(actions)
-        err[t[0], :, :2] = res.base_lin_vel[:, :2] - cmds[t[0], :, :2]
-        err[t[0], :, 2] = res.base_ang_vel[:, 2] - cmds[t[0], :, 2]
+    obs = env.reset()
+    for t in range(steps):
+        cmds[t] = env.commands
+        a = policy.act(obs, students, hidden)
+        policy.distribution.update(a.mean)
+        res = env.step(policy.distribution.sample().numpy())
+        err[t, :, :2] = res.base_lin_vel[:, :2] - cmds[t, :, :2]
+        err[t, :, 2] = res.base_ang_vel[:, 2] - cmds[t, :, 2]
         for o in res.outcomes:
             first.setdefault(o.slot, o)
-        t[0] += 1
-        return res
-
-    env.step = step
-    with torch.no_grad():
-        collector.collect()
+        hidden = a.hidden
+        hidden[torch.as_tensor((res.terminated | res.timed_out)[students])] = 0.0
+        obs = res.obs
     rows = []
     for i, o in sorted(first.items()):
         n = o.length

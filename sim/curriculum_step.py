@@ -46,3 +46,17 @@ def advance_levels(
                 )
             )  # fmt: skip
     return records
+
+
+def hand_over(
+    env: Go1VecEnv, records: list[Outcome], slot: np.ndarray, pending_slot: np.ndarray
+) -> None:
+    """Where a finished episode's slot moves to another env of this actor (a new lease deals
+    the actor's slots out anew) and that env has yet to start it, it starts at the level
+    just drawn. ``slot`` / ``pending_slot`` [N] int: the global slot each env runs now and
+    will run from its next episode."""
+    waiting = {int(s): e for e, s in enumerate(pending_slot) if s >= 0 and slot[e] != s}
+    for r in records:
+        e = waiting.get(r.slot)
+        if e is not None:
+            env.assign(np.array([e]), r.task, r.next_level, r.group)

@@ -55,7 +55,7 @@ from common.wire import DecodeError, decode, encode
 from services.actor.assignments import fixed_assignments
 from services.actor.collector import RolloutCollector
 from services.actor.pacing import ChunkWindow
-from sim.curriculum_step import advance_levels
+from sim.curriculum_step import advance_levels, hand_over
 from sim.env import END_CAUSES, EpisodeOutcome, Go1VecEnv
 
 log = logging.getLogger("actor")
@@ -268,9 +268,9 @@ class ActorService(Service):
     # ------------------------------------------------------------------ curriculum
     def _request_slots(self, timeout_s: float) -> None:
         """Lease one global slot per env; on success the slots apply at each env's next
-        reset, except that a slot the env already runs keeps the level the actor drew for
-        it (the actor's is newer than a restarted service's). Without an answer the actor
-        keeps what it runs."""
+        reset, except that a slot the actor already runs keeps the level the actor drew for
+        it, whichever env gets it (the actor's is newer than a restarted service's). Without
+        an answer the actor keeps what it runs."""
         req = encode(ASSIGN_REQUEST, AssignRequest(actor=self.actor, num_slots=self.env.num_envs))
         got = query(self.session, self.keys.assign, req, timeout_s)
         if got is None:
@@ -286,9 +286,10 @@ class ActorService(Service):
             self.drops.drop("assignments", err.reason, err.detail)
             return
         _, level, _ = self.env.next_assignment()
+        ours = {int(s): int(level[e]) for e, s in enumerate(self.pending_slot) if s >= 0}
         slots = [
-            a.model_copy(update={"level": int(level[i])}) if a.slot == self.pending_slot[i] else a
-            for i, a in enumerate(msg.slots)
+            a.model_copy(update={"level": ours[a.slot]}) if a.slot in ours else a
+            for a in msg.slots
         ]
         self._assign(np.arange(self.env.num_envs), slots)
         with self._lock:
@@ -317,7 +318,9 @@ class ActorService(Service):
             if o.leg_contact:
                 m.leg_contact.labels(run, actor, name, kind).inc()
         keep = self.pending_slot != self.slot
-        self._outbox += advance_levels(self.env, outcomes, self.slot, self.level_rng, keep)
+        records = advance_levels(self.env, outcomes, self.slot, self.level_rng, keep)
+        hand_over(self.env, records, self.slot, self.pending_slot)
+        self._outbox += records
         for o in outcomes:
             self.slot[o.slot] = self.pending_slot[o.slot]  # its next episode starts now
 
