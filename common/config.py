@@ -187,6 +187,34 @@ def _paper_terms() -> dict[str, RewardTermConfig]:
     }
 
 
+# The layout before the term registry: a ``weights`` table and four term parameters, read
+# as the same ``terms`` (checkpoints and run folders written then still load).
+_EARLIER_PARAMS = {
+    "tracking_sigma": (("lin_vel_xy", "ang_vel_z"), "sigma"),
+    "base_height_target": (("base_height",), "target"),
+    "soft_joint_limit": (("joint_limits",), "soft_fraction"),
+    "contact_force_threshold": (("collision",), "threshold"),
+}
+
+
+def _from_earlier_layout(data: dict[str, Any]) -> dict[str, Any]:
+    data = dict(data)
+    terms = {name: dict(term) for name, term in (data.get("terms") or {}).items()}
+    for name, row in (data.pop("weights", None) or {}).items():
+        terms.setdefault(name, {})["weights"] = row
+    for name, term in terms.items():
+        if name in REWARD_TERMS and "params" not in term:
+            term["params"] = dict(REWARD_TERMS[name].params)
+    for key, (names, param) in _EARLIER_PARAMS.items():
+        if key in data:
+            value = data.pop(key)
+            for name in names:
+                if name in terms:
+                    terms[name]["params"] = {**terms[name]["params"], param: value}
+    data["terms"] = terms
+    return data
+
+
 class RewardConfig(_Model):
     terms: dict[str, RewardTermConfig] = Field(
         default_factory=_paper_terms,
@@ -199,6 +227,13 @@ class RewardConfig(_Model):
         True,
         description="clip each step's summed reward at 0, termination penalty outside the clip",
     )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _earlier(cls, data: Any) -> Any:
+        if isinstance(data, dict) and ({"weights", *_EARLIER_PARAMS} & data.keys()):
+            return _from_earlier_layout(data)
+        return data
 
     @field_validator("terms")
     @classmethod

@@ -151,3 +151,30 @@ def test_a_file_that_sets_one_parameter_keeps_the_terms_weights(tmp_path: Path) 
     term = load_config(p).env.rewards.terms["base_height"]
     assert term.params == {"target": 0.28}
     assert term.weights == RewardConfig().terms["base_height"].weights
+
+
+def test_a_config_in_the_layout_before_the_term_registry_reads_as_the_same_terms() -> None:
+    paper = RewardConfig().terms
+    earlier = {
+        "weights": {name: list(t.weights) for name, t in paper.items()},
+        "tracking_sigma": 0.3, "base_height_target": 0.3, "soft_joint_limit": 0.9,
+        "contact_force_threshold": 0.1, "shared_reward": False,
+    }  # fmt: skip
+    got = RewardConfig.model_validate(earlier).terms
+    assert got["lin_vel_xy"].params == got["ang_vel_z"].params == {"sigma": 0.3}
+    assert {k: v for k, v in got.items() if k not in ("lin_vel_xy", "ang_vel_z")} == {
+        k: v for k, v in paper.items() if k not in ("lin_vel_xy", "ang_vel_z")
+    }
+    # a file of the earlier layout that set one term's weights keeps the rest
+    one = make_config({"env": {"rewards": {"weights": {"collision": [-2.0] * 6}}}})
+    assert one.env.rewards.terms["collision"].weights == (-2.0,) * 6
+    assert one.env.rewards.terms["torques"] == paper["torques"]
+
+
+def test_a_checkpoint_config_that_does_not_validate_is_a_checkpoint_error() -> None:
+    from services.learner.checkpoint import CheckpointError, check_compatible
+
+    saved = RunConfig().model_dump(mode="json")
+    saved["env"]["rewards"]["terms"]["collision"]["weights"] = [1.0]
+    with pytest.raises(CheckpointError, match="collision"):
+        check_compatible(RunConfig(), saved)

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from pydantic import ValidationError
 
 from common.config import RunConfig
 
@@ -76,8 +77,12 @@ def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict[str,
 
 def check_compatible(cfg: RunConfig, saved: dict) -> None:
     """Raise ``IncompatibleCheckpointError`` naming every network or observation setting that
-    differs between ``cfg`` and a checkpoint's saved config."""
-    old = RunConfig.model_validate(saved)
+    differs between ``cfg`` and a checkpoint's saved config (``CheckpointError`` if that
+    config is not a valid one)."""
+    try:
+        old = RunConfig.model_validate(saved)
+    except ValidationError as err:
+        raise CheckpointError(f"the checkpoint's config is not valid here: {err}") from None
     diffs = [
         f"policy.{k}: checkpoint {v!r}, config {getattr(cfg.policy, k)!r}"
         for k, v in old.policy.model_dump().items()
