@@ -32,8 +32,8 @@ ERROR_LOG_INTERVAL_S = 60.0  # a channel's handler traceback is logged at most t
 
 
 class Service:
-    """Base of the actor, learner and curriculum services. ``name`` is the metric prefix and
-    the liveliness kind (``cts/<run>/alive/<name>/<instance>``)."""
+    """Base of the actor, learner, curriculum and router services. ``name`` is the metric
+    prefix and the liveliness kind (``cts/<run>/alive/<name>/<instance>``)."""
 
     def __init__(self, name: str, run: str, router: str, drop_log_s: float = 60.0) -> None:
         self.name, self.run, self.router = name, run, router

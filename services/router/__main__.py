@@ -3,14 +3,27 @@
 from __future__ import annotations
 
 import argparse
-import logging
-import signal
-import threading
 
 import zenoh
 
 from common.cli import env_default, setup_logging
+from common.service import Service
 from common.transport import router_config
+
+
+class Router(Service):
+    """The cluster's Zenoh router: serves until SIGTERM or SIGINT."""
+
+    def __init__(self, listen: str) -> None:
+        super().__init__("router", "all", listen)  # one router serves every run
+        self.listen = listen
+
+    def start(self) -> None:
+        self.session = zenoh.open(router_config(self.listen))
+        self.log.info("zenoh router listening on %s", self.listen)
+
+    def on_close(self) -> None:
+        self.log.info("router stopped")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -22,14 +35,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     args = parser.parse_args(argv)
     setup_logging("router")
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
-    session = zenoh.open(router_config(args.listen))
-    logging.info("zenoh router listening on %s", args.listen)
-    stop.wait()
-    session.close()
-    logging.info("router stopped")
+    Router(args.listen).run_forever()
 
 
 if __name__ == "__main__":
