@@ -8,11 +8,21 @@ names the field path (e.g. ``env.sim.dt``).
 
 from __future__ import annotations
 
+import functools
+import typing
 from pathlib import Path
 from typing import Any
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    TypeAdapter,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from sim.reward_terms import REWARD_TERMS
 from sim.terrains import NUM_LEVELS, TERRAIN_SPECS
@@ -23,9 +33,6 @@ from sim.terrains import NUM_LEVELS, TERRAIN_SPECS
 TRAIN_TASKS: tuple[str, ...] = tuple(s.name for s in TERRAIN_SPECS if s.train)
 EVAL_TERRAINS: tuple[str, ...] = tuple(s.name for s in TERRAIN_SPECS if not s.train)
 TERRAINS: tuple[str, ...] = TRAIN_TASKS + EVAL_TERRAINS
-POINT_TRACKING_TASKS: tuple[str, ...] = tuple(
-    s.name for s in TERRAIN_SPECS if s.train and s.point_tracking
-)
 TEACHER, STUDENT = 0, 1
 
 
@@ -113,6 +120,19 @@ class TerrainConfig(_Model):
         return self
 
 
+def _check_terrain_ranges() -> None:
+    """Every terrain's difficulty names a ``TerrainConfig`` range."""
+    for spec in TERRAIN_SPECS:
+        if spec.difficulty is not None and spec.difficulty not in TerrainConfig.model_fields:
+            raise ValueError(
+                f"terrain {spec.name!r}: difficulty {spec.difficulty!r} is not a field of "
+                "TerrainConfig"
+            )
+
+
+_check_terrain_ranges()
+
+
 class CommandConfig(_Model):
     velocity_vx: Range = (-1.0, 1.0)
     velocity_vy: Range = (-0.5, 0.5)
@@ -180,6 +200,13 @@ class RewardTermConfig(_Model):
     )
 
 
+@functools.cache
+def _parameter_type(term: str, param: str) -> TypeAdapter:
+    """The annotated type of a reward function's parameter (its range)."""
+    hints = typing.get_type_hints(REWARD_TERMS[term].func, include_extras=True)
+    return TypeAdapter(hints[param])
+
+
 def _paper_terms() -> dict[str, RewardTermConfig]:
     return {
         name: RewardTermConfig(weights=t.weights, params=dict(t.params))
@@ -199,8 +226,13 @@ _EARLIER_PARAMS = {
 
 def _from_earlier_layout(data: dict[str, Any]) -> dict[str, Any]:
     data = dict(data)
-    terms = {name: dict(term) for name, term in (data.get("terms") or {}).items()}
-    for name, row in (data.pop("weights", None) or {}).items():
+    terms, weights = data.get("terms") or {}, data.pop("weights", None) or {}
+    if not isinstance(weights, dict) or not isinstance(terms, dict):
+        raise ValueError("weights and terms must map term names to their entries")
+    if not all(isinstance(t, dict) for t in terms.values()):
+        raise ValueError("each reward term must be a mapping (weights, params)")
+    terms = {name: dict(term) for name, term in terms.items()}
+    for name, row in weights.items():
         terms.setdefault(name, {})["weights"] = row
     for name, term in terms.items():
         if name in REWARD_TERMS and "params" not in term:
@@ -245,12 +277,23 @@ class RewardConfig(_Model):
             if len(term.weights) != len(TRAIN_TASKS):
                 n = len(TRAIN_TASKS)
                 raise ValueError(f"term {name!r} needs {n} weights, got {len(term.weights)}")
-            if set(term.params) != set(known.params):
+            unknown = set(term.params) - set(known.params)
+            if unknown:
                 raise ValueError(
                     f"term {name!r} takes parameters {sorted(known.params)}, "
-                    f"got {sorted(term.params)}"
+                    f"got {sorted(unknown)}"
                 )
-        return v
+            for param, value in term.params.items():
+                try:
+                    _parameter_type(name, param).validate_python(value)
+                except ValidationError as err:
+                    msg = err.errors()[0]["msg"]
+                    raise ValueError(f"term {name!r} parameter {param!r}: {msg}") from None
+        # a parameter a file does not set keeps the registry's default
+        return {
+            name: term.model_copy(update={"params": {**REWARD_TERMS[name].params, **term.params}})
+            for name, term in v.items()
+        }
 
 
 class TerminationConfig(_Model):
@@ -424,7 +467,9 @@ def _format_errors(err: ValidationError) -> str:
     lines = []
     for e in err.errors():
         path = ".".join(str(p) for p in e["loc"]) or "<root>"
-        lines.append(f"{path}: {e['msg']} (got {e.get('input')!r})")
+        got = repr(e.get("input"))
+        got = got if len(got) <= 120 else got[:117] + "..."
+        lines.append(f"{path}: {e['msg']} (got {got})")
     return "invalid configuration:\n  " + "\n  ".join(lines)
 
 

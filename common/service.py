@@ -4,9 +4,11 @@ registry and drop counter, guarded message handlers, signal handling and ``close
 A service subclasses ``Service`` and writes ``start`` (open the session, declare what it
 serves), ``serve`` (its main loop, until ``stopping`` is set) and, where it keeps state,
 ``on_close`` (save it). ``run_forever`` wires them: SIGTERM or SIGINT ends ``serve``, and
-``close`` always runs, in this order: every declared subscriber and queryable is withdrawn
-(no handler runs after it), then ``on_close``, then the liveliness token is withdrawn and
-the session closed.
+``close`` always runs, in this order: the liveliness token is withdrawn (peers see the
+service go), every declared subscriber and queryable is withdrawn and the handlers still
+running are waited for (at most ``DRAIN_S``; none starts after that), then ``on_close``,
+then the session is closed. ``start`` declares the token last, with ``announce``, once
+everything it serves is declared.
 
 A handler that raises never takes a service down: ``guard`` counts the message as dropped
 (reason ``handler_error``) and logs its traceback at most once per interval and channel.
@@ -29,6 +31,7 @@ from common.metrics import DropCounter, serve_metrics
 from common.transport import open_client
 
 ERROR_LOG_INTERVAL_S = 60.0  # a channel's handler traceback is logged at most this often
+DRAIN_S = 5.0  # close waits at most this long for running handlers
 
 
 class Service:
@@ -47,6 +50,9 @@ class Service:
         self._declared: list[Any] = []
         self._error_logged: dict[str, float] = {}
         self._error_lock = threading.Lock()
+        self._handlers = threading.Condition()  # guards the two below
+        self._running = 0  # handlers running now
+        self._closing = False  # no handler starts once set
         self._closed = False
 
     # ------------------------------------------------------------------ metrics
@@ -63,12 +69,16 @@ class Service:
         return serve_metrics(self.registry, port)
 
     # ------------------------------------------------------------------ transport
-    def open_session(self, instance: str) -> zenoh.Session:
-        """Open the client session (waiting for the router while not stopping) and declare
-        this instance's liveliness token."""
+    def open_session(self) -> zenoh.Session:
+        """Open the client session, waiting for the router while not stopping (raises
+        ``ConnectionError`` once stopping)."""
         self.session = open_client(self.router, self.stopping.is_set)
-        self._token = self.session.liveliness().declare_token(self.keys.alive(self.name, instance))
         return self.session
+
+    def announce(self, instance: str) -> None:
+        """Declare this instance's liveliness token (``cts/<run>/alive/<name>/<instance>``)."""
+        assert self.session is not None
+        self._token = self.session.liveliness().declare_token(self.keys.alive(self.name, instance))
 
     def declare(self, *entities: Any) -> None:
         """Keep Zenoh subscribers, queryables and publishers to undeclare at ``close``."""
@@ -78,10 +88,18 @@ class Service:
         """``fn`` as a Zenoh callback that counts and logs any exception instead of raising."""
 
         def guarded(arg: Any) -> None:
+            with self._handlers:
+                if self._closing:
+                    return
+                self._running += 1
             try:
                 fn(arg)
             except Exception as err:  # never let a message take the service down
                 self.handler_failed(channel, err)
+            finally:
+                with self._handlers:
+                    self._running -= 1
+                    self._handlers.notify_all()
 
         return guarded
 
@@ -123,6 +141,10 @@ class Service:
             if self.session is None:
                 self.start()
             self.serve()
+        except ConnectionError:
+            if not self.stopping.is_set():
+                raise
+            self.log.info("stopped before the router answered")
         finally:
             self.close()
             for sig, handler in previous.items():
@@ -133,19 +155,21 @@ class Service:
         self.request_stop()
 
     def close(self) -> None:
-        """Undeclare the handlers, ``on_close``, then withdraw the token and close the session
-        (idempotent)."""
+        """Withdraw the token and the handlers, wait for running handlers, ``on_close``, then
+        close the session (idempotent)."""
         if self._closed:
             return
         self._closed = True
         self.stopping.set()
-        self._undeclare(self._declared)
-        self._declared = []
+        self._undeclare([self._token, *self._declared])
+        self._token, self._declared = None, []
+        with self._handlers:
+            self._closing = True
+            if not self._handlers.wait_for(lambda: self._running == 0, DRAIN_S):
+                self.log.warning("%d handlers still running at close", self._running)
         try:
             self.on_close()
         finally:
-            self._undeclare([self._token])
-            self._token = None
             if self.session is not None:
                 self.session.close()
                 self.session = None

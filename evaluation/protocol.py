@@ -22,11 +22,21 @@ import numpy as np
 from common.config import NUM_LEVELS, TERRAINS
 from sim.terrains import TERRAIN_SPECS
 
-# protocol label -> the env terrains its episodes run on (cycled over episodes), in registry
-# order: the terrains sharing a label (SL*: slope up and down) are one protocol terrain
-PROTOCOL_TERRAINS: dict[str, tuple[str, ...]] = {}
-for _spec in TERRAIN_SPECS:
-    PROTOCOL_TERRAINS[_spec.label] = (*PROTOCOL_TERRAINS.get(_spec.label, ()), _spec.name)
+PAPER_COLUMNS = ("F", "A", "D", "G", "CU", "CD", "SL*", "R*")  # its tables' column order
+
+
+def _protocol_terrains() -> dict[str, tuple[str, ...]]:
+    by_label: dict[str, tuple[str, ...]] = {}
+    for spec in TERRAIN_SPECS:
+        by_label[spec.label] = (*by_label.get(spec.label, ()), spec.name)
+    rank = {label: k for k, label in enumerate(PAPER_COLUMNS)}
+    return dict(sorted(by_label.items(), key=lambda kv: rank.get(kv[0], len(rank))))
+
+
+# protocol label -> the env terrains its episodes run on (cycled over episodes): the
+# terrains sharing a label (SL*: slope up and down) are one protocol terrain; the paper's
+# columns in its order, any other label after them in registry order
+PROTOCOL_TERRAINS: dict[str, tuple[str, ...]] = _protocol_terrains()
 COMMANDS_VX: tuple[float, ...] = (0.5, 0.75, 1.0)  # m/s
 LEVEL_BUCKETS: dict[str, tuple[int, ...]] = {"0-1": (0, 1), "2-3": (2, 3), "4-5": (4, 5)}
 

@@ -11,11 +11,21 @@ weighted terms. A new term is one function here plus one registry entry.
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
+from typing import Annotated
 
 import numpy as np
+from pydantic import Field
+
+from sim.terrains import TERRAIN_SPECS
+
+# Parameter types: the config validates each parameter against its function's annotation.
+Positive = Annotated[float, Field(gt=0)]
+NonNegative = Annotated[float, Field(ge=0)]
+Fraction = Annotated[float, Field(gt=0, le=1)]
 
 _F32 = np.float32
 
@@ -60,24 +70,24 @@ def _sum_sq(x: np.ndarray) -> np.ndarray:
 # --- task terms ----------------------------------------------------------------------------
 
 
-def lin_vel_xy(s: RewardState, sigma: float) -> np.ndarray:
+def lin_vel_xy(s: RewardState, sigma: Positive) -> np.ndarray:
     """exp(-||c_xy - v_xy||^2 / sigma), base frame, sigma in (m/s)^2; in (0, 1]."""
     err = s.commands[:, :2] - s.lin_vel[:, :2]
     return _f32(np.exp(-_sum_sq(err) / sigma))
 
 
-def ang_vel_z(s: RewardState, sigma: float) -> np.ndarray:
+def ang_vel_z(s: RewardState, sigma: Positive) -> np.ndarray:
     """exp(-(c_wz - w_z)^2 / sigma), sigma in (rad/s)^2; in (0, 1]."""
     err = s.commands[:, 2] - s.ang_vel[:, 2]
     return _f32(np.exp(-np.square(err) / sigma))
 
 
-def waypoint(s: RewardState, min_speed: float) -> np.ndarray:
+def waypoint(s: RewardState, min_speed: Positive) -> np.ndarray:
     """min(d . v_xy_world, c_x) / max(c_x, min_speed), d = unit xy vector from base to waypoint.
 
     1 when moving straight at the waypoint at the commanded speed c_x (m/s) or faster;
-    negative when moving away from it. The denominator is floored at 0.1 m/s so that a near
-    zero command does not turn a small backward speed into a huge penalty.
+    negative when moving away from it. The denominator is floored at ``min_speed`` (m/s) so
+    that a near zero command does not turn a small backward speed into a huge penalty.
     """
     rel = s.waypoint[:, :2] - s.base_pos[:, :2]
     d = rel / (np.linalg.norm(rel, axis=1, keepdims=True) + 1e-5)
@@ -99,7 +109,7 @@ def ang_vel_xy(s: RewardState) -> np.ndarray:
     return _sum_sq(s.ang_vel[:, :2])
 
 
-def joint_limits(s: RewardState, soft_fraction: float) -> np.ndarray:
+def joint_limits(s: RewardState, soft_fraction: Fraction) -> np.ndarray:
     """Sum over joints of the distance (rad) beyond the soft limits.
 
     Soft limits span ``soft_fraction`` of the hard range, centred on its middle.
@@ -141,7 +151,7 @@ def action_smoothness(s: RewardState) -> np.ndarray:
 # --- stylistic terms -----------------------------------------------------------------------
 
 
-def collision(s: RewardState, threshold: float) -> np.ndarray:
+def collision(s: RewardState, threshold: NonNegative) -> np.ndarray:
     """Number of non-foot bodies with contact force above ``threshold`` (N)."""
     return _f32((s.body_contact_force > threshold).sum(axis=1))
 
@@ -152,7 +162,7 @@ def hip_pos(s: RewardState) -> np.ndarray:
     return _sum_sq(dev)
 
 
-def feet_stumble(s: RewardState, ratio: float) -> np.ndarray:
+def feet_stumble(s: RewardState, ratio: Positive) -> np.ndarray:
     """Number of feet whose horizontal contact force exceeds ``ratio`` |F_z|."""
     f_xy = np.linalg.norm(s.foot_force[:, :, :2], axis=2)
     return _f32((f_xy > ratio * np.abs(s.foot_force[:, :, 2])).sum(axis=1))
@@ -163,7 +173,7 @@ def orientation(s: RewardState) -> np.ndarray:
     return _sum_sq(s.projected_gravity[:, :2])
 
 
-def base_height(s: RewardState, target: float) -> np.ndarray:
+def base_height(s: RewardState, target: Positive) -> np.ndarray:
     """(h - target)^2, h above the terrain under the base, target in m; m^2."""
     return _f32(np.square(s.base_height - target))
 
@@ -215,3 +225,18 @@ _TABLE = (
     _term(termination,       -5.0,    -5.0,    -5.0,    -20.0,   -20.0,   -20.0),
 )  # fmt: skip
 REWARD_TERMS: Mapping[str, RewardTerm] = MappingProxyType({t.func.__name__: t for t in _TABLE})
+
+
+def _check_registry(terms: Mapping[str, RewardTerm]) -> None:
+    """Each row has a weight per training task and exactly its function's parameters."""
+    tasks = sum(spec.train for spec in TERRAIN_SPECS)
+    for name, term in terms.items():
+        if len(term.weights) != tasks:
+            raise ValueError(f"reward term {name!r}: {len(term.weights)} weights for {tasks} tasks")
+        takes = set(inspect.signature(term.func).parameters) - {"s"}
+        if takes != set(term.params):
+            raise ValueError(f"reward term {name!r}: parameters {sorted(term.params)}, its "
+                             f"function takes {sorted(takes)}")  # fmt: skip
+
+
+_check_registry(REWARD_TERMS)

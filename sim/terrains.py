@@ -4,9 +4,10 @@ A terrain's entry holds everything the rest of the system reads about it: its na
 paper's label for it, the builder of its tile, the config range its difficulty parameter
 spans over the levels, whether it is a training task, how it is walked (velocity commands
 from the tile centre, or a course from its start to waypoints), whether its course has
-obstacles and pits, and its colour. ``common.config`` derives ``TERRAINS``, ``TRAIN_TASKS``
-and ``POINT_TRACKING_TASKS`` from the registry; ``sim.terrain_map`` lays the tiles out;
-``evaluation.protocol`` groups the terrains by label. Ids are positions in the registry:
+obstacles and pits, and its colour. ``common.config`` derives ``TERRAINS`` and
+``TRAIN_TASKS`` from the registry (and checks that each difficulty names a config range);
+``sim.terrain_map`` lays the tiles out; ``evaluation.protocol`` groups the terrains by
+label. Ids are positions in the registry:
 training tasks first (one critic head each), evaluation terrains after.
 
 A builder is ``(cfg, value, level, rng) -> TileSpec``: the tile of ``cfg.tile_size`` at

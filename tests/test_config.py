@@ -171,10 +171,15 @@ def test_a_config_in_the_layout_before_the_term_registry_reads_as_the_same_terms
     assert one.env.rewards.terms["torques"] == paper["torques"]
 
 
-def test_a_checkpoint_config_that_does_not_validate_is_a_checkpoint_error() -> None:
-    from services.learner.checkpoint import CheckpointError, check_compatible
+def test_a_checkpoint_whose_config_does_not_validate_is_refused_not_skipped() -> None:
+    from services.learner.checkpoint import (
+        CheckpointError,
+        IncompatibleCheckpointError,
+        check_compatible,
+    )
 
     saved = RunConfig().model_dump(mode="json")
     saved["env"]["rewards"]["terms"]["collision"]["weights"] = [1.0]
-    with pytest.raises(CheckpointError, match="collision"):
+    with pytest.raises(IncompatibleCheckpointError, match="collision") as err:
         check_compatible(RunConfig(), saved)
+    assert not isinstance(err.value, CheckpointError)  # restore_newest skips only those

@@ -55,6 +55,7 @@ def test_the_protocol_enumerates_exactly_the_terrain_level_command_grid() -> Non
     cells = {(s.terrain, s.level, s.vx, s.episode) for s in grid}
     assert len(cells) == len(grid)
     assert {s.terrain for s in grid} == {"F", "A", "D", "G", "CU", "CD", "SL*", "R*"}
+    assert list(PROTOCOL_TERRAINS) == ["F", "A", "D", "G", "CU", "CD", "SL*", "R*"]  # paper's
     assert {s.level for s in grid} == set(range(6))
     assert {s.vx for s in grid} == {0.5, 0.75, 1.0}
     slope = [s.env_terrain for s in grid if s.terrain == "SL*" and s.level == 0 and s.vx == 0.5]

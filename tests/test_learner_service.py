@@ -134,6 +134,10 @@ def test_chunks_done_counts_queued_and_unarrived_chunks_as_in_flight_and_dropped
     chunks, _ = learner.next_batch(timeout_s=0.1)  # the queued chunk is still learned from
     assert [c.header.chunk for c in chunks] == [0]
     assert learner.chunks_done() == {} and learner._queued_of == {}
+    arrive(1)  # a chunk it sent before it went, arriving late
+    assert learner.chunks_done() == {}
+    learner.next_batch(timeout_s=0.1)
+    assert learner._queued_of == {}
 
 
 def test_a_share_fills_the_batch_when_actors_send_chunks_of_different_sizes(tmp_path) -> None:

@@ -422,3 +422,30 @@ def test_tracking_fraction_reads_the_velocity_term_or_the_waypoint_term_by_task(
     assert mgr.tracking_fraction(flat, half, 100) == pytest.approx(0.5)
     assert mgr.tracking_fraction(gap, half, 100) == pytest.approx(0.25)
     assert math.isnan(mgr.tracking_fraction(flat, half, 0))
+
+
+def test_a_registry_row_must_have_a_weight_per_task_and_its_functions_parameters() -> None:
+    good = dict(REWARD_TERMS)
+    rw._check_registry(good)
+    short = {**good, "torques": RewardTerm(rw.torques, (-1.0,) * 5)}
+    with pytest.raises(ValueError, match="5 weights for 6 tasks"):
+        rw._check_registry(short)
+    unnamed = {**good, "collision": RewardTerm(rw.collision, REWARD_TERMS["collision"].weights)}
+    with pytest.raises(ValueError, match="threshold"):
+        rw._check_registry(unnamed)
+
+
+def test_a_parameter_outside_its_functions_range_is_a_config_error() -> None:
+    from common.config import ConfigError, make_config
+
+    for term, param, bad in (("lin_vel_xy", "sigma", 0.0), ("joint_limits", "soft_fraction", 1.5),
+                             ("collision", "threshold", -1.0)):  # fmt: skip
+        with pytest.raises(ConfigError, match=f"{term}.*{param}"):
+            make_config({"env": {"rewards": {"terms": {term: {"params": {param: bad}}}}}})
+
+
+def test_a_term_given_without_its_parameters_keeps_the_registrys() -> None:
+    from common.config import RewardTermConfig
+
+    cfg = RewardConfig(terms={"base_height": RewardTermConfig(weights=(-1.0,) * 6)})
+    assert cfg.terms["base_height"].params == dict(REWARD_TERMS["base_height"].params)

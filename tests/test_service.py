@@ -49,14 +49,54 @@ def test_a_failing_handler_is_counted_and_its_traceback_logged_once(caplog) -> N
     assert len(tracebacks) == 1 and "boom" in caplog.text
 
 
-def test_close_withdraws_handlers_then_saves_then_the_token_once() -> None:
+def test_close_withdraws_the_token_then_the_handlers_then_saves_once() -> None:
     svc = Probe()
     svc.run_forever()
     assert svc.events == [
-        "serve", "undeclare sub", "undeclare queryable", "on_close", "undeclare token",
+        "serve", "undeclare token", "undeclare sub", "undeclare queryable", "on_close",
     ]  # fmt: skip
     svc.close()
     assert svc.events.count("on_close") == 1 and svc.stopping.is_set()
+
+
+def test_close_waits_for_a_running_handler_and_no_handler_starts_after_it() -> None:
+    import threading
+
+    svc = Probe()
+    svc.start()
+    inside, release, calls = threading.Event(), threading.Event(), []
+
+    def slow(arg: object) -> None:
+        calls.append(arg)
+        inside.set()
+        release.wait(5.0)
+        svc.events.append("handler done")
+
+    handler = svc.guard("outcomes", slow)
+    worker = threading.Thread(target=handler, args=("first",))
+    worker.start()
+    assert inside.wait(5.0)
+    closer = threading.Thread(target=svc.close)
+    closer.start()
+    closer.join(0.3)
+    assert closer.is_alive() and "on_close" not in svc.events  # waiting for the handler
+    release.set()
+    closer.join(5.0)
+    worker.join(5.0)
+    assert svc.events[-2:] == ["handler done", "on_close"]
+    handler("late")
+    assert calls == ["first"]
+
+
+def test_a_stop_before_the_router_answers_is_a_clean_stop() -> None:
+    class Waiting(Probe):
+        def start(self) -> None:
+            self.request_stop()  # SIGTERM while waiting for the router
+            raise ConnectionError("no router")
+
+    svc = Waiting()
+    svc.run_forever()
+    assert svc.events == ["on_close"]
 
 
 def test_run_forever_closes_when_start_fails() -> None:

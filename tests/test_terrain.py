@@ -342,3 +342,15 @@ def test_width_parameters_are_realised_in_whole_cells() -> None:
     for lv in LEVELS:
         cells = level_parameter(CFG, gap, lv) / CELL
         assert cells == pytest.approx(round(cells), abs=1e-9)
+
+
+def test_a_terrain_difficulty_must_name_a_terrain_config_range(monkeypatch) -> None:
+    import dataclasses
+
+    from common import config
+    from sim.terrains import TERRAIN_SPECS
+
+    bad = (*TERRAIN_SPECS[:-1], dataclasses.replace(TERRAIN_SPECS[-1], difficulty="slope"))
+    monkeypatch.setattr(config, "TERRAIN_SPECS", bad)
+    with pytest.raises(ValueError, match=r"slope_down.*'slope'"):
+        config._check_terrain_ranges()

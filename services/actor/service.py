@@ -152,7 +152,7 @@ class ActorService(Service):
 
     # ------------------------------------------------------------------ start
     def start(self) -> None:
-        s = self.open_session(self.actor)
+        s = self.open_session()
         k = self.keys
         self.cfg = self._fetch_config()
         cfg = self.cfg
@@ -170,6 +170,7 @@ class ActorService(Service):
                 f"{k.root}/alive/learner/*", self.guard("liveliness", self._on_learner)
             ),
         )  # fmt: skip
+        self.announce(self.actor)
         got = wait_for(s, k.weights_latest, None, self.start_timeout_s)
         if got is None:
             raise RuntimeError(f"no weights from the learner within {self.start_timeout_s} s")

@@ -77,12 +77,14 @@ def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict[str,
 
 def check_compatible(cfg: RunConfig, saved: dict) -> None:
     """Raise ``IncompatibleCheckpointError`` naming every network or observation setting that
-    differs between ``cfg`` and a checkpoint's saved config (``CheckpointError`` if that
-    config is not a valid one)."""
+    differs between ``cfg`` and a checkpoint's saved config, or the saved config's errors
+    if it is not a valid config of this version (refused, as an incompatible one is)."""
     try:
         old = RunConfig.model_validate(saved)
     except ValidationError as err:
-        raise CheckpointError(f"the checkpoint's config is not valid here: {err}") from None
+        raise IncompatibleCheckpointError(
+            f"the checkpoint's config is not a valid config here: {err}"
+        ) from None
     diffs = [
         f"policy.{k}: checkpoint {v!r}, config {getattr(cfg.policy, k)!r}"
         for k, v in old.policy.model_dump().items()

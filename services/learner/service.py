@@ -182,6 +182,7 @@ class LearnerService(Service):
         self._queue_lock = threading.Lock()
         self._received: dict[str, int] = {}  # actor -> number of its last chunk received
         self._queued_of: dict[str, int] = {}  # actor -> its chunks waiting in the queue
+        self._gone: set[str] = set()  # actors whose token went away, until it is back
         self._share = 0  # chunks per actor asked for in the last weights
         self._weights = weights_message(self.alg.policy, self.iteration)
         self._weights_lock = threading.Lock()
@@ -189,7 +190,7 @@ class LearnerService(Service):
 
     # ------------------------------------------------------------------ transport
     def start(self) -> None:
-        s = self.open_session("0")
+        s = self.open_session()
         k = self.keys
         self.declare(
             s.declare_queryable(k.config, self.guard("config", self._on_config_query)),
@@ -205,6 +206,7 @@ class LearnerService(Service):
         self._pub_weights = s.declare_publisher(k.weights)
         self.declare(self._pub_weights)
         self._pub_weights.put(self._weights)
+        self.announce("0")
         log.info(
             "learner of run %s at iteration %d, router %s",
             self.cfg.name,
@@ -221,13 +223,19 @@ class LearnerService(Service):
         query.reply(query.key_expr, payload)
 
     def _on_actor_alive(self, sample: zenoh.Sample) -> None:
+        actor = Keys.last_chunk(str(sample.key_expr))
         if sample.kind == zenoh.SampleKind.DELETE:
-            self.forget_actor(Keys.last_chunk(str(sample.key_expr)))
+            self.forget_actor(actor)
+        else:
+            with self._queue_lock:
+                self._gone.discard(actor)
 
     def forget_actor(self, actor: str) -> None:
-        """An actor is gone: its chunk count leaves the weights messages (its chunks still
-        queued are used as usual)."""
+        """An actor is gone: its chunk count leaves the weights messages, and a chunk of it
+        that arrives late does not bring it back until its token shows again (its chunks
+        are used as usual)."""
         with self._queue_lock:
+            self._gone.add(actor)
             self._received.pop(actor, None)
             if not self._queued_of.get(actor):
                 self._queued_of.pop(actor, None)
@@ -246,7 +254,8 @@ class LearnerService(Service):
         reason = self._lag_reason(h.policy_version)
         steps = h.num_steps * h.num_envs
         with self._queue_lock:
-            self._received[h.actor] = h.chunk
+            if h.actor not in self._gone:
+                self._received[h.actor] = h.chunk
             full = not reason and self._queued_steps + steps > self._queue_limit
             if not (reason or full):
                 self._queued_steps += steps
