@@ -14,10 +14,11 @@ to run on if it differs from its own: it logs every differing field and stops, a
 ``python -m services.curriculum`` exits with status 3. Slots laid out under another task
 list or student fraction than the learner's would train the wrong envs without a sign.
 
-The state (``common.curriculum_state.CurriculumState``) is persisted to ``run_dir / cluster.curriculum_state``
-at most every 0.5 s while it changes, and on exit; it is restored at start, with restored
-leases unconfirmed until the actor shows its liveliness token, asks again or sends outcomes
-(see ``common.curriculum_state``'s docstring), and released after ``lease_grace_s`` otherwise.
+The state (``common.curriculum_state.CurriculumState``) is persisted to
+``run_dir / cluster.curriculum_state`` at most every 0.5 s while it changes, and on exit;
+it is restored at start, with restored leases unconfirmed until the actor shows its
+liveliness token, asks again or sends outcomes (see ``common.curriculum_state``'s
+docstring), and released after ``lease_grace_s`` otherwise.
 
 The actors draw each slot's next level by the curriculum rule themselves, as its episode
 ends, so that it applies to the very next episode; their outcomes carry it, and the service
