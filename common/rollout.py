@@ -92,10 +92,10 @@ class RolloutBatch:
         (non-finite floats, task ids outside the training tasks, bad student columns)."""
         t, n = self.actions.shape[:2]
         s = self.student_ids.shape[0]
-        dims = {"T": t, "T1": t + 1, "N": n, "S": s}
+        dims = rollout_dims(t, n, s)
         for name, spec in rollout_specs(cfg).items():
             x = getattr(self, name)
-            shape = tuple(dims[d] if isinstance(d, str) else d for d in spec.shape)
+            shape = spec.resolve(dims)
             if tuple(x.shape) != shape:
                 raise BatchError(f"{name}: shape {tuple(x.shape)}, expected {shape}", "shape")
             if x.dtype != _TORCH[spec.dtype]:
@@ -122,6 +122,11 @@ class RolloutBatch:
             raise BatchError("timeouts: a timed-out step must also be done")
         if (self.action_std <= 0).any():
             raise BatchError("action_std: must be positive")
+
+
+def rollout_dims(steps: int, envs: int, students: int) -> dict[str, int]:
+    """The sizes of the table's axes: T steps, T1 = T + 1 rows, N envs, S student columns."""
+    return {"T": steps, "T1": steps + 1, "N": envs, "S": students}
 
 
 def rollout_specs(cfg: RunConfig) -> dict[str, ArraySpec]:

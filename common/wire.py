@@ -113,6 +113,10 @@ class ArraySpec:
     dtype: str
     shape: tuple[int | str, ...]
 
+    def resolve(self, dims: dict[str, int]) -> tuple[int, ...]:
+        """The concrete shape, each str dim looked up in ``dims``."""
+        return tuple(dims[d] if isinstance(d, str) else d for d in self.shape)
+
 
 def check_arrays(
     arrays: dict[str, np.ndarray], specs: dict[str, ArraySpec], dims: dict[str, int]
@@ -123,7 +127,7 @@ def check_arrays(
         raise DecodeError("arrays", f"missing {sorted(missing)}, unexpected {sorted(extra)}")
     for name, spec in specs.items():
         a = arrays[name]
-        want = tuple(dims[d] if isinstance(d, str) else d for d in spec.shape)
+        want = spec.resolve(dims)
         if a.dtype.name != spec.dtype:
             raise DecodeError("dtype", f"{name}: {a.dtype.name}, expected {spec.dtype}")
         if a.shape != want:

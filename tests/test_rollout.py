@@ -7,7 +7,7 @@ from dataclasses import fields
 import torch
 from batches import random_batch, small_config
 
-from common.rollout import RolloutBatch, concat_envs, rollout_specs
+from common.rollout import RolloutBatch, concat_envs, rollout_dims, rollout_specs
 
 
 def test_the_wire_specs_cover_every_field_with_its_shape() -> None:
@@ -16,9 +16,9 @@ def test_the_wire_specs_cover_every_field_with_its_shape() -> None:
     assert list(specs) == [f.name for f in fields(RolloutBatch)]
     b = random_batch(cfg, t=4, n=3, s=1)
     dims = {"T": 4, "T1": 5, "N": 3, "S": 1}
+    assert rollout_dims(4, 3, 1) == dims
     for name, spec in specs.items():
-        shape = tuple(dims[d] if isinstance(d, str) else d for d in spec.shape)
-        assert tuple(getattr(b, name).shape) == shape, name
+        assert tuple(getattr(b, name).shape) == spec.resolve(dims), name
         assert str(getattr(b, name).dtype) == f"torch.{spec.dtype}", name
 
 

@@ -49,7 +49,13 @@ from common.messages import (
     RolloutHeader,
     WeightsHeader,
 )
-from common.rollout import BatchError, RolloutBatch, concat_envs, rollout_specs
+from common.rollout import (
+    BatchError,
+    RolloutBatch,
+    concat_envs,
+    rollout_dims,
+    rollout_specs,
+)
 from common.service import Service
 from common.wire import DecodeError, check_arrays, decode, encode
 from services.learner.checkpoint import (
@@ -108,12 +114,7 @@ def decode_chunk(payload: bytes, cfg: RunConfig) -> Chunk:
         raise DecodeError(
             "shape", f"chunk of {header.num_steps} steps, expected {cfg.trainer.steps_per_env}"
         )
-    dims = {
-        "T": header.num_steps,
-        "T1": header.num_steps + 1,
-        "N": header.num_envs,
-        "S": header.num_students,
-    }
+    dims = rollout_dims(header.num_steps, header.num_envs, header.num_students)
     check_arrays(arrays, rollout_specs(cfg), dims)
     return Chunk(header, arrays)
 
