@@ -433,6 +433,12 @@ class ClusterConfig(_Model):
         ge=0,
         description="older chunks (in versions) are dropped; 0: actors wait during updates",
     )
+    learner_queue_bytes: int = Field(
+        1 << 30, ge=1 << 20, description="rollout bytes that may wait for the learner"
+    )
+    max_slots: int = Field(
+        8192, ge=1, description="the curriculum's slot pool never grows beyond this"
+    )
     curriculum_state: str = Field("curriculum_state.json", description="under the run folder")
     drop_log_s: float = Field(60.0, gt=0, description="a drop reason is logged this often")
     metrics_port_learner: int = Field(9100, ge=0, le=65535, description="0: no endpoint")
