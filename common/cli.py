@@ -1,10 +1,13 @@
-"""Command-line plumbing shared by the services: endpoints from flags or the environment."""
+"""Command-line plumbing shared by the services: endpoints and credentials from flags or
+the environment."""
 
 from __future__ import annotations
 
 import argparse
 import logging
 import os
+
+from common.credentials import Credentials, CredentialsError
 
 
 def env_default(name: str, fallback: str | None = None) -> str | None:
@@ -17,8 +20,55 @@ def add_router_flag(parser: argparse.ArgumentParser) -> None:
         "--router",
         default=env_default("router"),
         help="Zenoh router endpoint (env CTS_ROUTER; default: the config's cluster.router, "
-        "tcp/127.0.0.1:7447)",
+        "tls/127.0.0.1:7447, or tcp/127.0.0.1:7447 with --insecure)",
     )
+
+
+def add_security_flags(parser: argparse.ArgumentParser) -> None:
+    """``--credentials DIR`` (env CTS_CREDENTIALS) and ``--insecure`` (env CTS_INSECURE=1)."""
+    parser.add_argument(
+        "--credentials",
+        default=env_default("credentials"),
+        help="folder with ca.pem and this role's certificate and key (env CTS_CREDENTIALS; "
+        "make one with: python -m common.credentials DIR)",
+    )
+    parser.add_argument(
+        "--insecure",
+        action="store_true",
+        default=env_default("insecure", "") == "1",
+        help="no TLS and no authentication: anyone who can reach the router can take the "
+        "run over (env CTS_INSECURE=1)",
+    )
+
+
+def credentials_from_args(
+    parser: argparse.ArgumentParser, args: argparse.Namespace, role: str
+) -> Credentials | None:
+    """The role's credentials, or None with ``--insecure``; exits with a clear error when
+    neither (or both) is given or the folder lacks the role's files."""
+    if args.insecure and args.credentials:
+        parser.error("--insecure and --credentials exclude each other")
+    if args.insecure:
+        return None
+    if not args.credentials:
+        parser.error(
+            "no credentials: pass --credentials DIR (env CTS_CREDENTIALS; make them with "
+            "python -m common.credentials DIR), or --insecure to run without TLS and "
+            "authentication"
+        )
+    try:
+        return Credentials.load(args.credentials, role)
+    except CredentialsError as err:
+        parser.error(str(err))
+
+
+def default_router(creds: Credentials | None, configured: str) -> str:
+    """The config's ``cluster.router`` with the scheme that fits: tls/ with credentials,
+    tcp/ without."""
+    scheme, _, address = configured.partition("/")
+    if scheme in ("tls", "tcp"):
+        return f"{'tls' if creds else 'tcp'}/{address}"
+    return configured
 
 
 def setup_logging(name: str) -> None:

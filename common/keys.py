@@ -10,20 +10,27 @@ can share one router.
     cts/<run>/curriculum/assign             queryable (curriculum): slots for an actor
     cts/<run>/curriculum/state              queryable (curriculum): the full state
     cts/<run>/curriculum/summary            pub (curriculum): levels per terrain
-    cts/<run>/alive/<role>/<id>             liveliness tokens (actor, learner, curriculum)
+    cts/<run>/alive/actor/<id>/<session>    liveliness token of an actor
+    cts/<run>/alive/learner/<session>       ... of the learner
+    cts/<run>/alive/curriculum/<session>    ... of the curriculum service
+
+A session id is random (``Service.session_id``), made anew at every start: a token names
+the very process behind it, and what a service sends carries its session id, so that the
+others can tell a restart from a replay and refuse what no live token backs.
 """
 
 from __future__ import annotations
 
 import re
 
-_NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
+_NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+SESSION_ID = r"^[0-9a-f]{16}$"
 
 
 class Keys:
     def __init__(self, run: str) -> None:
         if not _NAME.match(run):
-            raise ValueError(f"run name {run!r}: use letters, digits, '_' and '-' only")
+            raise ValueError(f"run name {run[:80]!r}: use 1 to 64 letters, digits, '_' and '-'")
         self.root = f"cts/{run}"
         self.config = f"{self.root}/config"
         self.weights = f"{self.root}/weights"
@@ -34,7 +41,9 @@ class Keys:
         self.assign = f"{self.root}/curriculum/assign"
         self.curriculum_state = f"{self.root}/curriculum/state"
         self.curriculum_summary = f"{self.root}/curriculum/summary"
-        self.actors_alive = f"{self.root}/alive/actor/*"
+        self.actors_alive = f"{self.root}/alive/actor/*/*"
+        self.learners_alive = f"{self.root}/alive/learner/*"
+        self.curricula_alive = f"{self.root}/alive/curriculum/*"
 
     def rollout(self, actor: str) -> str:
         return f"{self.root}/rollout/{_check(actor)}"
@@ -42,8 +51,15 @@ class Keys:
     def outcome(self, actor: str) -> str:
         return f"{self.root}/outcomes/{_check(actor)}"
 
-    def alive(self, role: str, ident: str) -> str:
-        return f"{self.root}/alive/{_check(role)}/{_check(ident)}"
+    def alive(self, role: str, *parts: str) -> str:
+        """The token key of a ``role`` instance: ``alive/<role>/<parts...>``."""
+        return "/".join([f"{self.root}/alive/{_check(role)}", *map(_check, parts)])
+
+    @staticmethod
+    def actor_token(key: str) -> tuple[str, str]:
+        """(actor id, session id) of an actor's token key."""
+        actor, session = str(key).rsplit("/", 2)[-2:]
+        return actor, session
 
     @staticmethod
     def last_chunk(key: str) -> str:
@@ -53,5 +69,5 @@ class Keys:
 
 def _check(name: str) -> str:
     if not _NAME.match(name):
-        raise ValueError(f"{name!r}: use letters, digits, '_' and '-' only")
+        raise ValueError(f"{name[:80]!r}: use 1 to 64 letters, digits, '_' and '-'")
     return name

@@ -20,7 +20,8 @@ CONFIG, CURRICULUM_STATE, CURRICULUM_SUMMARY, PROGRESS = (
 )  # fmt: skip
 
 ActorId = str
-_ID = r"^[A-Za-z0-9_\-]+$"
+_ID = r"^[A-Za-z0-9_\-]{1,64}$"
+_SESSION = r"^[0-9a-f]{16}$"  # a service's session id (``common/keys.py``)
 
 
 class _Msg(BaseModel):
@@ -36,7 +37,8 @@ class EpisodeSummary(_Msg):
 
 class RolloutHeader(_Msg):
     actor: ActorId = Field(pattern=_ID)
-    chunk: int = Field(ge=0, description="the actor's chunk counter")
+    session: str = Field(pattern=_SESSION, description="the actor's session id")
+    chunk: int = Field(ge=0, description="the actor session's chunk counter, from 0")
     policy_version: int = Field(ge=0, description="oldest weights version in the chunk")
     num_steps: int = Field(ge=1)
     num_envs: int = Field(ge=1)
@@ -53,6 +55,7 @@ class ConfigReply(_Msg):
 
 class WeightsHeader(_Msg):
     version: int = Field(ge=0, description="policy version = learner iteration")
+    learner_session: str = Field(pattern=_SESSION, description="the learner's session id")
     published_at: float = Field(0.0, description="sender's wall clock at publishing, s")
     chunks_per_actor: int = Field(
         0, ge=0, description="an actor's share of a batch, in chunks (0: no limit)"
@@ -87,6 +90,7 @@ class SlotAssignment(_Msg):
 
 class AssignRequest(_Msg):
     actor: ActorId = Field(pattern=_ID)
+    session: str = Field(pattern=_SESSION, description="the actor's session id")
     num_slots: int = Field(ge=1, le=4096)
 
 
@@ -102,6 +106,7 @@ class Outcome(_Msg):
     actor drew for the slot's next episode by the curriculum rule (already in effect)."""
 
     slot: int = Field(ge=0)
+    episode: int = Field(ge=0, description="the actor session's episode counter, from 0")
     task: int = Field(ge=0, lt=len(TRAIN_TASKS))
     level: int = Field(ge=0, lt=NUM_LEVELS)
     group: int = Field(ge=0, le=1)
@@ -113,6 +118,7 @@ class Outcome(_Msg):
 
 class Outcomes(_Msg):
     actor: ActorId = Field(pattern=_ID)
+    session: str = Field(pattern=_SESSION, description="the actor's session id")
     outcomes: list[Outcome]
 
 

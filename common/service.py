@@ -10,6 +10,10 @@ running are waited for (at most ``DRAIN_S``; none starts after that), then ``on_
 then the session is closed. ``start`` declares the token last, with ``announce``, once
 everything it serves is declared.
 
+Each start of a service has a random ``session_id``; its liveliness token names it
+(``common/keys.py``), and a service that must be alone in its run (the learner, the
+curriculum service) refuses to start while another one's token is live (``ensure_alone``).
+
 A handler that raises never takes a service down: ``guard`` counts the message as dropped
 (reason ``handler_error``) and logs its traceback at most once per interval and channel.
 """
@@ -17,6 +21,7 @@ A handler that raises never takes a service down: ``guard`` counts the message a
 from __future__ import annotations
 
 import logging
+import secrets
 import signal
 import threading
 import time
@@ -26,20 +31,38 @@ from typing import Any
 import zenoh
 from prometheus_client import CollectorRegistry, Counter, Gauge
 
+from common.credentials import Credentials
 from common.keys import Keys
 from common.metrics import DropCounter, serve_metrics
-from common.transport import open_client
+from common.transport import DEFAULT_MAX_MESSAGE_BYTES, open_client
 
 ERROR_LOG_INTERVAL_S = 60.0  # a channel's handler traceback is logged at most this often
 DRAIN_S = 5.0  # close waits at most this long for running handlers
+ALONE_QUERY_S = 2.0  # how long ``ensure_alone`` listens for another instance's token
+
+
+class AlreadyRunningError(RuntimeError):
+    """Another instance of a service that must be alone in its run is live."""
 
 
 class Service:
     """Base of the actor, learner, curriculum and router services. ``name`` is the metric
-    prefix and the liveliness kind (``cts/<run>/alive/<name>/<instance>``)."""
+    prefix and the liveliness kind (``cts/<run>/alive/<name>/...``). ``credentials``: the
+    role's TLS identity (None: an insecure plain-TCP link, logged loudly)."""
 
-    def __init__(self, name: str, run: str, router: str, drop_log_s: float = 60.0) -> None:
+    def __init__(
+        self,
+        name: str,
+        run: str,
+        router: str,
+        drop_log_s: float = 60.0,
+        credentials: Credentials | None = None,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    ) -> None:
         self.name, self.run, self.router = name, run, router
+        self.credentials = credentials
+        self.max_message_bytes = max_message_bytes
+        self.session_id = secrets.token_hex(8)
         self.keys = Keys(run)
         self.log = logging.getLogger(name)
         self.registry = CollectorRegistry()
@@ -47,6 +70,7 @@ class Service:
         self.stopping = threading.Event()  # set: the main loop returns
         self.session: zenoh.Session | None = None
         self._token: Any = None
+        self.announced = False  # the token was declared: the service ran (``on_close``)
         self._declared: list[Any] = []
         self._error_logged: dict[str, float] = {}
         self._error_lock = threading.Lock()
@@ -72,13 +96,28 @@ class Service:
     def open_session(self) -> zenoh.Session:
         """Open the client session, waiting for the router while not stopping (raises
         ``ConnectionError`` once stopping)."""
-        self.session = open_client(self.router, self.stopping.is_set)
+        self.session = open_client(
+            self.router, self.credentials, self.stopping.is_set, self.max_message_bytes
+        )
         return self.session
 
-    def announce(self, instance: str) -> None:
-        """Declare this instance's liveliness token (``cts/<run>/alive/<name>/<instance>``)."""
+    def announce(self, *parts: str) -> None:
+        """Declare this instance's liveliness token, ``cts/<run>/alive/<name>/<parts>``."""
         assert self.session is not None
-        self._token = self.session.liveliness().declare_token(self.keys.alive(self.name, instance))
+        self._token = self.session.liveliness().declare_token(self.keys.alive(self.name, *parts))
+        self.announced = True
+
+    def ensure_alone(self, pattern: str, what: str) -> None:
+        """Raise ``AlreadyRunningError`` if a liveliness token matching ``pattern`` is live
+        (``what``: how the message names the other instance)."""
+        assert self.session is not None
+        replies = self.session.liveliness().get(pattern, timeout=ALONE_QUERY_S)
+        live = [str(r.ok.key_expr) for r in replies if r.ok is not None]
+        if live:
+            raise AlreadyRunningError(
+                f"{what} of run {self.run!r} is already running ({live[0]}): refusing to "
+                "start a second one; stop it first, or use another run name"
+            )
 
     def declare(self, *entities: Any) -> None:
         """Keep Zenoh subscribers, queryables and publishers to undeclare at ``close``."""

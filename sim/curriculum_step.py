@@ -24,12 +24,14 @@ def advance_levels(
     slots: np.ndarray,
     rng: np.random.Generator,
     keep: np.ndarray | None = None,
+    first_episode: int = 0,
 ) -> list[Outcome]:
     """Draw the next level of each finished training-task episode and set it for its env's
     next episode, except where ``keep[env]`` (bool [N]: another assignment is pending
     there). ``slots`` [N] int: the global slot each env's finished episode ran, -1 for
-    none. Returns the outcomes of envs with a slot, each with its drawn ``next_level``;
-    episodes on evaluation terrains keep their level and give no outcome."""
+    none. Returns the outcomes of envs with a slot, each with its drawn ``next_level``,
+    numbered from ``first_episode`` on; episodes on evaluation terrains keep their level and
+    give no outcome."""
     records = []
     for o in outcomes:
         if o.task >= len(TRAIN_TASKS):
@@ -41,8 +43,9 @@ def advance_levels(
         if slot >= 0:
             records.append(
                 Outcome(
-                    slot=slot, task=o.task, level=o.level, group=o.group, success=o.success,
-                    failure=o.failure, length=o.length, next_level=level,
+                    slot=slot, episode=first_episode + len(records), task=o.task,
+                    level=o.level, group=o.group, success=o.success, failure=o.failure,
+                    length=o.length, next_level=level,
                 )
             )  # fmt: skip
     return records

@@ -1,18 +1,31 @@
-"""An actor: ``python -m services.actor --run NAME [--router tcp/host:7447]``.
+"""An actor: ``python -m services.actor --run NAME --credentials DIR [--router tls/host:7447]``.
 
-Everything else (config, weights, env slots) comes from the cluster.
+Everything else (config, weights, env slots) comes from the cluster. ``DIR`` needs the
+cluster's ``ca.pem`` and an actor identity (``actor.pem``, ``actor.key``): the
+``actor-bundle`` folder that ``python -m common.credentials`` writes.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import socket
+import sys
 
 import torch
 
-from common.cli import add_router_flag, env_default, setup_logging
+from common.cli import (
+    add_router_flag,
+    add_security_flags,
+    credentials_from_args,
+    default_router,
+    env_default,
+    setup_logging,
+)
 from common.config import RunConfig
+from common.keys import Keys
+from common.service import AlreadyRunningError
 from services.actor.service import ActorService
 
 
@@ -26,7 +39,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--id",
         default=env_default("actor_id"),
-        help="actor id (env CTS_ACTOR_ID; default <host>-<pid>)",
+        help="actor id: 1 to 64 letters, digits, '_' or '-' (env CTS_ACTOR_ID; default "
+        "<host>-<pid>)",
     )
     parser.add_argument(
         "--metrics-port",
@@ -41,14 +55,25 @@ def main(argv: list[str] | None = None) -> None:
         help="torch threads for inference (env CTS_THREADS; default 1)",
     )
     add_router_flag(parser)
+    add_security_flags(parser)
     args = parser.parse_args(argv)
     setup_logging("actor")
+    creds = credentials_from_args(parser, args, "actor")
+    actor = args.id or f"{socket.gethostname()}-{os.getpid()}".replace(".", "-")[-64:]
+    try:
+        Keys(args.run).rollout(actor)
+    except ValueError as err:
+        parser.error(f"--id/--run: {err}")
     torch.set_num_threads(args.threads)
-    actor = args.id or f"{socket.gethostname()}-{os.getpid()}".replace(".", "-")
-    router = args.router or RunConfig().cluster.router
-    service = ActorService(actor, args.run, router, args.metrics_port)
-    service.start()
-    service.run_forever()
+    router = args.router or default_router(creds, RunConfig().cluster.router)
+    service = ActorService(actor, args.run, router, args.metrics_port, credentials=creds)
+    try:
+        service.start()
+        service.run_forever()
+    except AlreadyRunningError as err:
+        logging.getLogger("actor").error("%s", err)
+        service.close()
+        sys.exit(3)
 
 
 if __name__ == "__main__":

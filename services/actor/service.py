@@ -16,6 +16,12 @@ curriculum service for env slots; nothing about an actor is configured anywhere 
   goes on drawing levels and drops the outcomes, counting them. When the service comes
   back the actor asks for its slots again; for the slots it keeps, its own levels stand
   (the service takes them from the next outcomes).
+- Trust: the actor takes weights only from a learner session whose liveliness token it
+  has seen, never an older version of the same session (a new session, a learner restart,
+  may go back to its checkpoint's version). Its chunks and outcomes carry its own session
+  id, chunk and episode numbers, which the learner and the curriculum service check
+  against its token. An actor id already used by a live actor is refused by the curriculum
+  service (``id_in_use``), and the actor stops.
 - SIGTERM/SIGINT: the chunk in progress is dropped (the learner only takes whole T-step
   chunks), the liveliness token is withdrawn and the session closed.
 """
@@ -32,6 +38,8 @@ import torch
 import zenoh
 
 from common.config import TRAIN_TASKS, RunConfig
+from common.credentials import Credentials
+from common.keys import Keys
 from common.messages import (
     ASSIGN_REQUEST,
     ASSIGNMENTS,
@@ -49,8 +57,8 @@ from common.messages import (
     WeightsHeader,
 )
 from common.models.cts_policy import CTSPolicy
-from common.service import Service
-from common.transport import RELIABLE, query, wait_for
+from common.service import AlreadyRunningError, Service
+from common.transport import RELIABLE, query, query_reply, wait_for
 from common.wire import DecodeError, decode, encode
 from services.actor.assignments import fixed_assignments
 from services.actor.collector import RolloutCollector
@@ -61,6 +69,7 @@ from sim.env import END_CAUSES, EpisodeOutcome, Go1VecEnv
 log = logging.getLogger("actor")
 MAX_CONFIG_BYTES = 1 << 20
 MAX_WAIT_S = 10.0  # longest wait for new weights before collecting on the current ones
+SLOT_TRIES = 3  # a lease refused as ``no_token`` (the token not seen yet) is asked again
 
 
 class ActorStopped(Exception):  # noqa: N818 (a signal, not an error)
@@ -133,9 +142,16 @@ def decode_weights(
 
 class ActorService(Service):
     def __init__(
-        self, actor: str, run: str, router: str, metrics_port: int = 0, start_timeout_s: float = 120
+        self,
+        actor: str,
+        run: str,
+        router: str,
+        metrics_port: int = 0,
+        start_timeout_s: float = 120,
+        credentials: Credentials | None = None,
     ) -> None:
-        super().__init__("actor", run, router)
+        super().__init__("actor", run, router, credentials=credentials)
+        Keys(run).rollout(actor)  # a ValueError naming a bad id, before anything starts
         self.actor = actor
         self.metrics = ActorMetrics(self, run, actor)
         self.metrics_port = metrics_port
@@ -143,12 +159,16 @@ class ActorService(Service):
         self._lock = threading.Lock()
         self._pending_weights: tuple[int, dict[str, torch.Tensor], WeightsHeader] | None = None
         self._outbox: list[Outcome] = []  # outcomes of this chunk, sent after it
-        self._curriculum_alive = False
+        self._curricula: set[str] = set()  # live curriculum service sessions
+        self._learners: set[str] = set()  # live learner sessions
+        self._learner_session: str | None = None  # of the weights in use or pending
+        self._accepted_version = -1  # newest version taken from that session
         self._need_slots = True
         self._need_weights = False
         self._new_weights = threading.Event()
         self.version = -1
         self.chunk = 0
+        self.episodes = 0  # outcomes numbered so far (this session)
 
     # ------------------------------------------------------------------ start
     def start(self) -> None:
@@ -163,21 +183,17 @@ class ActorService(Service):
         self.declare(
             s.declare_subscriber(k.weights, self.guard("weights", self._on_weights)),
             s.liveliness().declare_subscriber(
-                f"{k.root}/alive/curriculum/*", self.guard("liveliness", self._on_curriculum),
-                history=True,
+                k.curricula_alive, self.guard("liveliness", self._on_curriculum), history=True
             ),
             s.liveliness().declare_subscriber(
-                f"{k.root}/alive/learner/*", self.guard("liveliness", self._on_learner)
+                k.learners_alive, self.guard("liveliness", self._on_learner)
             ),
         )  # fmt: skip
-        self.announce(self.actor)
-        got = wait_for(s, k.weights_latest, None, self.start_timeout_s)
-        if got is None:
-            raise RuntimeError(f"no weights from the learner within {self.start_timeout_s} s")
-        self._take_weights(got)
-        self._swap_weights()
-        if self.version < 0:
-            raise RuntimeError("the learner's weights do not fit the run's config (see above)")
+        for reply in s.liveliness().get(k.learners_alive, timeout=2.0):
+            if reply.ok is not None:
+                self._learners.add(Keys.last_chunk(str(reply.ok.key_expr)))
+        self.announce(self.actor, self.session_id)
+        self._first_weights()
         seed = cfg.seed + zlib.crc32(self.actor.encode())
         self.env = Go1VecEnv(cfg.env, seed=seed)
         self.level_rng = np.random.default_rng([seed % 2**32, 1])
@@ -202,6 +218,23 @@ class ActorService(Service):
             "slots leased" if not self._need_slots else "no curriculum yet: default assignments",
         )
 
+    def _first_weights(self) -> None:
+        """Ask for the latest weights until a learner whose token is live answers with
+        weights that fit the config (``start_timeout_s`` at most)."""
+        k, end = self.keys, time.monotonic() + self.start_timeout_s
+        while self.version < 0:
+            got = wait_for(self.session, k.weights_latest, None, max(0.1, end - time.monotonic()))
+            if got is not None:
+                self._take_weights(got)
+                self._swap_weights()
+            if self.version < 0 and time.monotonic() >= end:
+                raise RuntimeError(
+                    f"no weights that fit the run's config from a live learner within "
+                    f"{self.start_timeout_s} s (see the drops above)"
+                )
+            if self.version < 0:
+                time.sleep(0.5)
+
     def _fetch_config(self) -> RunConfig:
         got = wait_for(self.session, self.keys.config, None, self.start_timeout_s)
         if got is None:
@@ -222,22 +255,51 @@ class ActorService(Service):
             self.drops.drop("weights", err.reason, err.detail)
             return
         with self._lock:  # set under the lock: set exactly while weights are pending
-            self._pending_weights = (header.version, state, header)
-            self._new_weights.set()
+            reason = self._weights_refused(header)
+            if reason is None:
+                self._learner_session = header.learner_session
+                self._accepted_version = header.version
+                self._pending_weights = (header.version, state, header)
+                self._new_weights.set()
+        if reason is not None:
+            detail = f"v{header.version} of learner session {header.learner_session}"
+            self.drops.drop("weights", reason, detail)
+
+    def _weights_refused(self, header: WeightsHeader) -> str | None:
+        """Why weights are not taken (lock held): their learner session has no live token
+        (``unknown_learner``), or they are older than what that session already gave
+        (``old_version``). Another live session is a learner restart: any version."""
+        if header.learner_session not in self._learners:
+            return "unknown_learner"
+        same = header.learner_session == self._learner_session
+        if same and header.version < self._accepted_version:
+            return "old_version"
+        return None
 
     def _on_learner(self, sample: zenoh.Sample) -> None:
         """A (re)started learner: ask for its weights after this chunk, whatever their
         version (it may have resumed from a checkpoint behind ours)."""
-        if sample.kind == zenoh.SampleKind.PUT:
-            with self._lock:
+        session = Keys.last_chunk(str(sample.key_expr))
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._learners.add(session)
                 self._need_weights = True
+            else:
+                self._learners.discard(session)
 
     def _on_curriculum(self, sample: zenoh.Sample) -> None:
-        alive = sample.kind == zenoh.SampleKind.PUT
+        session = Keys.last_chunk(str(sample.key_expr))
         with self._lock:
-            if alive and not self._curriculum_alive:
+            was_alive = bool(self._curricula)
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._curricula.add(session)
+            else:
+                self._curricula.discard(session)
+            alive = bool(self._curricula)
+            if alive and not was_alive:
                 self._need_slots = True  # a (re)started service: ask for our slots again
-            self._curriculum_alive = alive
+        if alive == was_alive:
+            return
         log.info(
             "curriculum service %s",
             "up" if alive else "down: keeping slots and levels, dropping outcomes until it is back",
@@ -271,9 +333,22 @@ class ActorService(Service):
         """Lease one global slot per env; on success the slots apply at each env's next
         reset, except that a slot the actor already runs keeps the level the actor drew for
         it, whichever env gets it (the actor's is newer than a restarted service's). Without
-        an answer the actor keeps what it runs."""
-        req = encode(ASSIGN_REQUEST, AssignRequest(actor=self.actor, num_slots=self.env.num_envs))
-        got = query(self.session, self.keys.assign, req, timeout_s)
+        an answer the actor keeps what it runs. Raises ``AlreadyRunningError`` when the
+        service says a live actor already uses this id."""
+        req = AssignRequest(actor=self.actor, session=self.session_id, num_slots=self.env.num_envs)
+        for attempt in range(SLOT_TRIES):
+            got, err = query_reply(self.session, self.keys.assign, encode(ASSIGN_REQUEST, req),
+                                   timeout_s)  # fmt: skip
+            if err == b"id_in_use":
+                raise AlreadyRunningError(
+                    f"actor id {self.actor!r} is already used by a live actor of run "
+                    f"{self.run!r}: start this one with another --id"
+                )
+            if err != b"no_token" or attempt == SLOT_TRIES - 1:
+                break
+            time.sleep(0.5)  # our token has not reached the service yet
+        if err is not None:
+            self.drops.drop("assignments", "refused", err.decode(errors="replace")[:100])
         if got is None:
             self.metrics.curriculum_up.labels(*self.metrics.labels).set(0)
             return
@@ -295,7 +370,6 @@ class ActorService(Service):
         self._assign(np.arange(self.env.num_envs), slots)
         with self._lock:
             self._need_slots = False
-            self._curriculum_alive = True
         self.metrics.curriculum_up.labels(*self.metrics.labels).set(1)
 
     def _assign(self, envs: np.ndarray, slots: list[SlotAssignment]) -> None:
@@ -319,7 +393,8 @@ class ActorService(Service):
             if o.leg_contact:
                 m.leg_contact.labels(run, actor, name, kind).inc()
         keep = self.pending_slot != self.slot
-        records = advance_levels(self.env, outcomes, self.slot, self.level_rng, keep)
+        records = advance_levels(self.env, outcomes, self.slot, self.level_rng, keep, self.episodes)
+        self.episodes += len(records)
         hand_over(self.env, records, self.slot, self.pending_slot)
         self._outbox += records
         for o in outcomes:
@@ -340,14 +415,14 @@ class ActorService(Service):
         if not records:
             return
         with self._lock:
-            alive = self._curriculum_alive
+            alive = bool(self._curricula)
         if not alive:
             for _ in records:
                 self.drops.drop("outcomes", "curriculum_down", "service unreachable")
             return
         self.session.put(
             self.keys.outcome(self.actor),
-            encode(OUTCOMES, Outcomes(actor=self.actor, outcomes=records)),
+            encode(OUTCOMES, Outcomes(actor=self.actor, session=self.session_id, outcomes=records)),
         )
 
     # ------------------------------------------------------------------ loop
@@ -372,6 +447,7 @@ class ActorService(Service):
         episodes = info.summaries()
         header = RolloutHeader(
             actor=self.actor,
+            session=self.session_id,
             chunk=self.chunk,
             policy_version=self._chunk_version,
             num_steps=batch.num_steps,
@@ -393,7 +469,7 @@ class ActorService(Service):
         self.chunk += 1
         self._report(info.outcomes)
         with self._lock:
-            need = self._need_slots and self._curriculum_alive
+            need = self._need_slots and bool(self._curricula)
             need_weights, self._need_weights = self._need_weights, False
         if need:
             self._request_slots(timeout_s=2.0)

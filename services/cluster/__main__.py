@@ -1,12 +1,13 @@
 """A whole local cluster in one command: ``python -m services.cluster --actors 2``.
 
 Starts a Zenoh router, the learner, the curriculum service and N actors as separate
-processes on this machine (their logs go to ``<run-dir>/logs/``; ``cores.thread_split``
-shares the cores among them), prints one line per learner iteration (iteration,
-samples/s, mean reward, actors, curriculum level per terrain) and stops everything on
-Ctrl-C: actors first, then the learner (which writes a checkpoint), the curriculum service
-(which saves its state) and the router. Run it again with the same run folder and
-training continues where it stopped.
+processes on this machine, all on mutual TLS with the run's credentials
+(``<run-dir>/credentials``, made on the first start; ``--insecure``: plain TCP). Their logs
+go to ``<run-dir>/logs/``; ``cores.thread_split`` shares the cores among them. It prints
+one line per learner iteration (iteration, samples/s, mean reward, actors, curriculum level
+per terrain) and stops everything on Ctrl-C: actors first, then the learner (which writes
+a checkpoint), the curriculum service (which saves its state) and the router. Run it again
+with the same run folder and training continues where it stopped.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import time
 from pathlib import Path
 
 from common.config import load_config, make_config
+from common.credentials import Credentials, has_credentials, make_credentials
 from common.keys import Keys
 from common.messages import CURRICULUM_SUMMARY, PROGRESS, CurriculumSummary, Progress
 from common.transport import open_client
@@ -36,7 +38,10 @@ class Cluster:
         self.cfg = load_config(args.config) if args.config else make_config()
         self.run_dir = Path(args.run_dir or Path(self.cfg.trainer.log_dir) / self.cfg.name)
         self.logs = self.run_dir / "logs"
-        self.router = f"tcp/127.0.0.1:{args.port}"
+        creds = Path(args.credentials or self.run_dir / "credentials")
+        self.creds_dir = None if args.insecure else creds
+        scheme = "tcp" if args.insecure else "tls"
+        self.router = f"{scheme}/127.0.0.1:{args.port}"
         self.procs: dict[str, subprocess.Popen] = {}
         self.summary: CurriculumSummary | None = None
         self.stop = threading.Event()
@@ -52,12 +57,22 @@ class Cluster:
                 cmd, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
             )
 
+    def security(self) -> list[str]:
+        """The services' security flags; makes the run's credentials on first use."""
+        if self.creds_dir is None:
+            return ["--insecure"]
+        if not has_credentials(self.creds_dir):
+            make_credentials(self.creds_dir)
+            print(f"made the run's credentials in {self.creds_dir}", flush=True)
+        return ["--credentials", str(self.creds_dir)]
+
     def start(self) -> None:
         a, cfg, base = self.args, self.args.config, self.args.metrics_base
         config = ["--config", str(cfg)] if cfg else []
-        self._spawn("router", "services.router", "--listen", self.router)
+        security = self.security()
+        self._spawn("router", "services.router", "--listen", self.router, *security)
         time.sleep(0.5)
-        common = [*config, "--run-dir", str(self.run_dir), "--router", self.router]
+        common = [*config, "--run-dir", str(self.run_dir), "--router", self.router, *security]
         learner_threads, threads = thread_split(
             os.cpu_count() or 1, a.actors, self.cfg.cluster.max_policy_lag == 0
         )
@@ -85,6 +100,7 @@ class Cluster:
                 self.router,
                 "--metrics-port",
                 str(base + 2 + i),
+                *security,
             )
         print(
             f"cluster {self.cfg.name}: router {self.router}, learner, curriculum, "
@@ -95,7 +111,8 @@ class Cluster:
 
     def watch(self) -> None:
         keys = Keys(self.cfg.name)
-        session = open_client(self.router, stop=self.stop.is_set)
+        creds = None if self.creds_dir is None else Credentials.load(self.creds_dir, "observer")
+        session = open_client(self.router, creds, stop=self.stop.is_set)
         limit = self.cfg.cluster.max_message_bytes
 
         def on_progress(sample) -> None:
@@ -170,6 +187,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--actors", type=int, default=2, help="at least 1")
     parser.add_argument("--run-dir", type=Path, help="default: <trainer.log_dir>/<name>")
     parser.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1")
+    parser.add_argument(
+        "--credentials",
+        type=Path,
+        help="the cluster's credentials folder (default <run-dir>/credentials, made if missing)",
+    )
+    parser.add_argument(
+        "--insecure", action="store_true", help="plain TCP, no TLS and no authentication"
+    )
     parser.add_argument(
         "--metrics-base",
         type=int,

@@ -1,10 +1,11 @@
-"""``python -m services.curriculum --config FILE --run-dir DIR [--router EP] [--metrics-port N]
-[--lease-grace-s S]``
+"""``python -m services.curriculum --config FILE --run-dir DIR --credentials DIR [--router EP]
+[--metrics-port N] [--lease-grace-s S]``
 
 Flags override the environment (``CTS_ROUTER``, ``CTS_RUN_DIR``, ``CTS_METRICS_PORT``),
 which overrides the config (``cluster.router``, ``trainer.log_dir / name``,
 ``cluster.metrics_port_curriculum``; port 0: no metrics endpoint). Runs until SIGTERM or
-SIGINT, then saves the state and exits 0. ``--lease-grace-s``: how long leases restored
+SIGINT, then saves the state and exits 0; exits 3 when the learner's config differs or a
+curriculum service of the run is already live. ``--lease-grace-s``: how long leases restored
 from the state file wait for their actor (liveliness token, request or outcomes) before
 they are released.
 """
@@ -17,6 +18,7 @@ import os
 import sys
 from pathlib import Path
 
+from common.cli import add_security_flags, credentials_from_args, default_router
 from common.config import ConfigError, load_config, make_config
 
 
@@ -42,7 +44,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--router", help="Zenoh router endpoint (env CTS_ROUTER)")
     p.add_argument("--metrics-port", type=_port, help="0: none (env CTS_METRICS_PORT)")
     p.add_argument("--lease-grace-s", type=float, default=10.0, help="default 10")
+    add_security_flags(p)
     args = p.parse_args(argv)
+    args.credentials = credentials_from_args(p, args, "curriculum")
     if not args.lease_grace_s >= 0:
         p.error("--lease-grace-s must be >= 0")
     env = os.environ
@@ -72,14 +76,20 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    from common.service import AlreadyRunningError
     from services.curriculum.service import CurriculumService
 
     run_dir = args.run_dir or Path(cfg.trainer.log_dir) / cfg.name
-    router = args.router or cfg.cluster.router
+    router = args.router or default_router(args.credentials, cfg.cluster.router)
     service = CurriculumService(
-        cfg, run_dir, router, metrics_port=args.metrics_port, lease_grace_s=args.lease_grace_s
-    )
-    service.run_forever()
+        cfg, run_dir, router, metrics_port=args.metrics_port, lease_grace_s=args.lease_grace_s,
+        credentials=args.credentials,
+    )  # fmt: skip
+    try:
+        service.run_forever()
+    except AlreadyRunningError as err:
+        logging.getLogger("curriculum").error("%s", err)
+        return 3
     return 3 if service.refused else 0
 
 

@@ -3,10 +3,10 @@ curriculum rule to their episode outcomes, over Zenoh.
 
     cts/<run>/curriculum/assign               queryable: AssignRequest -> Assignments
     cts/<run>/outcomes/*                      subscriber: Outcomes -> checked, recorded
-    cts/<run>/alive/actor/*                   liveliness (history): DELETE releases the slots
+    cts/<run>/alive/actor/*/*                 liveliness (history): DELETE releases the slots
     cts/<run>/curriculum/state                queryable: CurriculumStateMsg (kind CURRICULUM_STATE)
     cts/<run>/curriculum/summary              pub: CurriculumSummary, every ~2 s and after changes
-    cts/<run>/alive/curriculum/0              liveliness token of this service
+    cts/<run>/alive/curriculum/<session>      liveliness token of this service
     cts/<run>/alive/learner/*                 liveliness (history): PUT -> query config
 
 Whenever a learner shows up, the service asks for the run's config (``config``) and refuses
@@ -24,6 +24,15 @@ The actors draw each slot's next level by the curriculum rule themselves, as its
 ends, so that it applies to the very next episode; their outcomes carry it, and the service
 checks that the rule could have made that move and records it (``CurriculumState.apply``).
 It sends nothing back: a slot's level reaches an actor when the slot is leased.
+
+What the service trusts (the router's access control already lets only actors send
+outcomes and slot requests, ``services/router/access_control.py``): a request or an
+outcome message must come from the actor it names (its key), in the session of that
+actor's live liveliness token, the first one if two processes use one id (the others'
+requests are answered ``id_in_use``, and such an actor stops); without a live token a
+request is answered ``no_token`` and leases nothing. Outcome numbers of a session only
+grow: an outcome numbered at or below one already taken is a replay and is dropped. A
+second curriculum service for a live run refuses to start.
 
 Zenoh runs the handlers on its own threads; one lock guards the state. No message can stop
 the service: decode errors are dropped and counted by reason, and any other
@@ -46,6 +55,7 @@ from pydantic import BaseModel
 
 from common import transport
 from common.config import TRAIN_TASKS, RunConfig, config_differences
+from common.credentials import Credentials
 from common.curriculum_state import (
     CurriculumState,
     PoolFullError,
@@ -88,8 +98,12 @@ class CurriculumService(Service):
         router: str,
         metrics_port: int | None = None,
         lease_grace_s: float = 10.0,
+        credentials: Credentials | None = None,
     ) -> None:
-        super().__init__("curriculum", cfg.name, router, cfg.cluster.drop_log_s)
+        super().__init__(
+            "curriculum", cfg.name, router, cfg.cluster.drop_log_s, credentials,
+            cfg.cluster.max_message_bytes,
+        )  # fmt: skip
         self.cfg = cfg
         self.run_dir = Path(run_dir)
         self.state_path = self.run_dir / cfg.cluster.curriculum_state
@@ -99,6 +113,8 @@ class CurriculumService(Service):
         self.max_bytes = cfg.cluster.max_message_bytes
 
         self._lock = threading.Lock()
+        self._sessions: dict[str, list[str]] = {}  # actor -> its live sessions, oldest first
+        self._last_episode: dict[tuple[str, str], int] = {}  # (actor, session) -> episode
         self.state, self.restored = self._restore()
         # the Prometheus counters count this process's episodes (a restart resets them)
         self._base_episodes = self._episode_counts()
@@ -150,6 +166,7 @@ class CurriculumService(Service):
         self.serve_metrics(self.metrics_port)
         s = self.open_session()
         k = self.keys
+        self.ensure_alone(k.curricula_alive, "a curriculum service")
         self.declare(
             s.declare_queryable(k.assign, self.guard("assign", self._on_assign)),
             s.declare_queryable(k.curriculum_state, self.guard("state", self._on_state)),
@@ -158,17 +175,19 @@ class CurriculumService(Service):
                 k.actors_alive, self.guard("liveliness", self._on_alive), history=True
             ),
             s.liveliness().declare_subscriber(
-                f"{k.root}/alive/learner/*", self.guard("liveliness", self._on_learner),
-                history=True,
+                k.learners_alive, self.guard("liveliness", self._on_learner), history=True
             ),
         )  # fmt: skip
-        self.announce("0")
+        self.announce(self.session_id)
         self._ticker = threading.Thread(target=self._tick_loop, name="curriculum-tick", daemon=True)
         self._ticker.start()
 
     def on_close(self) -> None:
-        """Stop the ticker and save the state (the handlers are already withdrawn)."""
+        """Stop the ticker and save the state (the handlers are already withdrawn), unless
+        the service never ran (it refused to start beside a live one)."""
         self._stop_ticker.set()
+        if not self.announced:
+            return
         if self._ticker is not None:
             self._ticker.join(timeout=5.0)
         with self._lock:
@@ -197,6 +216,11 @@ class CurriculumService(Service):
             query.reply_err(err.reason.encode())
             return
         with self._lock:
+            refused = self._sender_refused(req.actor, req.session)
+            if refused:
+                self.drops.drop("assign", refused, f"{req.actor} session {req.session}")
+                query.reply_err(refused.encode())
+                return
             try:
                 slots = self.state.lease(req.actor, req.num_slots)
             except PoolFullError as err:
@@ -225,8 +249,35 @@ class CurriculumService(Service):
         if not msg.outcomes:
             return
         with self._lock:
-            if self.state.apply(msg):
+            refused = self._sender_refused(msg.actor, msg.session)
+            fresh = [] if refused else self._fresh(msg)
+            if fresh and self.state.apply(msg.model_copy(update={"outcomes": fresh})):
                 self._changed()
+        if refused:
+            self.drops.drop("outcomes", refused, f"{msg.actor} session {msg.session}")
+        for _ in range(len(msg.outcomes) - len(fresh) if not refused else 0):
+            self.drops.drop("outcomes", "replay", f"{msg.actor} session {msg.session}")
+
+    def _sender_refused(self, actor: str, session: str) -> str | None:
+        """Why ``actor``'s ``session`` may not lease or report (lock held): no live token
+        (``no_token``), or not the id's first live session (``id_in_use``)."""
+        live = self._sessions.get(actor, [])
+        if session not in live:
+            return "no_token"
+        return None if live[0] == session else "id_in_use"
+
+    def _fresh(self, msg: Outcomes) -> list:
+        """The outcomes numbered above every one this session sent before, in order (lock
+        held); the rest are replays."""
+        key = (msg.actor, msg.session)
+        last = self._last_episode.get(key, -1)
+        fresh = []
+        for o in msg.outcomes:
+            if o.episode > last:
+                fresh.append(o)
+                last = o.episode
+        self._last_episode[key] = last
+        return fresh
 
     def _on_learner(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
@@ -255,14 +306,23 @@ class CurriculumService(Service):
             self.request_stop()
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        actor = Keys.last_chunk(str(sample.key_expr))
+        actor, session = Keys.actor_token(str(sample.key_expr))
         with self._lock:
+            live = self._sessions.setdefault(actor, [])
             if sample.kind == zenoh.SampleKind.PUT:
-                if self.state.confirm(actor):
+                if session not in live:
+                    live.append(session)
+                if len(live) == 1 and self.state.confirm(actor):
                     n = len(self.state.leased_to(actor))
                     log.info("actor %s is alive: its %d restored slots stay leased", actor, n)
                 return
-            released = self.state.release(actor)
+            first = bool(live) and live[0] == session
+            if session in live:
+                live.remove(session)
+            if not live:
+                del self._sessions[actor]
+            self._last_episode.pop((actor, session), None)
+            released = self.state.release(actor) if first else []
             if released:
                 self._changed()
         if released:

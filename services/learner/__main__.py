@@ -1,12 +1,23 @@
-"""The learner service: ``python -m services.learner --config FILE --run-dir DIR``."""
+"""The learner service: ``python -m services.learner --config FILE --run-dir DIR
+--credentials DIR``."""
 
 from __future__ import annotations
 
 import argparse
+import logging
+import sys
 from pathlib import Path
 
-from common.cli import add_router_flag, env_default, setup_logging
+from common.cli import (
+    add_router_flag,
+    add_security_flags,
+    credentials_from_args,
+    default_router,
+    env_default,
+    setup_logging,
+)
 from common.config import load_config, make_config
+from common.service import AlreadyRunningError
 from services.learner.service import LearnerService
 
 
@@ -37,15 +48,22 @@ def main(argv: list[str] | None = None) -> None:
         help="torch threads for the update (env CTS_THREADS; default: trainer.torch_threads)",
     )
     add_router_flag(parser)
+    add_security_flags(parser)
     args = parser.parse_args(argv)
     setup_logging("learner")
+    creds = credentials_from_args(parser, args, "learner")
     cfg = load_config(args.config) if args.config else make_config()
     run_dir = args.run_dir or Path(cfg.trainer.log_dir) / cfg.name
     port = None if args.metrics_port is None else int(args.metrics_port)
-    router = args.router or cfg.cluster.router
-    service = LearnerService(cfg, run_dir, router, port, int(args.threads))
-    service.start()
-    service.run_forever()
+    router = args.router or default_router(creds, cfg.cluster.router)
+    service = LearnerService(cfg, run_dir, router, port, int(args.threads), creds)
+    try:
+        service.start()
+        service.run_forever()
+    except AlreadyRunningError as err:
+        logging.getLogger("learner").error("%s", err)
+        service.close()
+        sys.exit(3)
 
 
 if __name__ == "__main__":

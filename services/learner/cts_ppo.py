@@ -34,6 +34,7 @@ student samples z_t is detached, so that psi_t is shaped by the teacher group's 
 
 from __future__ import annotations
 
+import copy
 import logging
 from dataclasses import dataclass, field
 
@@ -48,6 +49,26 @@ from services.learner.critic import MultiCritic
 
 LR_MIN, LR_MAX = 1e-5, 1e-2  # adaptive-KL learning-rate bounds (rsl-rl's)
 log = logging.getLogger(__name__)
+
+
+class BadBatchError(ValueError):
+    """A batch left the policy, the critic, POPArt or a normaliser non-finite; the update
+    was undone."""
+
+
+def non_finite_tensors(tree: object, prefix: str = "") -> list[str]:
+    """Dotted names of the float tensors in a nested dict/list of ``tree`` that hold a NaN
+    or an infinity."""
+    if isinstance(tree, torch.Tensor):
+        bad = tree.is_floating_point() and not bool(torch.isfinite(tree).all())
+        return [prefix or "<tensor>"] if bad else []
+    if isinstance(tree, dict):
+        items = tree.items()
+    elif isinstance(tree, (list, tuple)):
+        items = enumerate(tree)
+    else:
+        return []
+    return [n for k, v in items for n in non_finite_tensors(v, f"{prefix}.{k}".lstrip("."))]
 
 
 @dataclass
@@ -126,9 +147,21 @@ class CTSPPO:
 
     # ------------------------------------------------------------------ one update
     def update(self, batch: RolloutBatch) -> UpdateStats:
-        """Validate ``batch``, then PPO epochs and distillation; returns what happened."""
+        """Validate ``batch``, then PPO epochs and distillation; returns what happened.
+        (``validate`` refuses non-finite values.) Raises ``BadBatchError`` for a batch whose
+        update left any weight, optimiser moment, POPArt statistic or normaliser non-finite: that
+        update is undone first, so a bad batch changes nothing."""
         batch.validate(self.cfg)
         b = batch.to(self.device)
+        before = copy.deepcopy(self.state_dict())
+        stats = self._update(b)
+        bad = non_finite_tensors(self.state_dict())
+        if bad:
+            self.load_state_dict(before)
+            raise BadBatchError(f"the update left {', '.join(bad[:5])} non-finite: undone")
+        return stats
+
+    def _update(self, b: RolloutBatch) -> UpdateStats:
         stats = UpdateStats()
         returns, advantages = self._returns_and_advantages(b)
         self._ppo_epochs(b, returns, advantages, stats)

@@ -55,6 +55,7 @@ from sim.curriculum_step import advance_levels
 from sim.env import EpisodeOutcome, Go1VecEnv
 
 TRAINER = "trainer"  # the in-process curriculum's one lease holder
+TRAINER_SESSION = "0" * 16  # the trainer is its own only actor
 
 
 @dataclass
@@ -108,7 +109,8 @@ class Trainer:
         """The curriculum rule on finished episodes, before their envs reset."""
         records = advance_levels(self.env, outcomes, self.slot_of_env, self.curriculum_rng)
         if records:
-            self.curriculum.apply(Outcomes(actor=TRAINER, outcomes=records))
+            msg = Outcomes(actor=TRAINER, session=TRAINER_SESSION, outcomes=records)
+            self.curriculum.apply(msg)
 
     def mean_levels(self) -> dict[str, float]:
         """Mean curriculum level per training task."""

@@ -18,6 +18,15 @@ Message flow (keys in ``common/keys.py``):
 
 A chunk made by weights newer than the learner's (published before a restart, lost since)
 is dropped as ``future_version``; actors take whatever version the learner publishes.
+
+What the learner trusts (the router's access control already lets only actors put
+rollouts, ``services/router/access_control.py``): a chunk's actor id must be its key's, and
+its session that of the actor's live liveliness token (the first one, if two processes use
+one id: ``id_in_use``); a chunk number a session already sent is a ``duplicate``. The
+queue is bounded in env-steps and in bytes (``queue_full``). A batch whose update leaves
+any statistic or weight non-finite is undone and skipped (``bad_batch``); a checkpoint
+that cannot be written (disk full, non-finite state) is logged and counted, and training
+goes on. A second learner for a live run refuses to start.
 """
 
 from __future__ import annotations
@@ -35,7 +44,9 @@ import torch
 import zenoh
 from prometheus_client import Histogram
 
+from common.atomic_file import WriteError
 from common.config import NUM_LEVELS, TRAIN_TASKS, RunConfig
+from common.credentials import Credentials
 from common.keys import Keys
 from common.messages import (
     CONFIG,
@@ -59,12 +70,13 @@ from common.rollout import (
 from common.service import Service
 from common.wire import DecodeError, check_arrays, decode, encode
 from services.learner.checkpoint import (
+    NonFiniteStateError,
     learner_state,
     load_checkpoint,
     restore_newest,
     save_checkpoint,
 )
-from services.learner.cts_ppo import CTSPPO, UpdateStats
+from services.learner.cts_ppo import CTSPPO, BadBatchError, UpdateStats
 from services.learner.report import (
     PrometheusReport,
     iteration_scalars,
@@ -82,10 +94,12 @@ class Chunk:
 
     header: RolloutHeader
     arrays: dict[str, np.ndarray]
+    nbytes: int = 0  # the message's size
 
 
 def weights_message(
     policy: torch.nn.Module,
+    learner_session: str,
     version: int,
     chunks_per_actor: int = 0,
     chunks_done: dict[str, int] | None = None,
@@ -95,6 +109,7 @@ def weights_message(
     arrays = {k: v.detach().cpu().numpy() for k, v in policy.state_dict().items()}
     header = WeightsHeader(
         version=version,
+        learner_session=learner_session,
         published_at=time.time(),
         chunks_per_actor=chunks_per_actor,
         chunks_done=dict(chunks_done or {}),
@@ -116,7 +131,7 @@ def decode_chunk(payload: bytes, cfg: RunConfig) -> Chunk:
         )
     dims = rollout_dims(header.num_steps, header.num_envs, header.num_students)
     check_arrays(arrays, rollout_specs(cfg), dims)
-    return Chunk(header, arrays)
+    return Chunk(header, arrays, len(payload))
 
 
 def chunk_batch(chunk: Chunk, cfg: RunConfig) -> RolloutBatch:
@@ -145,6 +160,12 @@ class LearnerMetrics:
         self.received = svc.counter("learner_rollouts_received", "Rollout chunks accepted", "actor")
         self.env_steps = svc.counter("learner_env_steps", "Env-steps used in updates")
         self.report = PrometheusReport(svc)
+        self.bad_batches = svc.counter(
+            "learner_bad_batches", "Batches skipped: their update left a non-finite state"
+        )
+        self.checkpoint_failures = svc.counter(
+            "learner_checkpoint_failures", "Checkpoints not written, by reason", "reason"
+        )
 
 
 class LearnerService(Service):
@@ -155,9 +176,13 @@ class LearnerService(Service):
         router: str,
         metrics_port: int | None = None,
         threads: int = 0,
+        credentials: Credentials | None = None,
     ) -> None:
         """``threads``: torch threads for the update (0: ``trainer.torch_threads``)."""
-        super().__init__("learner", cfg.name, router, cfg.cluster.drop_log_s)
+        super().__init__(
+            "learner", cfg.name, router, cfg.cluster.drop_log_s, credentials,
+            cfg.cluster.max_message_bytes,
+        )  # fmt: skip
         self.cfg, self.run_dir = cfg, Path(run_dir)
         if threads := threads or cfg.trainer.torch_threads:
             torch.set_num_threads(threads)
@@ -180,12 +205,15 @@ class LearnerService(Service):
         lag = cfg.cluster.max_policy_lag
         self._queue_limit = (lag + 2) * cfg.cluster.learner_batch_env_steps
         self._queued_steps = 0
+        self._queued_bytes = 0
         self._queue_lock = threading.Lock()
         self._received: dict[str, int] = {}  # actor -> number of its last chunk received
         self._queued_of: dict[str, int] = {}  # actor -> its chunks waiting in the queue
         self._gone: set[str] = set()  # actors whose token went away, until it is back
+        self._sessions: dict[str, list[str]] = {}  # actor -> its live sessions, oldest first
+        self._last_chunk: dict[tuple[str, str], int] = {}  # (actor, session) -> chunk number
         self._share = 0  # chunks per actor asked for in the last weights
-        self._weights = weights_message(self.alg.policy, self.iteration)
+        self._weights = weights_message(self.alg.policy, self.session_id, self.iteration)
         self._weights_lock = threading.Lock()
         self._config_msg = encode(CONFIG, ConfigReply(config=cfg.model_dump(mode="json")))
 
@@ -193,6 +221,7 @@ class LearnerService(Service):
     def start(self) -> None:
         s = self.open_session()
         k = self.keys
+        self.ensure_alone(k.learners_alive, "a learner")
         self.declare(
             s.declare_queryable(k.config, self.guard("config", self._on_config_query)),
             s.declare_queryable(k.weights_latest, self.guard("weights", self._on_weights_query)),
@@ -201,13 +230,13 @@ class LearnerService(Service):
                 k.curriculum_summary, self.guard("curriculum_summary", self._on_summary)
             ),
             s.liveliness().declare_subscriber(
-                k.actors_alive, self.guard("liveliness", self._on_actor_alive)
+                k.actors_alive, self.guard("liveliness", self._on_actor_alive), history=True
             ),
         )
         self._pub_weights = s.declare_publisher(k.weights)
         self.declare(self._pub_weights)
+        self.announce(self.session_id)  # before the weights: actors take only a live learner's
         self._pub_weights.put(self._weights)
-        self.announce("0")
         log.info(
             "learner of run %s at iteration %d, router %s",
             self.cfg.name,
@@ -224,12 +253,42 @@ class LearnerService(Service):
         query.reply(query.key_expr, payload)
 
     def _on_actor_alive(self, sample: zenoh.Sample) -> None:
-        actor = Keys.last_chunk(str(sample.key_expr))
-        if sample.kind == zenoh.SampleKind.DELETE:
-            self.forget_actor(actor)
-        else:
-            with self._queue_lock:
+        actor, session = Keys.actor_token(str(sample.key_expr))
+        with self._queue_lock:
+            live = self._sessions.setdefault(actor, [])
+            if sample.kind == zenoh.SampleKind.PUT:
+                if session not in live:
+                    live.append(session)
                 self._gone.discard(actor)
+                if len(live) > 1:
+                    log.warning("actor id %s is used by %d processes: only the first "
+                                "one's chunks are taken", actor, len(live))  # fmt: skip
+                return
+            first = bool(live) and live[0] == session
+            if session in live:
+                live.remove(session)
+            if not live:
+                del self._sessions[actor]
+            self._last_chunk.pop((actor, session), None)
+        if first:
+            self.forget_actor(actor)
+
+    def _sender_refused(self, key: str, h: RolloutHeader) -> str | None:
+        """Why a chunk is not the actor's it claims to be (queue lock held): another actor's
+        key (``actor_mismatch``), no live token of its session (``no_token``), a session that
+        is not the id's first (``id_in_use``), or a number it sent before (``duplicate``)."""
+        if Keys.last_chunk(key) != h.actor:
+            return "actor_mismatch"
+        live = self._sessions.get(h.actor, [])
+        if h.session not in live:
+            return "no_token"
+        if live[0] != h.session:
+            return "id_in_use"
+        last = self._last_chunk.get((h.actor, h.session), -1)
+        if h.chunk <= last:
+            return "duplicate"
+        self._last_chunk[(h.actor, h.session)] = h.chunk
+        return None
 
     def forget_actor(self, actor: str) -> None:
         """An actor is gone: its chunk count leaves the weights messages, and a chunk of it
@@ -247,6 +306,12 @@ class LearnerService(Service):
         except DecodeError as err:
             self.drops.drop("rollout", err.reason, err.detail)
             return
+        with self._queue_lock:
+            refused = self._sender_refused(str(sample.key_expr), chunk.header)
+        if refused:
+            h = chunk.header
+            self.drops.drop("rollout", refused, f"{h.actor} session {h.session} chunk {h.chunk}")
+            return
         self._arrive(chunk)
 
     def _arrive(self, chunk: Chunk) -> None:
@@ -257,15 +322,20 @@ class LearnerService(Service):
         with self._queue_lock:
             if h.actor not in self._gone:
                 self._received[h.actor] = h.chunk
-            full = not reason and self._queued_steps + steps > self._queue_limit
+            full = not reason and (
+                self._queued_steps + steps > self._queue_limit
+                or self._queued_bytes + chunk.nbytes > self.cfg.cluster.learner_queue_bytes
+            )
             if not (reason or full):
                 self._queued_steps += steps
+                self._queued_bytes += chunk.nbytes
                 self._queued_of[h.actor] = self._queued_of.get(h.actor, 0) + 1
         if reason:
             detail = f"version {h.policy_version}, learner {self.iteration}"
             self.drops.drop("rollout", reason, detail)
         elif full:  # actors outpace the learner: what would queue here would go stale
-            self.drops.drop("rollout", "queue_full", f"{self._queued_steps} queued")
+            detail = f"{self._queued_steps} env-steps, {self._queued_bytes} bytes queued"
+            self.drops.drop("rollout", "queue_full", detail)
         else:
             self.chunks.put(chunk)
 
@@ -306,7 +376,8 @@ class LearnerService(Service):
                 return None
             if time.monotonic() - last_publish > REPUBLISH_S:  # e.g. actors that missed it
                 payload = weights_message(
-                    self.alg.policy, self.iteration, self._share, self.chunks_done()
+                    self.alg.policy, self.session_id, self.iteration, self._share,
+                    self.chunks_done(),
                 )  # with what is in flight now: chunks may have been dropped since
                 with self._weights_lock:
                     self._weights = payload
@@ -318,6 +389,7 @@ class LearnerService(Service):
                 continue
             with self._queue_lock:
                 self._queued_steps -= chunk.header.num_steps * chunk.header.num_envs
+                self._queued_bytes -= chunk.nbytes
                 actor = chunk.header.actor
                 self._queued_of[actor] -= 1  # used or dropped below
                 if not self._queued_of[actor] and actor not in self._received:
@@ -342,11 +414,19 @@ class LearnerService(Service):
             return None
         chunks, batch = got
         t0 = time.perf_counter()
-        stats = self.alg.update(batch)
+        try:
+            stats = self.alg.update(batch)
+        except BadBatchError as err:  # the update was undone: nothing of the batch stays
+            self.metrics.bad_batches.labels(self.cfg.name).inc()
+            for _ in chunks:
+                self.drops.drop("rollout", "bad_batch", str(err))
+            return None
         update_s = time.perf_counter() - t0
         self.iteration += 1
         self._share = self._chunks_per_actor(chunks)
-        payload = weights_message(self.alg.policy, self.iteration, self._share, self.chunks_done())
+        payload = weights_message(
+            self.alg.policy, self.session_id, self.iteration, self._share, self.chunks_done()
+        )
         with self._weights_lock:
             self._weights = payload
         self._pub_weights.put(payload)
@@ -416,13 +496,21 @@ class LearnerService(Service):
         with self._queue_lock:
             return {a: n - self._queued_of.get(a, 0) for a, n in self._received.items()}
 
-    def save(self) -> Path:
+    def save(self) -> Path | None:
+        """Write a checkpoint; on failure (a full disk, a non-finite state) log and count
+        it and return None: training goes on, the previous checkpoints stay."""
         state = learner_state(self.cfg, self.iteration, self.alg)
         with self._max_level_lock:
             state["curriculum_max_level"] = dict(self.max_level)
-        return save_checkpoint(
-            self.ckpt_dir, self.iteration, state, self.cfg.trainer.keep_checkpoints
-        )
+        try:
+            return save_checkpoint(
+                self.ckpt_dir, self.iteration, state, self.cfg.trainer.keep_checkpoints
+            )
+        except (WriteError, NonFiniteStateError) as err:
+            reason = "write_error" if isinstance(err, WriteError) else "non_finite"
+            self.metrics.checkpoint_failures.labels(self.cfg.name, reason).inc()
+            log.error("checkpoint of iteration %d not written: %s", self.iteration, err)
+            return None
 
     def serve(self) -> None:
         """Iterate until stopped (SIGTERM/SIGINT) or ``trainer.iterations`` are done."""
@@ -430,6 +518,6 @@ class LearnerService(Service):
             self.step()
 
     def on_close(self) -> None:
-        if self.iteration:
+        if self.iteration and self.announced:  # not a learner that refused to start
             self.save()
         log.info("learner stopped at iteration %d", self.iteration)
