@@ -1,8 +1,9 @@
 """The distributed services as real processes on a real Zenoh router, loopback only.
 
-One small cluster (router, learner, curriculum, two actors) serves the tests of this
-module in order: it trains, survives malformed messages, loses an actor to SIGKILL and
-gets a new one, and has its learner and its curriculum service restarted.
+One small cluster (router, learner, curriculum, two actors; mutual TLS with the run's
+credentials, as users run it) serves the tests of this module in order: it trains,
+survives malformed messages, loses an actor to SIGKILL and gets a new one, and has its
+learner and its curriculum service restarted.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from batches import random_batch
 from prometheus_client.parser import text_string_to_metric_families
 
 from common.config import load_config
+from common.credentials import Credentials, make_credentials
 from common.curriculum_state import CurriculumState, CurriculumStateMsg
 from common.keys import Keys
 from common.messages import CURRICULUM_STATE, OUTCOMES, ROLLOUT, RolloutHeader
@@ -100,7 +102,8 @@ class Cluster:
         self.cfg = tmp / "run.yaml"
         self.cfg.write_text(CONFIG)
         self.run_dir = tmp / "run"
-        self.router = f"tcp/127.0.0.1:{free_port()}"
+        self.creds = make_credentials(tmp / "credentials")
+        self.router = f"tls/127.0.0.1:{free_port()}"
         self.ports = {k: free_port() for k in ("learner", "curriculum", "a1", "a2", "a3")}
         self.procs: dict[str, subprocess.Popen] = {}
         self.keys = Keys(RUN)
@@ -113,9 +116,11 @@ class Cluster:
             str(self.run_dir),
             "--router",
             self.router,
+            "--credentials",
+            str(self.creds),
         ]
         args = {
-            "router": ["services.router", "--listen", self.router],
+            "router": ["services.router", "--listen", self.router, *common[-2:]],
             "learner": ["services.learner", *common, "--metrics-port", str(self.ports["learner"])],
             "curriculum": [
                 "services.curriculum",
@@ -135,6 +140,8 @@ class Cluster:
             self.router,
             "--metrics-port",
             str(self.ports[name]),
+            "--credentials",
+            str(self.creds),
         ]
         log = open(self.tmp / f"{name}.log", "ab")
         env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
@@ -183,7 +190,16 @@ def cluster(tmp_path_factory) -> Iterator[Cluster]:
 
 @pytest.fixture(scope="module")
 def session(cluster: Cluster):
-    s = open_client(cluster.router)
+    """A client with the observer identity (it reads; it may put nothing)."""
+    s = open_client(cluster.router, Credentials.load(cluster.creds, "observer"))
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def actor_session(cluster: Cluster):
+    """A client with the actor identity, as a misbehaving actor machine has."""
+    s = open_client(cluster.router, Credentials.load(cluster.creds, "actor"))
     yield s
     s.close()
 
@@ -230,13 +246,14 @@ def test_cluster_trains_and_every_service_serves_curriculum_levels(cluster, sess
             assert {dict(lab)["terrain"] for lab in levels} >= {"flat", "gap"}, name
 
 
-def test_malformed_messages_are_dropped_and_counted(cluster, session) -> None:
+def test_malformed_messages_are_dropped_and_counted(cluster, actor_session) -> None:
     rollout_key, outcome_key = cluster.keys.rollout("intruder"), cluster.keys.outcome("intruder")
     bad_version = msgpack.packb(
         {"schema": SCHEMA_VERSION + 7, "kind": ROLLOUT, "header": {}, "arrays": {}}
     )
     header = RolloutHeader(
         actor="intruder",
+        session="0" * 16,
         chunk=0,
         policy_version=int(cluster.iteration()),
         num_steps=8,
@@ -247,10 +264,10 @@ def test_malformed_messages_are_dropped_and_counted(cluster, session) -> None:
     batch = random_batch(load_config(cluster.cfg), t=8, n=1, s=0)
     arrays = {f: getattr(batch, f).numpy() for f in batch.__dataclass_fields__}
     arrays["rewards"][3, 0] = np.nan  # everything else is a valid chunk
-    put = functools.partial(session.put, **RELIABLE)
+    put = functools.partial(actor_session.put, **RELIABLE)
     put(rollout_key, b"\x00garbage")
     put(rollout_key, bad_version)
-    put(rollout_key, b"x" * 9_000_000)  # over cluster.max_message_bytes
+    put(rollout_key, b"x" * 9_000_000)  # over cluster.max_message_bytes: Zenoh drops it
     put(rollout_key, encode(ROLLOUT, header, arrays))
     outcome = {
         "slot": 0,
@@ -272,7 +289,7 @@ def test_malformed_messages_are_dropped_and_counted(cluster, session) -> None:
     put(outcome_key, b"\x01\x02")
     put(outcome_key, unknown_task)
     lp, cp = cluster.ports["learner"], cluster.ports["curriculum"]
-    for reason in ("not_msgpack", "schema_version", "too_large", "non_finite"):
+    for reason in ("not_msgpack", "schema_version", "non_finite"):
         wait_until(
             lambda r=reason: (
                 metric(lp, "learner_messages_dropped_total", channel="rollout", reason=r) >= 1

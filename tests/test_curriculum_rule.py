@@ -22,6 +22,8 @@ from common.curriculum_state import (
 )
 from common.messages import Outcome, Outcomes
 
+S = "0123456789abcdef"  # an actor session id
+
 DRAWS = 20_000
 TOL = 0.015
 
@@ -176,7 +178,7 @@ def test_pool_limit() -> None:
 def _outcome(s, success: bool = True, failure: bool = False, **over) -> Outcome:
     """An outcome of slot ``s`` at its level, with the level the rule would give after a
     success (one up) or a failure (one down) unless ``next_level`` is given."""
-    fields = {"slot": s.slot, "task": s.task, "level": s.level, "group": s.group}
+    fields = {"slot": s.slot, "episode": 0, "task": s.task, "level": s.level, "group": s.group}
     fields.update(over)
     lv = fields["level"]
     step = min(lv + 1, NUM_LEVELS - 1) if success else max(lv - 1, 0) if failure else lv
@@ -199,7 +201,7 @@ def test_is_allowed_accepts_exactly_what_the_rule_draws() -> None:
 def test_apply_records_the_actors_levels_and_counts() -> None:
     st = _state()
     slots = st.lease("a1", 12)
-    assert st.apply(Outcomes(actor="a1", outcomes=[_outcome(s) for s in slots])) == 12
+    assert st.apply(Outcomes(actor="a1", session=S, outcomes=[_outcome(s) for s in slots])) == 12
     assert all(s.level == 1 for s in st.slots)
     flat = TRAIN_TASKS.index("flat")
     n_flat = sum(s.task == flat for s in slots)
@@ -212,9 +214,9 @@ def test_apply_records_the_actors_levels_and_counts() -> None:
 
     # a success may also send a slot to any easier level; neither keeps it
     s0 = st.slots[0]
-    st.apply(Outcomes(actor="a1", outcomes=[_outcome(s0, next_level=0)]))
+    st.apply(Outcomes(actor="a1", session=S, outcomes=[_outcome(s0, next_level=0)]))
     assert s0.level == 0
-    st.apply(Outcomes(actor="a1", outcomes=[_outcome(s0, success=False)]))
+    st.apply(Outcomes(actor="a1", session=S, outcomes=[_outcome(s0, success=False)]))
     assert s0.level == 0 and st.counters[s0.task].episodes == n_flat + 2
     assert st.resyncs == 0 and not st.ignored
 
@@ -223,7 +225,7 @@ def test_apply_takes_the_lease_holders_level_when_they_disagree() -> None:
     """A restarted service's state may be older than the actor's last outcomes."""
     st = _state()
     (s,) = st.lease("a1", 1)
-    assert st.apply(Outcomes(actor="a1", outcomes=[_outcome(s, level=3)])) == 1
+    assert st.apply(Outcomes(actor="a1", session=S, outcomes=[_outcome(s, level=3)])) == 1
     assert st.slots[0].level == 4 and st.resyncs == 1 and not st.ignored
 
 
@@ -240,7 +242,7 @@ def test_apply_ignores_foreign_stale_and_impossible_outcomes() -> None:
         _outcome(a[0], next_level=3),  # a success moves one level up, not three
         _outcome(a[0], success=False, failure=False, next_level=1),  # neither keeps it
     ]
-    assert st.apply(Outcomes(actor="a1", outcomes=bad)) == 0
+    assert st.apply(Outcomes(actor="a1", session=S, outcomes=bad)) == 0
     assert st.ignored == {
         "not_leased": 1,
         "stale_assignment": 2,
@@ -251,7 +253,7 @@ def test_apply_ignores_foreign_stale_and_impossible_outcomes() -> None:
     assert st.counters == {}
     assert all(s.level == 0 for s in st.slots)
     st.release("a1")
-    assert st.apply(Outcomes(actor="a1", outcomes=[_outcome(a[0])])) == 0
+    assert st.apply(Outcomes(actor="a1", session=S, outcomes=[_outcome(a[0])])) == 0
     assert st.ignored["not_leased"] == 2
 
 
@@ -263,7 +265,7 @@ def test_save_load_round_trip(tmp_path: Path) -> None:
     st.lease("a2", 5)
     for _ in range(5):
         outs = [_outcome(s, success=bool(s.slot % 3)) for s in st.slots if s.actor == "a1"]
-        st.apply(Outcomes(actor="a1", outcomes=outs))
+        st.apply(Outcomes(actor="a1", session=S, outcomes=outs))
     st.release("a2")
     st.lease("a3", 2)
     path = tmp_path / "sub" / "state.json"

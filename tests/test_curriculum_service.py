@@ -1,5 +1,8 @@
 """The curriculum service as a real process over real Zenoh on loopback: leases, outcomes
-and the levels they record, liveliness, restart with persisted state, and bad messages."""
+and the levels they record, liveliness, restart with persisted state, and bad messages.
+
+The link is plain TCP (``--insecure``): what is tested here is the service's own logic;
+``test_security.py`` runs it on mutual TLS with access control."""
 
 from __future__ import annotations
 
@@ -12,8 +15,9 @@ import sys
 import threading
 import time
 import urllib.request
+import zlib
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import msgpack
@@ -83,6 +87,7 @@ class Service:
             sys.executable, "-m", "services.curriculum", "--config", str(self.config),
             "--run-dir", str(self.run_dir), "--router", self.router,
             "--metrics-port", str(self.metrics_port), "--lease-grace-s", str(self.grace_s),
+            "--insecure",
         ]  # fmt: skip
         with self.log.open("a") as log:
             self.proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=log)
@@ -106,11 +111,34 @@ class Service:
             return r.read().decode()
 
 
+def session_of(actor: str) -> str:
+    """A fixed session id per actor name."""
+    return f"{zlib.crc32(actor.encode()):016x}"
+
+
 @dataclass
 class Cluster:
     client: zenoh.Session
     keys: Keys
     service: Service
+    tokens: dict[str, zenoh.LivelinessToken] = field(default_factory=dict)
+    episodes: dict[str, int] = field(default_factory=dict)
+
+    def hold_token(self, actor: str) -> None:
+        """Declare ``actor``'s liveliness token (its session: ``session_of``)."""
+        if actor not in self.tokens:
+            key = self.keys.alive("actor", actor, session_of(actor))
+            self.tokens[actor] = self.client.liveliness().declare_token(key)
+
+    def drop_token(self, actor: str) -> None:
+        self.tokens.pop(actor).undeclare()
+
+    def outcomes(self, actor: str, outs: list[Outcome]) -> bytes:
+        """An outcomes message of ``actor``'s session, the outcomes numbered on from the last."""
+        first = self.episodes.get(actor, 0)
+        outs = [o.model_copy(update={"episode": first + i}) for i, o in enumerate(outs)]
+        self.episodes[actor] = first + len(outs)
+        return encode(OUTCOMES, Outcomes(actor=actor, session=session_of(actor), outcomes=outs))
 
     def state(self) -> CurriculumStateMsg:
         raw = query(self.client, self.keys.curriculum_state, None, 3.0)
@@ -138,10 +166,16 @@ class Cluster:
         assert got is not None, "curriculum service did not come up: " + self.service_log()
 
     def assign(self, actor: str, n: int) -> Assignments:
-        payload = encode(ASSIGN_REQUEST, AssignRequest(actor=actor, num_slots=n))
-        raw = query(self.client, self.keys.assign, payload, 3.0)
-        assert raw is not None, "no answer to the assign request"
-        return decode(raw, ASSIGNMENTS, Assignments, 1 << 26)[0]
+        """Lease ``n`` slots for ``actor``, holding its token (asked again until the service
+        has seen the token)."""
+        self.hold_token(actor)
+        req = AssignRequest(actor=actor, session=session_of(actor), num_slots=n)
+        got = _until(
+            lambda: query(self.client, self.keys.assign, encode(ASSIGN_REQUEST, req), 1.0),
+            5.0,
+            f"an answer to {actor}'s assign request",
+        )
+        return decode(got, ASSIGNMENTS, Assignments, 1 << 26)[0]
 
     def service_log(self) -> str:
         log = self.service.log
@@ -151,11 +185,11 @@ class Cluster:
 @pytest.fixture
 def cluster(tmp_path: Path) -> Iterator[Cluster]:
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    router = zenoh.open(router_config(endpoint))
+    router = zenoh.open(router_config(endpoint, None))
     client = None
     service = Service(tmp_path, endpoint)
     try:
-        client = open_client(endpoint)
+        client = open_client(endpoint, None)
         service.start()
         c = Cluster(client, Keys(RUN), service)
         c.wait_ready()
@@ -163,7 +197,7 @@ def cluster(tmp_path: Path) -> Iterator[Cluster]:
     finally:
         service.kill()
         if client is not None:
-            client.close()
+            client.close()  # the tokens go with it
         router.close()
 
 
@@ -185,11 +219,11 @@ def test_leases_outcomes_liveliness_and_restart(cluster: Cluster) -> None:
         for s in got.slots:
             fail = rnd == 2 and s.slot % 2 == 1
             nxt = max(known[s.slot] - 1, 0) if fail else known[s.slot] + 1
-            outs.append(Outcome(**{**s.model_dump(), "level": known[s.slot]},
+            outs.append(Outcome(**{**s.model_dump(), "level": known[s.slot]}, episode=0,
                                 success=not fail, failure=fail, length=50,
                                 next_level=nxt))  # fmt: skip
             known[s.slot] = nxt
-        c.client.put(keys.outcome("a1"), encode(OUTCOMES, Outcomes(actor="a1", outcomes=outs)))
+        c.client.put(keys.outcome("a1"), c.outcomes("a1", outs))
         c.state_when(
             lambda st, n=8 * (rnd + 1): sum(v.episodes for v in st.counters.values()) == n,
             f"round {rnd}'s outcomes",
@@ -207,9 +241,7 @@ def test_leases_outcomes_liveliness_and_restart(cluster: Cluster) -> None:
     assert _metric(text, "curriculum_level_resyncs_total", run=RUN) == 0.0
 
     # a1's liveliness token goes away -> its slots go back to the pool, levels kept
-    token = c.client.liveliness().declare_token(keys.alive("actor", "a1"))
-    time.sleep(0.3)
-    token.undeclare()
+    c.drop_token("a1")
     st = c.state_when(lambda s: all(x.actor is None for x in s.slots), "a1's release")
     assert {s.slot: s.level for s in st.slots} == levels
     assert st.unconfirmed == []
@@ -217,7 +249,7 @@ def test_leases_outcomes_liveliness_and_restart(cluster: Cluster) -> None:
     # a2 gets those very slots, with their levels
     a2 = c.assign("a2", 8)
     assert _levels(a2.slots) == levels
-    a3 = c.assign("a3", 2)  # an actor without a liveliness token
+    a3 = c.assign("a3", 2)
     assert [s.slot for s in a3.slots] == [8, 9]
     summary = _until(
         lambda: (got := _summary(c)) is not None and got.leased_slots == 10 and got,
@@ -227,11 +259,10 @@ def test_leases_outcomes_liveliness_and_restart(cluster: Cluster) -> None:
     assert summary.free_slots == 0 and sum(summary.episodes.values()) == 24
 
     # restart: levels and leases come back; a2 (token present) keeps its slots, a3's
-    # leases are released after the grace period
-    a2_token = c.client.liveliness().declare_token(keys.alive("actor", "a2"))
-    time.sleep(0.3)
+    # (gone while the service was down) are released after the grace period
     before = c.state()
     assert c.service.stop() == 0
+    c.drop_token("a3")
     saved = json.loads((c.service.run_dir / "curriculum_state.json").read_text())
     assert [s["actor"] for s in saved["slots"]] == ["a2"] * 8 + ["a3"] * 2
     c.service.start()
@@ -245,7 +276,6 @@ def test_leases_outcomes_liveliness_and_restart(cluster: Cluster) -> None:
     assert {s.slot for s in st.slots if s.actor == "a2"} == set(levels)
     assert [s.actor for s in st.slots if s.slot in (8, 9)] == [None, None]
     assert c.assign("a2", 8) == a2  # re-requesting after the restart: same slots
-    a2_token.undeclare()
 
     text = c.service.metrics()
     for terrain, task in (("flat", 0), ("gap", 3)):
@@ -292,19 +322,24 @@ def test_bad_messages_are_dropped_and_counted(cluster: Cluster) -> None:
         msg = {"schema": schema, "kind": OUTCOMES, "header": header, "arrays": {}}
         return msgpack.packb(msg, use_bin_type=True)
 
-    good = Outcome(**slots[0].model_dump(), success=False, failure=True, length=3, next_level=0)
+    good = Outcome(
+        **slots[0].model_dump(), episode=0, success=False, failure=True, length=3, next_level=0
+    )
     bad_task = {**good.model_dump(), "task": 42}
+    s1 = session_of("a1")
     c.client.put(key, b"\xc1\xc1 definitely not msgpack")
-    c.client.put(key, envelope(SCHEMA_VERSION + 7, Outcomes(actor="a1", outcomes=[]).model_dump()))
-    c.client.put(key, encode(OUTCOMES, Outcomes(actor="a1", outcomes=[good] * 100)))  # > limit
-    c.client.put(key, envelope(SCHEMA_VERSION, {"actor": "a1", "outcomes": [bad_task]}))
-    c.client.put(key, encode(OUTCOMES, Outcomes(actor="zz", outcomes=[good])))  # key says a1
+    c.client.put(key, envelope(SCHEMA_VERSION + 7, {"actor": "a1", "session": s1, "outcomes": []}))
+    c.client.put(key, c.outcomes("a1", [good] * 100))  # > limit
+    c.client.put(key, envelope(SCHEMA_VERSION, {"actor": "a1", "session": s1,
+                                                "outcomes": [bad_task]}))  # fmt: skip
+    c.client.put(key, encode(OUTCOMES, Outcomes(actor="zz", session=s1, outcomes=[good])))
     assert query(c.client, keys.assign, b"\x93garbage", 2.0) is None  # error reply
     assert query(c.client, keys.assign, None, 2.0) is None
     foreign = Outcome(
-        slot=3000, task=0, level=0, group=0, success=True, failure=False, length=1, next_level=1
-    )
-    c.client.put(key, encode(OUTCOMES, Outcomes(actor="a1", outcomes=[good, foreign])))
+        slot=3000, episode=0, task=0, level=0, group=0, success=True, failure=False, length=1,
+        next_level=1,
+    )  # fmt: skip
+    c.client.put(key, c.outcomes("a1", [good, foreign]))
 
     # still serving, and the good outcome was applied
     st = c.state_when(lambda s: sum(v.episodes for v in s.counters.values()), "the outcome")
@@ -348,7 +383,9 @@ def test_cli_flags_override_the_environment(monkeypatch: pytest.MonkeyPatch) -> 
     monkeypatch.setenv("CTS_ROUTER", "tcp/10.0.0.1:7447")
     monkeypatch.setenv("CTS_RUN_DIR", "/tmp/env-run")
     monkeypatch.setenv("CTS_METRICS_PORT", "9200")
-    a = parse_args(["--config", "x.yaml"])
+    with pytest.raises(SystemExit):  # neither credentials nor --insecure
+        parse_args(["--config", "x.yaml"])
+    a = parse_args(["--config", "x.yaml", "--insecure"])
     assert (a.router, a.run_dir, a.metrics_port) == (
         "tcp/10.0.0.1:7447",
         Path("/tmp/env-run"),
@@ -364,12 +401,13 @@ def test_cli_flags_override_the_environment(monkeypatch: pytest.MonkeyPatch) -> 
             "r",
             "--metrics-port",
             "0",
+            "--insecure",
         ]
     )
     assert (a.router, a.run_dir, a.metrics_port) == ("tcp/127.0.0.1:1", Path("r"), 0)
     monkeypatch.setenv("CTS_METRICS_PORT", "nope")
     with pytest.raises(SystemExit):
-        parse_args(["--config", "x.yaml"])
+        parse_args(["--config", "x.yaml", "--insecure"])
 
 
 def test_a_config_other_than_the_learners_is_refused_with_the_fields_named(
@@ -384,7 +422,7 @@ def test_a_config_other_than_the_learners_is_refused_with_the_fields_named(
     theirs = ours.model_copy(update={"student_fraction": 0.5, "seed": ours.seed + 1})
     reply = encode(CONFIG, ConfigReply(config=theirs.model_dump(mode="json")))
     queryable = c.client.declare_queryable(keys.config, lambda q: q.reply(q.key_expr, reply))
-    token = c.client.liveliness().declare_token(keys.alive("learner", "0"))
+    token = c.client.liveliness().declare_token(keys.alive("learner", "1234567890abcdef"))
     try:
         proc = c.service.proc
         assert proc is not None
@@ -411,7 +449,7 @@ def test_the_learners_own_config_is_accepted(cluster: Cluster) -> None:
         q.reply(q.key_expr, reply)
 
     queryable = c.client.declare_queryable(keys.config, answer)
-    token = c.client.liveliness().declare_token(keys.alive("learner", "0"))
+    token = c.client.liveliness().declare_token(keys.alive("learner", "1234567890abcdef"))
     try:
         assert asked.wait(10), "the service never asked for the learner's config"
         time.sleep(1.0)

@@ -41,13 +41,14 @@ def test_rollout_and_weights_decoding_run_no_torch_ops() -> None:
     t, n = cfg.trainer.steps_per_env, 64
     batch = random_batch(cfg, t=t, n=n, s=8)
     header = RolloutHeader(
-        actor="a", chunk=0, policy_version=0, num_steps=t, num_envs=n, num_students=8, seconds=1
-    )
+        actor="a", session="0" * 16, chunk=0, policy_version=0, num_steps=t, num_envs=n,
+        num_students=8, seconds=1,
+    )  # fmt: skip
     arrays = {f: getattr(batch, f).numpy() for f in batch.__dataclass_fields__}
     rollout = encode(ROLLOUT, header, arrays)
     policy = CTSPolicy(cfg.policy, cfg.env)
     shapes = {k: (v.dtype, tuple(v.shape)) for k, v in policy.state_dict().items()}
-    weights = weights_message(policy, 3)
+    weights = weights_message(policy, "0" * 16, 3)
 
     assert torch_ops(lambda: decode_chunk(rollout, cfg)) == set()
     limit = cfg.cluster.max_message_bytes

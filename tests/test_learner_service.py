@@ -12,7 +12,7 @@ from services.learner.service import Chunk, LearnerService
 
 def chunk(actor: str, envs: int, steps: int) -> Chunk:
     header = RolloutHeader(
-        actor=actor, chunk=0, policy_version=0, num_steps=steps, num_envs=envs,
+        actor=actor, session="0" * 16, chunk=0, policy_version=0, num_steps=steps, num_envs=envs,
         num_students=0, seconds=1.0,
     )  # fmt: skip
     return Chunk(header, {"rewards": np.zeros((steps, envs), np.float32)})
@@ -51,7 +51,7 @@ def test_a_chunk_with_unknown_task_ids_is_dropped_and_counted_when_taken(tmp_pat
     def message(tasks: int) -> bytes:
         batch = random_batch(cfg, t=steps, n=envs, s=2, tasks=tasks)
         header = RolloutHeader(
-            actor="a", chunk=0, policy_version=0, num_steps=steps, num_envs=envs,
+            actor="a", session="0" * 16, chunk=0, policy_version=0, num_steps=steps, num_envs=envs,
             num_students=2, seconds=1.0,
         )  # fmt: skip
         arrays = {f: getattr(batch, f).numpy() for f in batch.__dataclass_fields__}
@@ -109,8 +109,8 @@ def test_chunks_done_counts_queued_and_unarrived_chunks_as_in_flight_and_dropped
 
     def arrive(number: int, version: int = 0) -> None:
         header = RolloutHeader(
-            actor="a", chunk=number, policy_version=version, num_steps=steps, num_envs=envs,
-            num_students=1, seconds=1.0,
+            actor="a", session="0" * 16, chunk=number, policy_version=version,
+            num_steps=steps, num_envs=envs, num_students=1, seconds=1.0,
         )  # fmt: skip
         learner._arrive(Chunk(header, arrays))
 

@@ -10,6 +10,7 @@ from common.keys import Keys
 from common.messages import ROLLOUT, WEIGHTS, RolloutHeader, WeightsHeader
 from common.wire import SCHEMA_VERSION, ArraySpec, DecodeError, check_arrays, decode, encode
 
+L = "0" * 16  # a learner session id
 LIMIT = 1 << 20
 
 
@@ -23,7 +24,10 @@ def test_round_trip_keeps_dtype_shape_and_values() -> None:
         "strided": np.arange(20, dtype=np.float32).reshape(4, 5)[:, ::2],  # not contiguous
     }
     header, out = decode(
-        encode(WEIGHTS, WeightsHeader(version=3), arrays), WEIGHTS, WeightsHeader, LIMIT
+        encode(WEIGHTS, WeightsHeader(version=3, learner_session=L), arrays),
+        WEIGHTS,
+        WeightsHeader,
+        LIMIT,
     )
     assert header.version == 3
     for k, a in arrays.items():
@@ -34,27 +38,39 @@ def test_round_trip_keeps_dtype_shape_and_values() -> None:
 def test_big_endian_arrays_arrive_as_the_same_values() -> None:
     a = np.arange(3, dtype=">f4") + 0.5
     _, out = decode(
-        encode(WEIGHTS, WeightsHeader(version=0), {"a": a}), WEIGHTS, WeightsHeader, LIMIT
+        encode(WEIGHTS, WeightsHeader(version=0, learner_session=L), {"a": a}),
+        WEIGHTS,
+        WeightsHeader,
+        LIMIT,
     )
     assert out["a"].dtype == np.dtype("<f4")
     np.testing.assert_array_equal(out["a"], a)
 
 
 def test_decoded_arrays_are_views_of_the_message() -> None:
-    payload = encode(WEIGHTS, WeightsHeader(version=0), {"w": np.ones(1000, np.float32)})
+    payload = encode(
+        WEIGHTS, WeightsHeader(version=0, learner_session=L), {"w": np.ones(1000, np.float32)}
+    )
     _, out = decode(payload, WEIGHTS, WeightsHeader, LIMIT)
     assert not out["w"].flags.owndata and not out["w"].flags.writeable
 
 
 def test_objects_that_need_pickle_cannot_be_sent() -> None:
     with pytest.raises(TypeError, match="cannot be sent"):
-        encode(WEIGHTS, WeightsHeader(version=0), {"o": np.array([object()])})
+        encode(WEIGHTS, WeightsHeader(version=0, learner_session=L), {"o": np.array([object()])})
     with pytest.raises(TypeError):
-        encode(WEIGHTS, WeightsHeader(version=0), {"c": np.ones(2, np.complex64)})
+        encode(
+            WEIGHTS, WeightsHeader(version=0, learner_session=L), {"c": np.ones(2, np.complex64)}
+        )
 
 
 def _raw(**over) -> bytes:
-    msg = {"schema": SCHEMA_VERSION, "kind": WEIGHTS, "header": {"version": 1}, "arrays": {}}
+    msg = {
+        "schema": SCHEMA_VERSION,
+        "kind": WEIGHTS,
+        "header": {"version": 1, "learner_session": L},
+        "arrays": {},
+    }
     msg.update(over)
     return msgpack.packb(msg)
 
@@ -66,8 +82,8 @@ def _raw(**over) -> bytes:
         (msgpack.packb([1, 2]), "bad_envelope"),
         (_raw(schema=SCHEMA_VERSION + 1), "schema_version"),
         (_raw(kind=ROLLOUT), "wrong_kind"),
-        (_raw(header={"version": -1}), "bad_header"),
-        (_raw(header={"version": 1, "extra": 2}), "bad_header"),
+        (_raw(header={"version": -1, "learner_session": L}), "bad_header"),
+        (_raw(header={"version": 1, "learner_session": L, "extra": 2}), "bad_header"),
         (_raw(arrays={"a": ["float64", [1], b"\0" * 8]}), "dtype"),
         (_raw(arrays={"a": ["float32", [2], b"\0" * 4]}), "bad_array"),
         (_raw(arrays={"a": ["float32", [-1], b""]}), "bad_array"),
