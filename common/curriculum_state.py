@@ -24,13 +24,18 @@ a grace period. A restarted curriculum therefore hands a re-requesting actor the
 it had, and a dead actor's slots return to the pool. Released slots remember their last
 holder, and ``lease`` prefers an actor's own former slots, so an actor that comes back
 after its lease was released usually gets its old slots again too.
+
+The state file: ``save`` replaces it atomically and durably and keeps the file it replaces
+as ``<name>.prev``; ``restore`` (a service's start) falls back to that copy when the file is
+not a valid state, moves each bad file aside and never raises on one.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
-import tempfile
+import time
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
@@ -39,12 +44,15 @@ from typing import Annotated, Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from common.atomic_file import write_atomic
 from common.config import NUM_LEVELS, STUDENT, TEACHER, TRAIN_TASKS, RunConfig
 from common.curriculum_rule import is_allowed
 from common.messages import CurriculumSummary, Outcome, Outcomes, SlotAssignment
 
+log = logging.getLogger(__name__)
+
 STATE_FORMAT = 1
-MAX_SLOTS = 1 << 16  # the pool never grows beyond this (a guard against runaway requests)
+MAX_STATE_BYTES = 256 << 20  # a larger state file is refused unread
 
 _ActorName = Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]+$")]
 
@@ -122,13 +130,15 @@ def slot_layout(i: int, tasks: tuple[int, ...], student_fraction: Fraction) -> t
 class CurriculumState:
     """Slots, leases and counters. Not thread-safe: the service holds a lock around it."""
 
-    def __init__(self, cfg: RunConfig, max_slots: int = MAX_SLOTS) -> None:
+    def __init__(self, cfg: RunConfig, max_slots: int | None = None) -> None:
+        """An empty pool that never grows beyond ``max_slots`` (default
+        ``cfg.cluster.max_slots``, a guard against runaway requests)."""
         self.run = cfg.name
         self.tasks = tuple(TRAIN_TASKS.index(t) for t in cfg.trainer.tasks)
         self.student_fraction = Fraction(cfg.student_fraction).limit_denominator(1_000_000)
         self.max_initial_level = cfg.trainer.max_initial_level
         self.seed = cfg.seed
-        self.max_slots = max_slots
+        self.max_slots = cfg.cluster.max_slots if max_slots is None else max_slots
         self.slots: list[Slot] = []
         self.counters: dict[int, TaskCounters] = {}
         self.ignored: dict[str, int] = {}
@@ -293,9 +303,10 @@ class CurriculumState:
         return self.to_msg().model_dump(mode="json")
 
     @classmethod
-    def from_dict(cls, data: Any, cfg: RunConfig, max_slots: int = MAX_SLOTS) -> CurriculumState:
+    def from_dict(cls, data: Any, cfg: RunConfig, max_slots: int | None = None) -> CurriculumState:
         """The state in ``data`` (``to_dict``'s output); new slots follow ``cfg``. Every
-        restored lease is unconfirmed (see the module docstring)."""
+        restored lease is unconfirmed (see the module docstring). The pool limit is
+        ``max_slots`` (default ``cfg.cluster.max_slots``), or the slots restored if more."""
         try:
             msg = CurriculumStateMsg.model_validate(data)
         except ValidationError as err:
@@ -307,7 +318,8 @@ class CurriculumState:
         unknown = set(msg.counters) - set(TRAIN_TASKS)
         if unknown:
             raise StateError(f"counters for unknown tasks {sorted(unknown)}")
-        state = cls(cfg, max_slots=max(max_slots, len(msg.slots)))
+        limit = cfg.cluster.max_slots if max_slots is None else max_slots
+        state = cls(cfg, max_slots=max(limit, len(msg.slots)))
         state.slots = [
             Slot(s.slot, s.task, s.level, s.group, s.actor, s.last_actor) for s in msg.slots
         ]
@@ -317,35 +329,96 @@ class CurriculumState:
         return state
 
     def save(self, path: str | Path) -> None:
-        """Write the state as JSON atomically (``save_json_atomic``)."""
+        """Write the state as JSON atomically, the file replaced kept as ``.prev``
+        (``save_json_atomic``); raises ``WriteError``."""
         save_json_atomic(self.to_dict(), path)
 
     @classmethod
-    def load(cls, path: str | Path, cfg: RunConfig, max_slots: int = MAX_SLOTS) -> CurriculumState:
+    def load(
+        cls, path: str | Path, cfg: RunConfig, max_slots: int | None = None
+    ) -> CurriculumState:
+        """The state in the file ``path``; raises ``StateError`` if it is not a valid state
+        (``OSError`` if it cannot be read)."""
         path = Path(path)
         try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as err:
+            data = json.loads(_read_capped(path))
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
             raise StateError(f"{path}: not JSON: {err}") from None
+        except RecursionError:
+            raise StateError(f"{path}: JSON nested too deeply") from None
         try:
             return cls.from_dict(data, cfg, max_slots)
         except StateError as err:
             raise StateError(f"{path}: {err}") from None
 
+    @classmethod
+    def restore(cls, path: str | Path, cfg: RunConfig) -> tuple[CurriculumState, str]:
+        """The state saved at ``path``, else at its ``.prev`` copy, else a fresh one; never
+        raises on a bad file: one that cannot be read or is not a valid state is moved aside
+        (``<name>.corrupt-<time>``) with an error logged. Also returns what was restored,
+        in words, for the log."""
+        path = Path(path)
+        notes: list[str] = []
+        for candidate in (path, previous_path(path)):
+            try:
+                state = cls.load(candidate, cfg)
+            except FileNotFoundError:
+                continue
+            except Exception as err:  # whatever is wrong with the file, the service starts
+                notes.append(f"{candidate} was corrupt ({_short(err)})")
+                _move_aside(candidate, err)
+                continue
+            if candidate != path and not notes:
+                notes.append(f"no state file at {path}")
+            slots, actors = len(state.slots), len(state.unconfirmed)
+            notes.append(f"restored {slots} slots (leases of {actors} actors) from {candidate}")
+            return state, "; ".join(notes)
+        return cls(cfg), "; ".join(notes or [f"no state file at {path}"]) + ": starting fresh"
+
+
+def previous_path(path: str | Path) -> Path:
+    """Where ``save_json_atomic`` keeps the file it replaced: ``<name>.prev``."""
+    path = Path(path)
+    return path.with_name(f"{path.name}.prev")
+
 
 def save_json_atomic(data: Any, path: str | Path) -> None:
-    """Write ``data`` as JSON to ``path`` atomically: a temp file in the same folder, fsync,
-    ``os.replace`` (a reader sees the old file or the new one, never a partial one)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(data, indent=1)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    """Write ``data`` as JSON to ``path`` atomically and durably (``write_atomic``: a reader
+    sees the old file or the new one, never a partial one), the file it replaces kept as
+    ``previous_path(path)``. Raises ``WriteError`` (an ``OSError``), the old files intact."""
+    text = json.dumps(data, indent=1).encode()
+    write_atomic(path, lambda f: f.write(text), keep_previous=previous_path(path))
+
+
+def _read_capped(path: Path) -> bytes:
+    """The bytes of ``path``; ``StateError`` if it is larger than ``MAX_STATE_BYTES``."""
+    too_large = StateError(f"{path}: larger than {MAX_STATE_BYTES} bytes")
+    with open(path, "rb") as f:
+        if os.fstat(f.fileno()).st_size > MAX_STATE_BYTES:
+            raise too_large
+        data = f.read(MAX_STATE_BYTES + 1)  # the file may have grown since
+    if len(data) > MAX_STATE_BYTES:
+        raise too_large
+    return data
+
+
+def _short(err: BaseException, most: int = 300) -> str:
+    text = f"{type(err).__name__}: {err}"
+    return text if len(text) <= most else text[:most] + "..."
+
+
+def _move_aside(path: Path, err: BaseException) -> None:
+    """Rename a bad state file to ``<name>.corrupt-<YYYYmmdd-HHMMSS>`` (a free name)."""
+    stem = f"{path.name}.corrupt-{time.strftime('%Y%m%d-%H%M%S')}"
+    aside, n = path.with_name(stem), 0
+    while aside.exists():
+        n += 1
+        aside = path.with_name(f"{stem}-{n}")
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        path.replace(aside)
+    except OSError as move_err:
+        log.error(
+            "curriculum state %s is not usable (%s); not moved: %s", path, _short(err), move_err
+        )
+        return
+    log.error("curriculum state %s is not usable (%s); moved to %s", path, _short(err), aside)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 
@@ -11,10 +12,17 @@ from prometheus_client import CollectorRegistry, Counter, start_http_server
 log = logging.getLogger(__name__)
 
 
+def metrics_address() -> str:
+    """The address metrics endpoints bind: ``CTS_METRICS_ADDR``, default 127.0.0.1 (set
+    0.0.0.0 where a Prometheus on another host or container scrapes them)."""
+    return os.environ.get("CTS_METRICS_ADDR", "127.0.0.1")
+
+
 def serve_metrics(registry: CollectorRegistry, port: int) -> int:
-    """Serve ``registry`` on http://0.0.0.0:port/metrics (port 0: no endpoint); returns it."""
+    """Serve ``registry`` on http://<metrics_address()>:port/metrics (port 0: no endpoint);
+    returns the port."""
     if port:
-        start_http_server(port, registry=registry)
+        start_http_server(port, addr=metrics_address(), registry=registry)
     return port
 
 

@@ -12,8 +12,15 @@ from batches import random_batch, small_config
 from common.config import TRAIN_TASKS
 from common.models.cts_policy import CTSPolicy
 from common.rollout import BatchError
+from services.learner.checkpoint import non_finite_keys
 from services.learner.critic import MultiCritic
-from services.learner.cts_ppo import CTSPPO, UpdateStats, normalize_per_group, router_losses
+from services.learner.cts_ppo import (
+    CTSPPO,
+    BadBatchError,
+    UpdateStats,
+    normalize_per_group,
+    router_losses,
+)
 
 
 def grads_are_none(module: torch.nn.Module) -> bool:
@@ -287,3 +294,22 @@ def test_a_non_finite_gradient_skips_the_step_and_keeps_the_weights() -> None:
     assert alg.skipped_total == stats.skipped_steps
     assert same(before[0], snapshot(alg.policy.actor))
     assert same(before[1], snapshot(hidden))
+
+
+def test_a_batch_that_breaks_the_statistics_is_undone_and_the_next_update_is_normal() -> None:
+    """Finite rewards of 1e36 overflow POPArt's second moment: the update raises
+    ``BadBatchError`` and leaves every weight, moment and statistic as it was."""
+    cfg = small_config()
+    alg = CTSPPO(cfg)
+    alg.update(random_batch(cfg, seed=1))
+    before = {k: v.clone() for k, v in alg.critic.state_dict().items()}
+    policy = {k: v.clone() for k, v in alg.policy.state_dict().items()}
+    huge = random_batch(cfg, seed=2)
+    huge.rewards.fill_(1e36)
+    with pytest.raises(BadBatchError, match="non-finite"):
+        alg.update(huge)
+    assert all(torch.equal(before[k], v) for k, v in alg.critic.state_dict().items())
+    assert all(torch.equal(policy[k], v) for k, v in alg.policy.state_dict().items())
+    stats = alg.update(random_batch(cfg, seed=3))
+    assert math.isfinite(stats.value_loss) and stats.skipped_steps == 0
+    assert non_finite_keys(alg.state_dict()) == []

@@ -31,7 +31,9 @@ def test_project_services_point_at_real_modules_and_files() -> None:
         assert cmd[:2] == ["python", "-m"], name
         assert importlib.util.find_spec(cmd[2]) is not None, f"{name}: no module {cmd[2]}"
         assert (ROOT / svc["environment"]["CTS_CONFIG"]).is_file()
-        assert svc["environment"]["CTS_ROUTER"] == "tcp/router:7447"
+        assert svc["environment"]["CTS_ROUTER"] == "tls/router:7447"
+        assert svc["environment"]["CTS_CREDENTIALS"] == "/credentials"
+        assert any(v.endswith(":/credentials:ro") for v in svc["volumes"]), name
 
 
 def test_image_holds_every_package_the_project_installs() -> None:
@@ -78,3 +80,14 @@ def test_dashboard_queries_metrics_the_services_export() -> None:
             base = re.sub(r"_(total|bucket|count|sum)$", "", name)
             assert f'"{base}"' in source, f"{panel['title']}: no metric {base}"
     assert any("curriculum_level_mean" in p["targets"][0]["expr"] for p in panels)
+
+
+def test_only_the_router_is_published_beyond_this_machine() -> None:
+    for name, svc in SERVICES.items():
+        for port in svc.get("ports", []):
+            if name == "router":
+                assert port == "7447:7447" and "tls/0.0.0.0:7447" in svc["command"]
+            else:
+                assert str(port).startswith("127.0.0.1:"), f"{name} publishes {port}"
+    grafana = SERVICES["grafana"]["environment"]
+    assert grafana["GF_SECURITY_ADMIN_PASSWORD"].startswith("${GRAFANA_ADMIN_PASSWORD:?")

@@ -1,21 +1,30 @@
 # Local cluster: a Zenoh router, the learner, the curriculum service, actors, Prometheus and
-# Grafana. `docker compose up --scale actor=4` runs four actors; actors on other machines
-# join with `python -m services.actor --run cts-moe-compact --router tcp/<this host>:7447`.
+# Grafana. First make the cluster's credentials (mutual TLS; `--host` is the name or address
+# remote actors use to reach this machine):
+#   python -m common.credentials runs/credentials --host <this host>
+# then `GRAFANA_ADMIN_PASSWORD=... docker compose up --scale actor=4` runs four actors.
+# Only the router's port (TLS) is published beyond this machine; Prometheus and Grafana
+# listen on 127.0.0.1. Actors on other machines join with the actor bundle:
+#   python -m services.actor --run cts-moe-compact --router tls/<this host>:7447 \
+#     --credentials runs/credentials/actor-bundle
 name: cts-moe
 x-service: &service
   build:
     context: ../..
     dockerfile: deploy/compose/Dockerfile
   environment:
-    CTS_ROUTER: tcp/router:7447
+    CTS_ROUTER: tls/router:7447
     CTS_CONFIG: configs/compact_cpu.yaml
     CTS_RUN_DIR: /runs/cts-moe-compact
+    CTS_CREDENTIALS: /credentials
+    CTS_METRICS_ADDR: 0.0.0.0  # compose's own network: Prometheus scrapes it, nothing else
   volumes:
     - runs:/runs
+    - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}:/credentials:ro
 services:
   router:
     <<: *service
-    command: ["python", "-m", "services.router", "--listen", "tcp/0.0.0.0:7447"]
+    command: ["python", "-m", "services.router", "--listen", "tls/0.0.0.0:7447"]
     ports: ["7447:7447"]
   learner:
     <<: *service
@@ -35,16 +44,17 @@ services:
     image: prom/prometheus:v2.53.0
     volumes:
       - ./prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro
-    ports: ["9090:9090"]
+    ports: ["127.0.0.1:9090:9090"]
   grafana:
     image: grafana/grafana:11.1.0
     environment:
       GF_AUTH_ANONYMOUS_ENABLED: "true"
       GF_AUTH_ANONYMOUS_ORG_ROLE: Viewer
+      GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:?set GRAFANA_ADMIN_PASSWORD}
     volumes:
       - ./grafana/provisioning:/etc/grafana/provisioning:ro
       - ./grafana/dashboards:/var/lib/grafana/dashboards:ro
-    ports: ["3000:3000"]
+    ports: ["127.0.0.1:3000:3000"]
     depends_on: [prometheus]
 volumes:
   runs:

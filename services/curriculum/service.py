@@ -59,7 +59,6 @@ from common.credentials import Credentials
 from common.curriculum_state import (
     CurriculumState,
     PoolFullError,
-    StateError,
     TaskCounters,
     save_json_atomic,
 )
@@ -137,20 +136,12 @@ class CurriculumService(Service):
         self.registry.register(_StateCollector(self))
 
     def _restore(self) -> tuple[CurriculumState, int]:
-        path = self.state_path
-        if not path.exists():
-            return CurriculumState(self.cfg), 0
-        try:
-            state = CurriculumState.load(path, self.cfg)
-        except (StateError, OSError, UnicodeDecodeError) as err:
-            aside = path.with_name(f"{path.name}.corrupt-{time.strftime('%Y%m%d-%H%M%S')}")
-            log.error("cannot restore the curriculum (%s); moved to %s, starting fresh", err, aside)
-            try:
-                path.replace(aside)
-            except OSError:
-                log.exception("cannot move %s aside", path)
-            return CurriculumState(self.cfg), 0
+        """The saved state, else its previous good copy, else a fresh one (a corrupt file is
+        moved aside; ``CurriculumState.restore``); logs what was restored."""
+        state, said = CurriculumState.restore(self.state_path, self.cfg)
+        log.info("curriculum state: %s", said)
         if state.run != self.cfg.name:
+            path = self.state_path
             log.warning("state file %s belongs to run %r, not %r", path, state.run, self.cfg.name)
         return state, len(state.slots)
 

@@ -1,5 +1,7 @@
-"""Checkpoints: written atomically (temp file, then rename), the last K kept, loaded without
-executing code (``torch.load(weights_only=True)`` accepts tensors and plain containers only).
+"""Checkpoints: written atomically and durably (``common.atomic_file``), the last K kept,
+loaded without executing code (``torch.load(weights_only=True)`` accepts tensors and plain
+containers only). A state with a NaN or infinite tensor is neither written nor loaded: a
+diverged run must not replace, or be resumed from, a good checkpoint.
 
 A checkpoint is a dict: ``iteration`` (int), ``config`` (the run's config as plain data),
 ``algorithm`` (``CTSPPO.state_dict()``: weights, optimisers, POPArt statistics, observation
@@ -9,14 +11,15 @@ normalisers, learning rate) and ``rng`` (torch's RNG state).
 from __future__ import annotations
 
 import logging
-import os
 import re
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import torch
 from pydantic import ValidationError
 
+from common.atomic_file import fsync_dir, write_atomic
 from common.config import RunConfig
 
 log = logging.getLogger(__name__)
@@ -27,8 +30,47 @@ class CheckpointError(ValueError):
     """A checkpoint file is missing, unreadable or not one of ours."""
 
 
+class NonFiniteCheckpointError(CheckpointError):
+    """A checkpoint holds NaN or infinite values."""
+
+
 class IncompatibleCheckpointError(ValueError):
     """A checkpoint was written for networks or observations of another shape."""
+
+
+class NonFiniteStateError(ValueError):
+    """A state to be saved holds NaN or infinite values; nothing was written."""
+
+
+def non_finite_keys(state: Any, prefix: str = "") -> list[str]:
+    """Dotted paths of the floating-point tensors in ``state`` (nested dicts, lists and
+    tuples) that hold a NaN or an infinity."""
+    return [key for key, t in _tensors(state, prefix) if not _all_finite(t)]
+
+
+def _tensors(node: Any, prefix: str) -> Iterator[tuple[str, torch.Tensor]]:
+    if isinstance(node, torch.Tensor):
+        yield prefix, node
+        return
+    if isinstance(node, dict):
+        items: Any = node.items()
+    elif isinstance(node, (list, tuple)):
+        items = enumerate(node)
+    else:
+        return
+    for k, v in items:
+        yield from _tensors(v, f"{prefix}.{k}" if prefix else str(k))
+
+
+def _all_finite(t: torch.Tensor) -> bool:
+    if not (t.is_floating_point() or t.is_complex()):
+        return True
+    return bool(torch.isfinite(t).all())
+
+
+def _key_list(keys: list[str], most: int = 8) -> str:
+    more = f" and {len(keys) - most} more" if len(keys) > most else ""
+    return ", ".join(keys[:most]) + more
 
 
 def checkpoint_path(folder: Path, iteration: int) -> Path:
@@ -36,19 +78,34 @@ def checkpoint_path(folder: Path, iteration: int) -> Path:
 
 
 def save_checkpoint(folder: Path, iteration: int, state: dict[str, Any], keep: int) -> Path:
-    """Write ``state`` as the checkpoint of ``iteration`` and delete all but the newest
-    ``keep`` checkpoints in ``folder``; returns the file written."""
-    folder.mkdir(parents=True, exist_ok=True)
+    """Write ``state`` as the checkpoint of ``iteration``, then delete all but the newest
+    ``keep`` checkpoints in ``folder`` (never the one just written); returns the file written.
+
+    Raises ``NonFiniteStateError`` (nothing written) if a tensor in ``state`` is not finite,
+    ``WriteError`` (an ``OSError``; the older checkpoints untouched) if the write fails."""
+    bad = non_finite_keys(state)
+    if bad:
+        raise NonFiniteStateError(
+            f"checkpoint of iteration {iteration} not written: non-finite values in "
+            + _key_list(bad)
+        )
     path = checkpoint_path(folder, iteration)
-    tmp = path.with_suffix(".pt.tmp")
-    with open(tmp, "wb") as f:
-        torch.save(state, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    for old in list_checkpoints(folder)[:-keep]:
-        old.unlink(missing_ok=True)
+    write_atomic(path, lambda f: torch.save(state, f))
+    _prune(folder, keep, path)
     return path
+
+
+def _prune(folder: Path, keep: int, written: Path) -> None:
+    """Delete all but the newest ``keep`` checkpoints except ``written``; a failure to delete
+    is logged (the new checkpoint is safe already)."""
+    try:
+        old = [p for p in list_checkpoints(folder)[:-keep] if p != written]
+        for p in old:
+            p.unlink(missing_ok=True)
+        if old:
+            fsync_dir(folder)
+    except OSError as err:
+        log.warning("cannot delete old checkpoints in %s: %s", folder, err)
 
 
 def list_checkpoints(folder: Path) -> list[Path]:
@@ -60,7 +117,8 @@ def list_checkpoints(folder: Path) -> list[Path]:
 
 
 def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict[str, Any]:
-    """Read a checkpoint safely; raises ``CheckpointError`` naming the file and problem."""
+    """Read a checkpoint safely; raises ``CheckpointError`` naming the file and problem
+    (``NonFiniteCheckpointError`` naming the keys of NaN or infinite tensors)."""
     try:
         state = torch.load(path, map_location=device, weights_only=True)
     except FileNotFoundError:
@@ -72,6 +130,9 @@ def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict[str,
     missing = {"iteration", "config", "algorithm", "rng"} - set(state)
     if missing:
         raise CheckpointError(f"{path}: not a training checkpoint (missing {sorted(missing)})")
+    bad = non_finite_keys(state)
+    if bad:
+        raise NonFiniteCheckpointError(f"{path}: non-finite values in {_key_list(bad)}")
     return state
 
 
@@ -136,8 +197,9 @@ def restore_learner(alg, cfg: RunConfig, path: Path) -> int:
 
 
 def restore_newest(alg, cfg: RunConfig, folder: Path) -> tuple[int, Path] | None:
-    """Restore the newest readable checkpoint in ``folder`` (an unreadable one is skipped
-    with a warning, an incompatible one refused); (iteration, path), or None if none."""
+    """Restore the newest readable checkpoint in ``folder`` (an unreadable one, or one with
+    non-finite values, is skipped with a warning; an incompatible one refused);
+    (iteration, path), or None if none."""
     for path in reversed(list_checkpoints(folder)):
         try:
             return restore_learner(alg, cfg, path), path

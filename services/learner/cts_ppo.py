@@ -45,6 +45,7 @@ from torch.nn import functional as F  # noqa: N812
 from common.config import AlgorithmConfig, RunConfig
 from common.models.cts_policy import NUM_TASKS, CTSPolicy
 from common.rollout import RolloutBatch
+from services.learner.checkpoint import non_finite_keys
 from services.learner.critic import MultiCritic
 
 LR_MIN, LR_MAX = 1e-5, 1e-2  # adaptive-KL learning-rate bounds (rsl-rl's)
@@ -55,20 +56,6 @@ class BadBatchError(ValueError):
     """A batch left the policy, the critic, POPArt or a normaliser non-finite; the update
     was undone."""
 
-
-def non_finite_tensors(tree: object, prefix: str = "") -> list[str]:
-    """Dotted names of the float tensors in a nested dict/list of ``tree`` that hold a NaN
-    or an infinity."""
-    if isinstance(tree, torch.Tensor):
-        bad = tree.is_floating_point() and not bool(torch.isfinite(tree).all())
-        return [prefix or "<tensor>"] if bad else []
-    if isinstance(tree, dict):
-        items = tree.items()
-    elif isinstance(tree, (list, tuple)):
-        items = enumerate(tree)
-    else:
-        return []
-    return [n for k, v in items for n in non_finite_tensors(v, f"{prefix}.{k}".lstrip("."))]
 
 
 @dataclass
@@ -155,7 +142,7 @@ class CTSPPO:
         b = batch.to(self.device)
         before = copy.deepcopy(self.state_dict())
         stats = self._update(b)
-        bad = non_finite_tensors(self.state_dict())
+        bad = non_finite_keys(self.state_dict())
         if bad:
             self.load_state_dict(before)
             raise BadBatchError(f"the update left {', '.join(bad[:5])} non-finite: undone")
