@@ -75,15 +75,24 @@ def run_in_process(cfg, iterations: int) -> tuple[float, float]:
     return rate, (wall - collect) / iterations
 
 
-def run_cluster(config: Path, iterations: int, threads: tuple[int, int]) -> dict:
-    router = f"tcp/127.0.0.1:{free_port()}"
+def run_cluster(
+    config: Path, iterations: int, threads: tuple[int, int], secure: bool = True
+) -> dict:
+    """One cluster run; ``secure``: mutual TLS and access control (the default), else
+    ``--insecure`` plain TCP."""
+    from common.credentials import make_credentials
+
+    router = f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_port()}"
     ports = {"learner": free_port(), "curriculum": free_port(), "actor": free_port()}
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     procs = []
     with tempfile.TemporaryDirectory() as tmp:
-        common = ["--config", str(config), "--run-dir", tmp, "--router", router]
+        security = ["--insecure"]
+        if secure:
+            security = ["--credentials", str(make_credentials(Path(tmp) / "credentials"))]
+        common = ["--config", str(config), "--run-dir", tmp, "--router", router, *security]
         cmds = [
-            ["services.router", "--listen", router],
+            ["services.router", "--listen", router, *security],
             [
                 "services.learner",
                 *common,
@@ -105,6 +114,7 @@ def run_cluster(config: Path, iterations: int, threads: tuple[int, int]) -> dict
                 str(ports["actor"]),
                 "--threads",
                 str(threads[1]),
+                *security,
             ],
         ]
         try:
