@@ -437,7 +437,33 @@ class ClusterConfig(_Model):
         1 << 30, ge=1 << 20, description="rollout bytes that may wait for the learner"
     )
     max_slots: int = Field(
-        8192, ge=1, description="the curriculum's slot pool never grows beyond this"
+        8192,
+        ge=1,
+        le=1 << 16,
+        description="the curriculum's slot pool never grows beyond this (the wire limits of "
+        "a curriculum state message hold up to 65536 slots)",
+    )
+    # Bounds a rollout chunk's values must keep where the env itself bounds nothing (the
+    # others follow from the env config: ``common.rollout.rollout_bounds``)
+    max_abs_reward: float = Field(
+        1e4,
+        gt=0,
+        description="per-step reward; a chunk beyond it drops (returns then stay within "
+        "POPArt's sigma range, 1e6, at gamma 0.99)",
+    )
+    max_abs_policy_output: float = Field(
+        1e4,
+        gt=0,
+        description="action means, sampled actions (action units; the env clips at 100) and "
+        "student latents; a chunk beyond it drops",
+    )
+    min_log_prob: float = Field(
+        -1e4, lt=0, description="behaviour log-prob of an action; a chunk below it drops"
+    )
+    max_contact_force: float = Field(
+        1e6,
+        gt=0,
+        description="foot contact force in the privileged observation, N; a chunk beyond it drops",
     )
     curriculum_state: str = Field("curriculum_state.json", description="under the run folder")
     drop_log_s: float = Field(60.0, gt=0, description="a drop reason is logged this often")

@@ -9,23 +9,36 @@ state at the rollout's start (for the distillation unroll).
 ``RolloutBatch``'s fields are the one table of the rollout: each names its dtype, its
 leading axes (T, T1 = T + 1, N, S) and its trailing shape, and the batch's validation, the
 wire specs of a rollout chunk (``rollout_specs``) and the learner's assembly of chunks
-(``concat_envs``) are all read from it.
+(``concat_envs``) are all read from it. ``rollout_bounds`` gives each numeric field the
+range its values keep: what the env, the policy and the collector guarantee under the
+config, and the ``cluster`` bounds where nothing does; a chunk outside them drops on arrival.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
 import torch
 
-from common.config import RunConfig
+from common.config import EnvConfig, RunConfig
 from common.models.cts_policy import NUM_TASKS
 from common.obs_spec import NUM_ACTIONS, obs_shapes
 from common.wire import ArraySpec
+from sim import go1
+from sim.observations import proprio_noise_scale
+from sim.rewards import RewardManager
 
 _TORCH = {"float32": torch.float32, "int64": torch.int64, "bool": torch.bool}
+
+# What the env and the policy guarantee, as the learner reads it without importing the
+# simulator (tests check these against ``sim.env`` and ``CTSPolicy``):
+ACTION_CLIP = 100.0  # the env clips actions to +-this (action units)
+RUNAWAY_SPEED = 1e3  # the env resets a robot with any |qvel| above this (m/s, rad/s)
+ACTION_STD_RANGE = (1e-6, 1e6)  # the action distribution clamps its std to this
+_SLACK = 1e-4  # relative and absolute, for float32 rounding at a derived bound
 
 
 class BatchError(ValueError):
@@ -130,13 +143,106 @@ def rollout_dims(steps: int, envs: int, students: int) -> dict[str, int]:
 
 
 def rollout_specs(cfg: RunConfig) -> dict[str, ArraySpec]:
-    """The wire specs of a rollout chunk's arrays (dims T, T1, N, S), from the table."""
+    """The wire specs of a rollout chunk's arrays (dims T, T1, N, S), from the table, with
+    their value bounds (``rollout_bounds``)."""
     shapes = trailing_shapes(cfg)
+    bounds = rollout_bounds(cfg)
     out = {}
     for f in fields(RolloutBatch):
         m = f.metadata
-        out[f.name] = ArraySpec(m["dtype"], (*m["axes"], *shapes.get(m["trailing"], ())))
+        shape = (*m["axes"], *shapes.get(m["trailing"], ()))
+        out[f.name] = ArraySpec(m["dtype"], shape, *bounds.get(f.name, (None, None)))
     return out
+
+
+Bounds = tuple[float | None, float | None]
+
+
+def rollout_bounds(cfg: RunConfig) -> dict[str, Bounds]:
+    """Inclusive (low, high) value bounds of the numeric rollout fields under ``cfg`` (None:
+    no bound on that side; the bool fields have none). Observations, action std, log-probs
+    from above, GRU states and the reward floor are what the env, the policy and the
+    collector guarantee; rewards from above, log-probs from below, actions, action means,
+    student latents and contact forces take the ``cluster`` bounds. Student columns are
+    checked against the chunk's envs by ``RolloutBatch.validate``."""
+    c = cfg.cluster
+    obs = _symmetric(_proprio_bound(cfg.env))
+    policy = _symmetric(c.max_abs_policy_output, slack=0.0)
+    o = cfg.env.observations
+    hm_noise = max(n.heightmap * n.enabled for n in (o.noise_teacher, o.noise_student))
+    log_std_min = math.log(ACTION_STD_RANGE[0])
+    max_log_prob = NUM_ACTIONS * (-log_std_min - 0.5 * math.log(2 * math.pi))
+    return {
+        "proprio": obs,
+        "privileged": _symmetric(_privileged_bound(cfg.env, c.max_contact_force)),
+        "heightmap": _symmetric((o.heightmap_clip + hm_noise) * abs(o.heightmap_scale)),
+        "task": (0, NUM_TASKS - 1),  # training tasks only
+        "actions": policy,
+        "log_prob": (c.min_log_prob, _loose(max_log_prob)),  # the density's peak at std_min
+        "action_mean": policy,
+        "action_std": ACTION_STD_RANGE,  # exact: compared in float32
+        "rewards": (_reward_floor(cfg.env, c.max_abs_reward), c.max_abs_reward),
+        "student_ids": (0, None),
+        "history": obs,
+        "depth": _symmetric(0.5),  # clipped to [near, far], mapped to [-0.5, 0.5]
+        "student_latent": policy,
+        "hidden0": _symmetric(1.0),  # a GRU state from zeros stays within tanh's range
+    }
+
+
+def _loose(x: float, slack: float = _SLACK) -> float:
+    return x + slack * (abs(x) + 1.0)
+
+
+def _symmetric(x: float, slack: float = _SLACK) -> Bounds:
+    return -_loose(x, slack), _loose(x, slack)
+
+
+def _proprio_bound(env: EnvConfig) -> float:
+    """The largest |value| of o^p (and of its history) the env can observe."""
+    o, c = env.observations, env.commands
+    ranges = (c.velocity_vx, c.velocity_vy, c.velocity_wz, c.point_vx)
+    pose = np.asarray(env.robot.default_pose, np.float32)
+    joint = max(np.abs(go1.JOINT_LOWER - pose).max(), np.abs(go1.JOINT_UPPER - pose).max())
+    noise = max(proprio_noise_scale(n, o).max() for n in (o.noise_teacher, o.noise_student))
+    return float(noise) + max(
+        max(abs(x) for r in ranges for x in r),  # velocity commands, m/s and rad/s
+        RUNAWAY_SPEED * abs(o.ang_vel_scale),  # base angular velocity
+        1.0,  # projected gravity, a unit vector
+        (float(joint) + math.pi) * abs(o.dof_pos_scale),  # q - q0: range, pi for soft limits
+        RUNAWAY_SPEED * abs(o.dof_vel_scale),  # joint velocities
+        ACTION_CLIP,  # the last actions, as clipped
+    )
+
+
+def _privileged_bound(env: EnvConfig, max_contact_force: float) -> float:
+    """The largest |value| of e the env can observe (contact forces: as configured)."""
+    dr, rob = env.domain_rand, env.robot
+    on = dr.enabled
+
+    def top(r: tuple[float, float]) -> float:
+        return max(abs(r[0]), abs(r[1])) if on else 1.0
+
+    return max(
+        math.sqrt(3) * (RUNAWAY_SPEED + (dr.push_velocity if on else 0.0)),  # base velocity
+        max_contact_force,  # foot contact force norms, N
+        float(go1.TORQUE_LIMIT.max()),  # torques, clipped to the motor limits
+        2 * RUNAWAY_SPEED / env.sim.policy_dt,  # joint accelerations, rad/s^2
+        go1.TOTAL_MASS + (max(abs(m) for m in dr.added_mass) if on else 0.0),  # kg
+        rob.kp * top(dr.kp_scale),  # stiffness
+        rob.kd * top(dr.kd_scale),  # damping
+    )
+
+
+def _reward_floor(env: EnvConfig, max_abs_reward: float) -> float:
+    """The lowest per-step reward: with ``only_positive_rewards`` the sum of every term but
+    termination is clipped at 0, and the termination penalty is the most it can go below."""
+    if not env.rewards.only_positive_rewards:
+        return -max_abs_reward
+    m = RewardManager(env.rewards, env.sim.policy_dt)
+    if "termination" not in m.term_names:
+        return -_loose(0.0)
+    return -_loose(max(0.0, -float(m.weights[:, m.term_names.index("termination")].min())))
 
 
 def concat_envs(parts: list[RolloutBatch]) -> RolloutBatch:

@@ -6,16 +6,38 @@ models; arrays travel as their raw little-endian bytes with dtype and shape, pac
 memoryview (no copy on the way out) and read back with ``np.frombuffer`` (a read-only view
 of the received bytes). Decoding checks everything before anyone uses the message and
 raises ``DecodeError`` whose ``reason`` is a short metric label.
+
+Before msgpack builds anything, a walk over the message's headers (no objects made) holds
+it to its kind's ``WireLimits``: bytes, elements, nesting depth and the length of each
+string, binary, array and map. msgpack's own hooks would come too late: they run when a
+container closes, after msgpack has allocated every open container at its declared length
+(1000 nested array headers in 136 KB of payload cost 77 MiB before the first hook).
 """
 
 from __future__ import annotations
 
+import re
+import struct
+from collections.abc import Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 from typing import Any, TypeVar
 
 import msgpack
 import numpy as np
 from pydantic import BaseModel, ValidationError
+
+from common.messages import (
+    ASSIGN_REQUEST,
+    ASSIGNMENTS,
+    CONFIG,
+    CURRICULUM_STATE,
+    CURRICULUM_SUMMARY,
+    OUTCOMES,
+    PROGRESS,
+    ROLLOUT,
+    WEIGHTS,
+)
 
 SCHEMA_VERSION = 1
 DTYPES = {"float32", "int64", "int32", "int8", "bool"}  # what may cross the network
@@ -51,17 +73,157 @@ def encode(kind: str, header: BaseModel, arrays: dict[str, np.ndarray] | None = 
     return msgpack.packb(msg, use_bin_type=True)
 
 
+@dataclass(frozen=True)
+class WireLimits:
+    """What one message of a kind may hold. Elements are the message's values, each
+    counted once: containers, map keys, strings, binaries and scalars; depth counts nested
+    containers (the envelope map is depth 1, an array's shape list depth 4). Lengths are
+    items (arrays), entries (maps) or bytes (strings, binaries)."""
+
+    max_bytes: int  # payload bytes; the smaller of this and ``decode``'s max_bytes applies
+    max_elements: int
+    max_depth: int
+    max_array_len: int
+    max_map_len: int
+    max_str_len: int
+    max_bin_len: int  # 0: the kind carries no arrays
+
+
+# The largest real messages, with room to spare (their tests decode messages of these sizes):
+_EPISODES = 1 << 17  # episodes in one chunk: one per env-step of 24 steps x 4096 envs, 98304
+_SLOTS = 1 << 17  # slots in a curriculum state (cluster.max_slots <= 65536)
+_ACTORS = 4096  # actors of one run
+_SLOT_ASSIGNMENTS = 1 << 13  # an assignment reply (AssignRequest asks for <= 4096 slots)
+_ARRAYS = 1 << 30  # rollouts and weights: cluster.max_message_bytes is the cap
+_NAME = 256  # strings other than the config's: keys, ids (<= 64), tasks, dtypes
+
+WIRE_LIMITS: Mapping[str, WireLimits] = MappingProxyType({
+    # header (<= 64 fields) with an EpisodeSummary map (7 elements) per episode; 17 arrays
+    ROLLOUT: WireLimits(_ARRAYS, 8 * _EPISODES + 4096, 6, _EPISODES, 64, _NAME, _ARRAYS),
+    # ~70 parameters (shapes of <= 4 dims), chunks_done: one entry per actor
+    WEIGHTS: WireLimits(_ARRAYS, 1 << 16, 6, 16, 4 * _ACTORS, _NAME, _ARRAYS),
+    # one Outcome map (19 elements) per episode of a chunk
+    OUTCOMES: WireLimits(1 << 25, 24 * _EPISODES, 6, _EPISODES, 64, _NAME, 0),
+    ASSIGN_REQUEST: WireLimits(1 << 12, 256, 6, 16, 64, _NAME, 0),
+    # one SlotAssignment map (9 elements) per slot
+    ASSIGNMENTS: WireLimits(1 << 20, 16 * _SLOT_ASSIGNMENTS, 6, _SLOT_ASSIGNMENTS, 64, _NAME, 0),
+    # the run's config as plain data: ~1000 elements, 8 deep, paths as strings
+    CONFIG: WireLimits(1 << 20, 1 << 16, 16, 256, 256, 4096, 0),
+    # one SlotState map (13 elements) per slot, an actor list
+    CURRICULUM_STATE: WireLimits(1 << 25, 16 * _SLOTS, 6, _SLOTS, 256, _NAME, 0),
+    CURRICULUM_SUMMARY: WireLimits(1 << 16, 4096, 6, 256, 256, _NAME, 0),
+    # per-task rewards, the actors of the batch
+    PROGRESS: WireLimits(1 << 20, 1 << 14, 6, 2 * _ACTORS, 256, _NAME, 0),
+})  # fmt: skip
+
+# msgpack type bytes: the size of a scalar that its first byte gives (fixints, nil, bools,
+# floats, ints; 0: any other type), and the kind and length-field width of the sized types
+_SIZES = {0xC0: 1, 0xC2: 1, 0xC3: 1, 0xCA: 5, 0xCB: 9, 0xCC: 2, 0xCD: 3, 0xCE: 5, 0xCF: 9}
+_SIZES |= {0xD0: 2, 0xD1: 3, 0xD2: 5, 0xD3: 9}
+_SCALAR = bytes(1 if b < 0x80 or b >= 0xE0 else _SIZES.get(b, 0) for b in range(256))
+_SIZED = {
+    0xD9: ("str", 1), 0xDA: ("str", 2), 0xDB: ("str", 4),
+    0xC4: ("bin", 1), 0xC5: ("bin", 2), 0xC6: ("bin", 4),
+    0xDC: ("array", 2), 0xDD: ("array", 4), 0xDE: ("map", 2), 0xDF: ("map", 4),
+}  # fmt: skip
+_ONE_BYTE = re.compile(rb"[\x00-\x7f\xc0\xc2\xc3\xe0-\xff]+")  # fixints, nil, bools
+_ONE_BYTE_OR_EMPTY = re.compile(rb"[\x00-\x80\x90\xc0\xc2\xc3\xe0-\xff]+")  # and {}, []
+_LENGTH = {w: struct.Struct(f">{c}").unpack_from for w, c in ((1, "B"), (2, "H"), (4, "I"))}
+
+
+def check_structure(payload: bytes | memoryview, limits: WireLimits) -> int:
+    """Walk the msgpack headers of ``payload`` without building any object and raise
+    ``DecodeError`` ("too_long", "too_many_elements", "too_deep", "not_msgpack") as soon as
+    a value breaks ``limits`` (byte size aside); returns the number of elements. A
+    container's items count against the budget when its header is read."""
+    data = payload if isinstance(payload, bytes) else memoryview(payload).cast("B")
+    end, pos = len(data), 0
+    todo = 1  # values still to read in the innermost open container (the root: one value)
+    outer: list[int] = []  # the same for each container around it
+    budget = limits.max_elements - 1
+    while todo or outer:
+        if not todo:
+            todo = outer.pop()
+            continue
+        todo -= 1
+        if pos >= end:
+            raise DecodeError("not_msgpack", f"truncated at byte {pos}")
+        b = data[pos]
+        size = _SCALAR[b]
+        if size == 1 or ((b == 0x80 or b == 0x90) and len(outer) < limits.max_depth):
+            # a run of one-byte values (and empty containers, where they may nest): one step
+            run = _ONE_BYTE if len(outer) >= limits.max_depth else _ONE_BYTE_OR_EMPTY
+            stop = run.match(data, pos, pos + todo + 1).end()
+            todo -= stop - pos - 1
+            pos = stop
+            continue
+        if size:
+            pos += size
+            continue
+        if 0xA0 <= b <= 0xBF:  # fixstr
+            n, kind, pos = b & 0x1F, "str", pos + 1
+        elif 0x80 <= b <= 0x9F:  # fixmap, fixarray
+            n, kind, pos = b & 0x0F, "map" if b < 0x90 else "array", pos + 1
+        elif b in _SIZED:
+            kind, w = _SIZED[b]
+            if pos + 1 + w > end:
+                raise DecodeError("not_msgpack", f"truncated at byte {pos}")
+            (n,) = _LENGTH[w](data, pos + 1)
+            pos += 1 + w
+        else:  # 0xc1 (never used) and the extension types, which this format has none of
+            raise DecodeError("not_msgpack", f"type byte 0x{b:02x} at byte {pos}")
+        if kind == "str" or kind == "bin":
+            cap = limits.max_str_len if kind == "str" else limits.max_bin_len
+            if n > cap:
+                raise DecodeError("too_long", f"{kind} of {n} bytes > max_{kind}_len {cap}")
+            pos += n
+            continue
+        cap = limits.max_array_len if kind == "array" else limits.max_map_len
+        if n > cap:
+            raise DecodeError("too_long", f"{kind} of {n} entries > max_{kind}_len {cap}")
+        if len(outer) >= limits.max_depth:
+            raise DecodeError("too_deep", f"containers nested deeper than {limits.max_depth}")
+        if n:
+            items = n if kind == "array" else 2 * n
+            budget -= items
+            if budget < 0:
+                raise DecodeError("too_many_elements", f"more than {limits.max_elements} values")
+            outer.append(todo)
+            todo = items
+    if pos != end:
+        what = "truncated" if pos > end else f"{end - pos} bytes after the message"
+        raise DecodeError("not_msgpack", what)
+    return limits.max_elements - budget
+
+
 def decode(
     payload: bytes | memoryview, kind: str, header_model: type[H], max_bytes: int
 ) -> tuple[H, dict[str, np.ndarray]]:
-    """Unpack and check a message of ``kind``: size, msgpack, schema version, kind, header
-    fields, array dtypes and byte counts. Array shapes and values are the caller's to check
-    (``check_arrays``)."""
-    if len(payload) > max_bytes:
-        raise DecodeError("too_large", f"{len(payload)} bytes > limit {max_bytes}")
+    """Unpack and check a message of ``kind``: its ``WIRE_LIMITS`` row (and ``max_bytes``)
+    before anything is allocated, then msgpack, schema version, kind, header fields, array
+    dtypes and byte counts. Array shapes and values are the caller's to check
+    (``check_arrays``). An unknown ``kind`` raises KeyError (a programming error)."""
     try:
-        msg = msgpack.unpackb(payload, raw=False, strict_map_key=True)
-    except Exception as err:  # any malformed input
+        limits = WIRE_LIMITS[kind]
+    except KeyError:
+        raise KeyError(f"no wire limits for message kind {kind!r}") from None
+    data = payload if isinstance(payload, bytes) else memoryview(payload).cast("B")
+    cap = min(limits.max_bytes, max_bytes)
+    if len(data) > cap:
+        raise DecodeError("too_large", f"{len(data)} bytes > limit {cap}")
+    check_structure(data, limits)
+    try:
+        msg = msgpack.unpackb(
+            data,
+            raw=False,
+            strict_map_key=True,
+            max_str_len=limits.max_str_len,
+            max_bin_len=limits.max_bin_len,
+            max_array_len=limits.max_array_len,
+            max_map_len=limits.max_map_len,
+            max_ext_len=0,
+        )
+    except Exception as err:  # any malformed input (e.g. a str that is not UTF-8)
         raise DecodeError("not_msgpack", str(err)[:200]) from None
     if not isinstance(msg, dict):
         raise DecodeError("bad_envelope", f"top level is {type(msg).__name__}")
@@ -108,10 +270,13 @@ def _array(name: str, item: Any) -> np.ndarray:
 
 @dataclass(frozen=True)
 class ArraySpec:
-    """Expected dtype and shape of one array; a str dim is looked up in ``dims``."""
+    """Expected dtype and shape of one array; a str dim is looked up in ``dims``. ``low``
+    and ``high`` bound its values, inclusive (None: no bound on that side)."""
 
     dtype: str
     shape: tuple[int | str, ...]
+    low: float | None = None
+    high: float | None = None
 
     def resolve(self, dims: dict[str, int]) -> tuple[int, ...]:
         """The concrete shape, each str dim looked up in ``dims``."""
@@ -121,7 +286,8 @@ class ArraySpec:
 def check_arrays(
     arrays: dict[str, np.ndarray], specs: dict[str, ArraySpec], dims: dict[str, int]
 ) -> None:
-    """Exactly the named arrays, each of its dtype and shape, floats all finite."""
+    """Exactly the named arrays, each of its dtype and shape, floats all finite ("non_finite")
+    and values within the spec's bounds ("out_of_range"); one min and one max per array."""
     missing, extra = specs.keys() - arrays.keys(), arrays.keys() - specs.keys()
     if missing or extra:
         raise DecodeError("arrays", f"missing {sorted(missing)}, unexpected {sorted(extra)}")
@@ -132,5 +298,28 @@ def check_arrays(
             raise DecodeError("dtype", f"{name}: {a.dtype.name}, expected {spec.dtype}")
         if a.shape != want:
             raise DecodeError("shape", f"{name}: {a.shape}, expected {want}")
-        if a.dtype.kind == "f" and not np.isfinite(a).all():
-            raise DecodeError("non_finite", f"{name}: {int((~np.isfinite(a)).sum())} values")
+        _check_values(name, a, spec)
+
+
+def _check_values(name: str, a: np.ndarray, spec: ArraySpec) -> None:
+    floats = a.dtype.kind == "f"
+    bounded = spec.low is not None or spec.high is not None
+    if not a.size or a.dtype.kind == "b" or not (floats or bounded):
+        return
+    lo, hi = a.min(), a.max()  # NaN propagates into both
+    if floats and not (np.isfinite(lo) and np.isfinite(hi)):
+        raise DecodeError("non_finite", f"{name}: {int((~np.isfinite(a)).sum())} values")
+    low, high = _in_type(spec.low, a.dtype), _in_type(spec.high, a.dtype)
+    if (low is not None and lo < low) or (high is not None and hi > high):
+        raise DecodeError(
+            "out_of_range", f"{name}: values in [{lo}, {hi}], allowed [{spec.low}, {spec.high}]"
+        )
+
+
+def _in_type(bound: float | None, dtype: np.dtype) -> float | None:
+    """A bound in a float array's own type (a float32 clamped to 1e-6 is float32(1e-6), less
+    than 1e-6); beyond the type's range it becomes an infinity."""
+    if bound is None or dtype.kind != "f":
+        return bound
+    with np.errstate(over="ignore"):
+        return dtype.type(bound)

@@ -47,14 +47,14 @@ def random_batch(
     return RolloutBatch(
         proprio=rand(t + 1, n, 45),
         privileged=rand(t + 1, n, 56),
-        heightmap=rand(t + 1, n, 187),
+        heightmap=rand(t + 1, n, 187).clamp(-5, 5),  # the default heightmap bound
         task=(torch.arange(n) % tasks).expand(t + 1, n).clone(),
         student=student,
         actions=rand(t, n, 12),
         log_prob=rand(t, n) - 12.0,
         action_mean=rand(t, n, 12) * 0.1,
         action_std=torch.ones(t, n, 12),
-        rewards=rand(t, n),
+        rewards=rand(t, n).abs() * 0.1,  # clipped at 0 per step, as the env does
         dones=dones,
         timeouts=dones & (torch.rand(t, n, generator=g) < 0.5),
         student_ids=ids,

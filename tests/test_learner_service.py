@@ -35,11 +35,11 @@ def test_actors_are_asked_for_their_share_of_a_batch(tmp_path, batch, actors, ex
     assert learner._chunks_per_actor(chunks) == expected
 
 
-def test_a_chunk_with_unknown_task_ids_is_dropped_and_counted_when_taken(tmp_path) -> None:
+def test_a_chunk_with_unknown_task_ids_is_refused_on_arrival(tmp_path) -> None:
     from batches import random_batch
 
     from common.messages import ROLLOUT
-    from common.wire import encode
+    from common.wire import DecodeError, encode
     from services.learner.service import decode_chunk
 
     steps, envs = 8, 12
@@ -57,12 +57,14 @@ def test_a_chunk_with_unknown_task_ids_is_dropped_and_counted_when_taken(tmp_pat
         arrays = {f: getattr(batch, f).numpy() for f in batch.__dataclass_fields__}
         return encode(ROLLOUT, header, arrays)
 
-    # ids up to 9 pass the numpy checks on arrival, then fail the learner's own
-    for payload in (message(tasks=10), message(tasks=6)):
-        learner._arrive(decode_chunk(payload, cfg))
+    # task ids are bounded at decode, on the Zenoh thread, with numpy
+    with pytest.raises(DecodeError) as err:
+        decode_chunk(message(tasks=10), cfg)
+    assert err.value.reason == "out_of_range" and "task" in err.value.detail
+    learner._arrive(decode_chunk(message(tasks=6), cfg))
     chunks, batch = learner.next_batch(timeout_s=0.1)
     assert len(chunks) == 1 and int(batch.task.max()) == 5
-    assert learner.drops.counts() == {("rollout", "unknown_task"): 1}
+    assert learner.drops.counts() == {}
 
 
 def test_the_highest_curriculum_level_held_is_kept_in_checkpoints_for_the_evaluation(

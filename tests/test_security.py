@@ -1,0 +1,434 @@
+"""The cluster's defences, on a real router with mutual TLS and access control and real
+learner and curriculum processes, loopback only.
+
+The attacker is a plain Zenoh client: without credentials, with another CA's, or with the
+actor identity that every actor machine holds (``actor-bundle``). What it may not do is
+refused by the router (access control) or by the services (sender checks), and counted.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+from batches import random_batch
+from test_cluster import free_port, metric, wait_until
+
+from common.config import load_config
+from common.credentials import Credentials, make_credentials
+from common.curriculum_state import CurriculumStateMsg
+from common.keys import Keys
+from common.messages import (
+    ASSIGN_REQUEST,
+    ASSIGNMENTS,
+    CURRICULUM_STATE,
+    OUTCOMES,
+    ROLLOUT,
+    Assignments,
+    AssignRequest,
+    Outcome,
+    Outcomes,
+    RolloutHeader,
+)
+from common.transport import RELIABLE, open_client, query, query_reply, wait_for
+from common.wire import decode, encode
+from services.learner.checkpoint import list_checkpoints, load_checkpoint, non_finite_keys
+
+RUN = "security-test"
+CONFIG = """
+name: security-test
+env:
+  num_envs: 6
+  sim:
+    episode_length_s: 0.4
+trainer:
+  steps_per_env: 8
+  save_interval: 2
+cluster:
+  learner_batch_env_steps: 48
+  max_message_bytes: 8000000
+policy:
+  privileged_hidden: [16]
+  heightmap_hidden: [16]
+  history_hidden: [16]
+  router_hidden: [16]
+  expert_hidden: [16]
+  critic_hidden: [16]
+  depth_channels: [2, 2, 2]
+  depth_out: 8
+  gru_hidden: 8
+"""
+S1, S2 = "1111111111111111", "2222222222222222"  # two actor session ids
+RSS_BOUND_MIB = 200  # what a service's resident memory may grow by under the bombs
+
+
+class Secure:
+    """A router (TLS, access control), a learner and a curriculum service as processes."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.cfg_path = tmp / "run.yaml"
+        self.cfg_path.write_text(CONFIG)
+        self.cfg = load_config(self.cfg_path)
+        self.creds = make_credentials(tmp / "credentials")
+        self.port = free_port()
+        self.router = f"tls/127.0.0.1:{self.port}"
+        self.ports = {"learner": free_port(), "curriculum": free_port()}
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.keys = Keys(RUN)
+
+    def command(self, name: str, run_dir: Path | None = None, port: int = 0) -> list[str]:
+        run = ["--config", str(self.cfg_path), "--run-dir", str(run_dir or self.tmp / "run")]
+        security = ["--router", self.router, "--credentials", str(self.creds)]
+        return {
+            "router": ["services.router", "--listen", self.router, *security[2:]],
+            "learner": ["services.learner", *run, *security, "--metrics-port", str(port)],
+            "curriculum": ["services.curriculum", *run, *security, "--metrics-port", str(port)],
+        }[name]
+
+    def spawn(self, name: str, *args: str, log: str | None = None) -> subprocess.Popen:
+        args = args or tuple(self.command(name, port=self.ports.get(name, 0)))
+        cmd = [sys.executable, "-m", *args]
+        out = open(self.tmp / f"{log or name}.log", "ab")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
+        self.procs[log or name] = proc
+        return proc
+
+    def log(self, name: str) -> str:
+        return (self.tmp / f"{name}.log").read_text(errors="replace")
+
+    def client(self, role: str) -> zenoh.Session:
+        return open_client(self.router, Credentials.load(self.creds, role))
+
+    def drops(self, service: str, channel: str, reason: str) -> float:
+        name = f"{service}_messages_dropped_total"
+        return metric(self.ports[service], name, channel=channel, reason=reason)
+
+    def rss_mib(self, name: str) -> float:
+        status = Path(f"/proc/{self.procs[name].pid}/status").read_text()
+        kb = next(int(ln.split()[1]) for ln in status.splitlines() if ln.startswith("VmRSS"))
+        return kb / 1024
+
+
+@pytest.fixture(scope="module")
+def secure(tmp_path_factory) -> Iterator[Secure]:
+    c = Secure(tmp_path_factory.mktemp("secure"))
+    try:
+        c.spawn("router")
+        time.sleep(0.5)
+        c.spawn("learner")
+        c.spawn("curriculum")
+        observer = c.client("observer")
+        try:
+            for key, name in ((c.keys.curriculum_state, "curriculum"), (c.keys.config, "learner")):
+                got = wait_for(observer, key, None, 90.0)
+                assert got is not None, c.log(name)
+        finally:
+            observer.close()
+        yield c
+    finally:
+        for proc in c.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc in c.procs.values():
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+
+@pytest.fixture(scope="module")
+def observer(secure: Secure) -> Iterator[zenoh.Session]:
+    s = secure.client("observer")
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def intruder(secure: Secure) -> Iterator[zenoh.Session]:
+    """A client holding the actor identity, as any actor machine does."""
+    s = secure.client("actor")
+    yield s
+    s.close()
+
+
+def _open_once(config: dict) -> zenoh.Session:
+    """One attempt to open a client session (raises ``zenoh.ZError`` if refused)."""
+    base = {
+        "mode": "client",
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    }
+    return zenoh.open(zenoh.Config.from_json5(json.dumps({**base, **config})))
+
+
+def _connect(endpoint: str, tls: dict | None = None) -> dict:
+    cfg: dict = {
+        "connect": {
+            "endpoints": [endpoint],
+            "timeout_ms": {"client": 1500},
+            "exit_on_failure": {"client": True},
+        }
+    }
+    if tls:
+        cfg["transport"] = {"link": {"tls": tls}}
+    return cfg
+
+
+def _chunk(secure: Secure, actor: str, session: str, number: int, **over: float) -> bytes:
+    """A valid rollout chunk of 6 envs (2 of them students) at the learner's version."""
+    batch = random_batch(secure.cfg, t=8, n=6, s=2, seed=number)
+    arrays = {f: getattr(batch, f).numpy() for f in batch.__dataclass_fields__}
+    for name, value in over.items():
+        arrays[name] = np.full_like(arrays[name], value)
+    version = int(metric(secure.ports["learner"], "learner_iteration"))
+    header = RolloutHeader(
+        actor=actor, session=session, chunk=number, policy_version=version, num_steps=8,
+        num_envs=6, num_students=2, seconds=1.0,
+    )  # fmt: skip
+    return encode(ROLLOUT, header, arrays)
+
+
+def _assign(client: zenoh.Session, keys: Keys, actor: str, session: str, n: int = 4):
+    req = AssignRequest(actor=actor, session=session, num_slots=n)
+    return query_reply(client, keys.assign, encode(ASSIGN_REQUEST, req), 3.0)
+
+
+# ---------------------------------------------------------------------- who may connect
+def test_a_client_without_our_credentials_cannot_connect(secure: Secure, tmp_path) -> None:
+    ca = str(secure.creds / "ca.pem")
+    with pytest.raises(zenoh.ZError):  # TLS, but no client certificate
+        _open_once(_connect(secure.router, {"root_ca_certificate": ca}))
+    with pytest.raises(zenoh.ZError):  # plain TCP to the TLS port
+        _open_once(_connect(f"tcp/127.0.0.1:{secure.port}"))
+    other = make_credentials(tmp_path / "other")  # a certificate of another CA
+    with pytest.raises(zenoh.ZError):
+        _open_once(_connect(secure.router, {
+            "root_ca_certificate": ca, "enable_mtls": True,
+            "connect_certificate": str(other / "actor.pem"),
+            "connect_private_key": str(other / "actor.key"),
+        }))  # fmt: skip
+    ours = _open_once(_connect(secure.router, {
+        "root_ca_certificate": ca, "enable_mtls": True,
+        "connect_certificate": str(secure.creds / "actor.pem"),
+        "connect_private_key": str(secure.creds / "actor.key"),
+    }))  # fmt: skip
+    ours.close()
+
+
+# ---------------------------------------------------------------------- what an actor may do
+def test_an_actor_identity_cannot_act_as_learner_or_curriculum(
+    secure: Secure, observer: zenoh.Session, intruder: zenoh.Session
+) -> None:
+    k = secure.keys
+    heard: list[bytes] = []
+    subs = [
+        observer.declare_subscriber(key, lambda s: heard.append(s.payload.to_bytes()))
+        for key in (k.weights, k.curriculum_summary, k.progress)
+    ]
+    queryables = [
+        intruder.declare_queryable(key, lambda q: q.reply(q.key_expr, b"forged answer"))
+        for key in (k.config, k.weights_latest, k.assign, k.curriculum_state)
+    ]
+    fake_learner = intruder.liveliness().declare_token(k.alive("learner", S2))
+    fake_curriculum = intruder.liveliness().declare_token(k.alive("curriculum", S2))
+    stolen: list[bytes] = []
+    spy = intruder.declare_subscriber(f"{k.root}/**", lambda s: stolen.append(s.payload.to_bytes()))
+    try:
+        time.sleep(0.5)
+        for key in (k.weights, k.curriculum_summary, k.progress):
+            intruder.put(key, b"forged put")
+        other = secure.client("actor")
+        try:
+            other.put(k.rollout("someone"), b"another actor's chunk")
+            answers = [
+                r.ok.payload.to_bytes()
+                for key in (k.config, k.weights_latest, k.curriculum_state)
+                for r in observer.get(key, timeout=2.0)
+                if r.ok is not None
+            ]
+            got, _ = query_reply(other, k.assign, b"x", 2.0)
+        finally:
+            other.close()
+        tokens = [str(r.ok.key_expr) for r in observer.liveliness().get(f"{k.root}/alive/**",
+                                                                          timeout=2.0) if r.ok]
+        time.sleep(1.0)
+    finally:
+        for e in (*subs, *queryables, fake_learner, fake_curriculum, spy):
+            e.undeclare()
+    assert b"forged put" not in heard  # the observer heard the real services only
+    assert heard  # ... which do publish
+    assert answers and b"forged answer" not in answers  # the real learner and service answer
+    assert got != b"forged answer"
+    assert not any(t.endswith(S2) for t in tokens), tokens
+    assert b"another actor's chunk" not in stolen  # actors do not hear one another
+
+
+# ---------------------------------------------------------------------- what the services refuse
+def test_forged_replayed_and_duplicated_messages_are_refused_and_counted(
+    secure: Secure, intruder: zenoh.Session
+) -> None:
+    k, lp, cp = secure.keys, secure.ports["learner"], secure.ports["curriculum"]
+    put = lambda key, payload: intruder.put(key, payload, **RELIABLE)  # noqa: E731
+    victim = intruder.liveliness().declare_token(k.alive("actor", "victim", S1))
+    time.sleep(0.5)
+    # the victim's own chunk is taken and trains
+    put(k.rollout("victim"), _chunk(secure, "victim", S1, 0))
+    wait_until(lambda: metric(lp, "learner_rollouts_received_total", actor="victim") >= 1, 60,
+               "the victim's chunk in an update")  # fmt: skip
+    put(k.rollout("victim"), _chunk(secure, "victim", S1, 0))  # sent again
+    put(k.rollout("victim"), _chunk(secure, "victim", S2, 1))  # a session with no token
+    put(k.rollout("victim"), _chunk(secure, "intruder", S1, 2))  # another actor's key
+    for reason in ("duplicate", "no_token", "actor_mismatch"):
+        wait_until(lambda r=reason: secure.drops("learner", "rollout", r) >= 1, 20,
+                   f"the learner's {reason} drop")  # fmt: skip
+
+    # a second process claiming the victim's id: its chunks and its lease are refused
+    twin = intruder.liveliness().declare_token(k.alive("actor", "victim", S2))
+    time.sleep(0.5)
+    put(k.rollout("victim"), _chunk(secure, "victim", S2, 3))
+    wait_until(lambda: secure.drops("learner", "rollout", "id_in_use") >= 1, 20, "id_in_use")
+    assert _assign(intruder, k, "victim", S2) == (None, b"id_in_use")
+
+    # a lease needs its holder's token: the pool does not grow for a tokenless actor
+    leased = metric(cp, "curriculum_slots_leased")
+    assert _assign(intruder, k, "ghost", S2) == (None, b"no_token")
+    got, err = _assign(intruder, k, "victim", S1)
+    assert err is None
+    slots = decode(got, ASSIGNMENTS, Assignments, 1 << 20)[0].slots
+    assert metric(cp, "curriculum_slots_leased") == leased + 4
+
+    # outcomes: applied once; the same message again is a replay
+    outs = [
+        Outcome(**s.model_dump(), episode=i, success=True, failure=False, length=5,
+                next_level=min(s.level + 1, 5))
+        for i, s in enumerate(slots)
+    ]  # fmt: skip
+    msg = encode(OUTCOMES, Outcomes(actor="victim", session=S1, outcomes=outs))
+    put(k.outcome("victim"), msg)
+    wait_until(lambda: metric(cp, "curriculum_episodes_total") >= 4, 20, "the outcomes")
+    put(k.outcome("victim"), msg)
+    forged = encode(OUTCOMES, Outcomes(actor="victim", session=S2, outcomes=outs))
+    put(k.outcome("victim"), forged)  # the twin's
+    wait_until(lambda: secure.drops("curriculum", "outcomes", "replay") >= 4, 20, "replays")
+    wait_until(lambda: secure.drops("curriculum", "outcomes", "id_in_use") >= 1, 20, "twin")
+    assert metric(cp, "curriculum_episodes_total") == 4
+    twin.undeclare()
+    victim.undeclare()
+
+
+def test_huge_values_leave_the_learner_training_and_its_checkpoint_finite(
+    secure: Secure, intruder: zenoh.Session
+) -> None:
+    k, lp = secure.keys, secure.ports["learner"]
+    token = intruder.liveliness().declare_token(k.alive("actor", "huge", S1))
+    time.sleep(0.5)
+    put = lambda payload: intruder.put(k.rollout("huge"), payload, **RELIABLE)  # noqa: E731
+    put(_chunk(secure, "huge", S1, 0, rewards=1e36))
+    wait_until(lambda: secure.drops("learner", "rollout", "out_of_range") >= 1, 20, "the drop")
+    before = metric(lp, "learner_iteration")
+    for n in (1, 2, 3):
+        put(_chunk(secure, "huge", S1, n))
+    wait_until(lambda: metric(lp, "learner_iteration") >= before + 2, 60, "two normal updates")
+    assert metric(lp, "learner_bad_batches_total") == 0
+    token.undeclare()
+    ckpts = list_checkpoints(secure.tmp / "run" / "checkpoints")
+    assert ckpts, "the learner saves every 2 iterations"
+    assert non_finite_keys(load_checkpoint(ckpts[-1])["algorithm"]) == []
+
+
+def test_bombs_leave_every_service_answering_with_bounded_memory(
+    secure: Secure, observer: zenoh.Session, intruder: zenoh.Session
+) -> None:
+    """Nested empty lists, a 50 MB payload and a flood of 1,000 messages on each channel an
+    actor may use: every service still answers, and neither the learner's nor the
+    curriculum service's resident memory grows by more than ``RSS_BOUND_MIB``."""
+    k = secure.keys
+    rss = {n: secure.rss_mib(n) for n in ("learner", "curriculum")}
+    nested = msgpack.packb([[[]] * 1000] * 4000)  # ~4 MiB of empty lists
+    for key in (k.rollout("bomber"), k.outcome("bomber")):
+        intruder.put(key, nested, **RELIABLE)
+        intruder.put(key, b"\x00" * 50_000_000, **RELIABLE)
+        for i in range(1000):
+            intruder.put(key, msgpack.packb({"schema": 1, "kind": "x", "n": i}))
+    for _ in range(50):
+        intruder.get(k.assign, payload=nested, timeout=1.0)
+    time.sleep(3.0)
+    assert query(observer, k.config, None, 5.0) is not None  # the learner answers
+    got = query(observer, k.curriculum_state, None, 5.0)
+    assert got is not None  # the curriculum service answers
+    decode(got, CURRICULUM_STATE, CurriculumStateMsg, 1 << 26)
+    for name, before in rss.items():
+        grown = secure.rss_mib(name) - before
+        assert grown < RSS_BOUND_MIB, f"{name}: resident memory grew by {grown:.0f} MiB"
+    assert all(p.poll() is None for n, p in secure.procs.items() if n in ("router", "learner",
+                                                                          "curriculum"))
+
+
+# ---------------------------------------------------------------------- one of each
+def test_a_second_learner_or_curriculum_service_refuses_to_start(secure: Secure) -> None:
+    for name in ("learner", "curriculum"):
+        proc = secure.spawn(name, *secure.command(name, secure.tmp / f"second-{name}"),
+                            log=f"second-{name}")  # fmt: skip
+        assert proc.wait(120) == 3, secure.log(f"second-{name}")
+        assert "already running" in secure.log(f"second-{name}")
+    assert not (secure.tmp / "second-curriculum" / "curriculum_state.json").exists()
+    assert secure.procs["learner"].poll() is None and secure.procs["curriculum"].poll() is None
+
+
+def test_an_actor_whose_id_is_in_use_stops(secure: Secure, intruder: zenoh.Session) -> None:
+    token = intruder.liveliness().declare_token(secure.keys.alive("actor", "taken", S1))
+    try:
+        time.sleep(0.5)
+        proc = secure.spawn(
+            "actor", "services.actor", "--run", RUN, "--id", "taken", "--router",
+            secure.router, "--credentials", str(secure.creds / "actor-bundle"), log="taken",
+        )  # fmt: skip
+        assert proc.wait(180) == 3, secure.log("taken")
+    finally:
+        token.undeclare()
+    assert "already used by a live actor" in secure.log("taken")
+
+
+# ---------------------------------------------------------------------- the actor's side
+def test_an_actor_takes_weights_only_from_a_live_learner_and_never_older(tmp_path) -> None:
+    from batches import small_config
+
+    from common.models.cts_policy import CTSPolicy
+    from services.actor.pacing import ChunkWindow
+    from services.actor.service import ActorService
+    from services.learner.service import weights_message
+
+    cfg = small_config()
+    actor = ActorService("a1", cfg.name, "tcp/127.0.0.1:1")
+    actor.cfg, actor.window = cfg, ChunkWindow(ahead=1)
+    actor.policy = CTSPolicy(cfg.policy, cfg.env).eval()
+    actor._shapes = {n: (t.dtype, tuple(t.shape)) for n, t in actor.policy.state_dict().items()}
+    learner = CTSPolicy(cfg.policy, cfg.env)
+
+    def offer(session: str, version: int) -> int:
+        actor._take_weights(weights_message(learner, session, version))
+        actor._swap_weights()
+        return actor.version
+
+    assert offer(S1, 5) == -1  # no live token of that learner session
+    actor._learners.add(S1)
+    assert offer(S1, 5) == 5
+    assert offer(S1, 5) == 5  # a republish of the same version
+    assert offer(S1, 3) == 5  # older weights of the same session
+    actor._learners.add(S2)  # a restarted learner, resumed from an older checkpoint
+    assert offer(S2, 2) == 2
+    actor._learners.discard(S1)  # the old learner's token went away
+    assert offer(S1, 9) == 2
+    drops = actor.drops.counts()
+    assert drops[("weights", "unknown_learner")] == 2 and drops[("weights", "old_version")] == 1
