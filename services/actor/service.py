@@ -223,6 +223,8 @@ class ActorService(Service):
         weights that fit the config (``start_timeout_s`` at most)."""
         k, end = self.keys, time.monotonic() + self.start_timeout_s
         while self.version < 0:
+            if self.stopping.is_set():
+                raise ConnectionError("stopped while waiting for the learner's weights")
             got = wait_for(self.session, k.weights_latest, None, max(0.1, end - time.monotonic()))
             if got is not None:
                 self._take_weights(got)

@@ -244,10 +244,12 @@ class CurriculumService(Service):
             fresh = [] if refused else self._fresh(msg)
             if fresh and self.state.apply(msg.model_copy(update={"outcomes": fresh})):
                 self._changed()
+        detail = f"{msg.actor} session {msg.session}"
         if refused:
-            self.drops.drop("outcomes", refused, f"{msg.actor} session {msg.session}")
-        for _ in range(len(msg.outcomes) - len(fresh) if not refused else 0):
-            self.drops.drop("outcomes", "replay", f"{msg.actor} session {msg.session}")
+            self.drops.drop("outcomes", refused, detail)
+            return
+        for _ in range(len(msg.outcomes) - len(fresh)):  # each replayed outcome
+            self.drops.drop("outcomes", "replay", detail)
 
     def _sender_refused(self, actor: str, session: str) -> str | None:
         """Why ``actor``'s ``session`` may not lease or report (lock held): no live token

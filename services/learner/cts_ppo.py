@@ -34,9 +34,9 @@ student samples z_t is detached, so that psi_t is shaped by the teacher group's 
 
 from __future__ import annotations
 
-import copy
 import logging
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 from torch import nn
@@ -50,6 +50,37 @@ from services.learner.critic import MultiCritic
 
 LR_MIN, LR_MAX = 1e-5, 1e-2  # adaptive-KL learning-rate bounds (rsl-rl's)
 log = logging.getLogger(__name__)
+
+
+def _clone_tensors(tree: Any) -> Any:
+    """``tree`` (nested dicts, lists, tuples) with every tensor cloned."""
+    if isinstance(tree, torch.Tensor):
+        return tree.detach().clone()
+    if isinstance(tree, dict):
+        return {k: _clone_tensors(v) for k, v in tree.items()}
+    if isinstance(tree, (list, tuple)):
+        return type(tree)(_clone_tensors(v) for v in tree)
+    return tree
+
+
+def _float_tensors(tree: Any, out: list[torch.Tensor]) -> list[torch.Tensor]:
+    if isinstance(tree, torch.Tensor):
+        if tree.is_floating_point() and tree.numel():
+            out.append(tree)
+    elif isinstance(tree, dict):
+        for v in tree.values():
+            _float_tensors(v, out)
+    elif isinstance(tree, (list, tuple)):
+        for v in tree:
+            _float_tensors(v, out)
+    return out
+
+
+def _all_finite(tree: Any) -> bool:
+    """Whether every float tensor in ``tree`` is finite, in one fused pass (a norm is NaN
+    or infinite iff a value is, or the values are too large to square in float32)."""
+    tensors = _float_tensors(tree, [])
+    return not tensors or bool(torch.stack(torch._foreach_norm(tensors)).isfinite().all())
 
 
 class BadBatchError(ValueError):
@@ -140,11 +171,12 @@ class CTSPPO:
         update is undone first, so a bad batch changes nothing."""
         batch.validate(self.cfg)
         b = batch.to(self.device)
-        before = copy.deepcopy(self.state_dict())
+        before = _clone_tensors(self.state_dict())
         stats = self._update(b)
-        bad = non_finite_keys(self.state_dict())
-        if bad:
+        after = self.state_dict()
+        if not _all_finite(after):
             self.load_state_dict(before)
+            bad = non_finite_keys(after) or ["a tensor whose norm overflows float32"]
             raise BadBatchError(f"the update left {', '.join(bad[:5])} non-finite: undone")
         return stats
 
