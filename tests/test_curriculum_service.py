@@ -458,3 +458,36 @@ def test_the_learners_own_config_is_accepted(cluster: Cluster) -> None:
     finally:
         token.undeclare()
         queryable.undeclare()
+
+
+@pytest.mark.parametrize("damage", ["truncated", "deeply nested"])
+def test_a_corrupt_state_file_starts_the_service_from_its_previous_good_copy(
+    tmp_path: Path, damage: str
+) -> None:
+    from common.config import load_config
+    from common.curriculum_state import CurriculumState
+
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    router = zenoh.open(router_config(endpoint, None))
+    service = Service(tmp_path, endpoint)
+    path = service.run_dir / "curriculum_state.json"
+    state = CurriculumState(load_config(service.config))
+    state.lease("a1", 3)
+    state.save(path)  # the good copy that the next save keeps as .prev
+    state.lease("a2", 2)
+    state.save(path)
+    text = path.read_text()
+    path.write_text(text[: len(text) // 2] if damage == "truncated" else "[" * 100_000)
+    client = open_client(endpoint, None)
+    try:
+        service.start()
+        c = Cluster(client, Keys(RUN), service)
+        c.wait_ready()
+        assert [s.actor for s in c.state().slots] == ["a1"] * 3
+    finally:
+        service.kill()
+        client.close()
+        router.close()
+    log = service.log.read_text()
+    assert "was corrupt" in log and "restored 3 slots" in log, log[-2000:]
+    assert list(service.run_dir.glob("curriculum_state.json.corrupt-*"))

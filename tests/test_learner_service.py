@@ -149,3 +149,37 @@ def test_a_share_fills_the_batch_when_actors_send_chunks_of_different_sizes(tmp_
     chunks = [chunk("big", 12, steps)] * 3 + [chunk("small", 1, steps)]  # 96 and 8 env-steps
     share = learner._chunks_per_actor(chunks)
     assert share * (96 + 8) >= 520 and share == 5  # a share from each actor fills it
+
+
+def test_a_full_disk_is_counted_and_training_goes_on_with_the_old_checkpoints(
+    tmp_path, monkeypatch
+) -> None:
+    """``torch.save`` on a full disk raises RuntimeError: the learner logs and counts it,
+    leaves no temp file, keeps its earlier checkpoint and can save again later."""
+    import torch
+
+    from services.learner.checkpoint import list_checkpoints, load_checkpoint
+
+    cfg = small_config()
+    learner = LearnerService(cfg, tmp_path, "tcp/127.0.0.1:1", metrics_port=0)
+    learner.iteration = 2
+    first = learner.save()
+    assert first is not None
+    real_save = torch.save
+
+    def full_disk(obj, f, *args, **kwargs) -> None:
+        f.write(b"partial")
+        raise RuntimeError("[enforce fail at inline_container.cc] No space left on device")
+
+    monkeypatch.setattr(torch, "save", full_disk)
+    learner.iteration = 4
+    assert learner.save() is None
+    failures = learner.metrics.checkpoint_failures.labels(cfg.name, "write_error")._value.get()
+    assert failures == 1
+    ckpt_dir = tmp_path / "checkpoints"
+    assert list_checkpoints(ckpt_dir) == [first]
+    assert not [p for p in ckpt_dir.iterdir() if ".tmp" in p.name]
+    assert load_checkpoint(first)["iteration"] == 2
+    monkeypatch.setattr(torch, "save", real_save)  # the disk has room again
+    learner.iteration = 6
+    assert learner.save() is not None and len(list_checkpoints(ckpt_dir)) == 2

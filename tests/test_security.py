@@ -354,7 +354,7 @@ def test_bombs_leave_every_service_answering_with_bounded_memory(
     actor may use: every service still answers, and neither the learner's nor the
     curriculum service's resident memory grows by more than ``RSS_BOUND_MIB``."""
     k = secure.keys
-    rss = {n: secure.rss_mib(n) for n in ("learner", "curriculum")}
+    rss = {n: secure.rss_mib(n) for n in ("router", "learner", "curriculum")}
     nested = msgpack.packb([[[]] * 1000] * 4000)  # ~4 MiB of empty lists
     for key in (k.rollout("bomber"), k.outcome("bomber")):
         intruder.put(key, nested, **RELIABLE)
