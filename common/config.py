@@ -423,7 +423,10 @@ class TrainerConfig(_Model):
 class ClusterConfig(_Model):
     """The distributed services: transport, message limits, batching, state files, metrics."""
 
-    router: str = Field("tcp/127.0.0.1:7447", description="Zenoh endpoint of the router")
+    router: str = Field(
+        "tls/127.0.0.1:7447",
+        description="Zenoh endpoint of the router (tls/...; tcp/... for --insecure services)",
+    )
     max_message_bytes: int = Field(64 * 2**20, ge=1024, description="larger messages drop")
     learner_batch_env_steps: int = Field(
         1536, ge=1, description="env-steps (T x envs over chunks) per learner iteration"

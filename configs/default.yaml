@@ -173,10 +173,17 @@ trainer:
   log_dir: runs
 # The distributed services.
 cluster:
-  router: tcp/127.0.0.1:7447
-  max_message_bytes: 67108864
+  router: tls/127.0.0.1:7447  # tcp/... for services started with --insecure
+  max_message_bytes: 67108864  # also Zenoh's own limit on a reassembled message
   learner_batch_env_steps: 1536
   max_policy_lag: 4
+  learner_queue_bytes: 1073741824  # rollout bytes that may wait for the learner
+  max_slots: 8192  # the curriculum's slot pool never grows beyond this
+  # bounds of a rollout chunk's values where the env bounds nothing itself
+  max_abs_reward: 10000.0
+  max_abs_policy_output: 10000.0
+  min_log_prob: -10000.0
+  max_contact_force: 1000000.0  # N
   curriculum_state: curriculum_state.json
   drop_log_s: 60.0
   metrics_port_learner: 9100

@@ -351,8 +351,8 @@ def test_bombs_leave_every_service_answering_with_bounded_memory(
     secure: Secure, observer: zenoh.Session, intruder: zenoh.Session
 ) -> None:
     """Nested empty lists, a 50 MB payload and a flood of 1,000 messages on each channel an
-    actor may use: every service still answers, and neither the learner's nor the
-    curriculum service's resident memory grows by more than ``RSS_BOUND_MIB``."""
+    actor may use: every service still answers, and the resident memory of the router, the
+    learner and the curriculum service each grows by less than ``RSS_BOUND_MIB``."""
     k = secure.keys
     rss = {n: secure.rss_mib(n) for n in ("router", "learner", "curriculum")}
     nested = msgpack.packb([[[]] * 1000] * 4000)  # ~4 MiB of empty lists
