@@ -44,11 +44,13 @@ def add_security_flags(parser: argparse.ArgumentParser) -> None:
 def credentials_from_args(
     parser: argparse.ArgumentParser, args: argparse.Namespace, role: str
 ) -> Credentials | None:
-    """The role's credentials, or None with ``--insecure``; exits with a clear error when
-    neither (or both) is given or the folder lacks the role's files."""
-    if args.insecure and args.credentials:
-        parser.error("--insecure and --credentials exclude each other")
+    """The role's credentials, or None with ``--insecure`` (which wins over credentials
+    named too, with a warning); exits with a clear error when neither is given or the
+    folder lacks the role's files."""
     if args.insecure:
+        if args.credentials:
+            logging.getLogger("cli").warning("--insecure: ignoring the credentials %s",
+                                             args.credentials)  # fmt: skip
         return None
     if not args.credentials:
         parser.error(

@@ -80,6 +80,7 @@ def _write_key(key: ec.EllipticCurvePrivateKey, path: Path) -> None:
         serialization.NoEncryption(),
     )
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    os.fchmod(fd, 0o600)  # also where an earlier file was readable by others
     with os.fdopen(fd, "wb") as f:
         f.write(data)
 

@@ -354,9 +354,11 @@ class CurriculumState:
     @classmethod
     def restore(cls, path: str | Path, cfg: RunConfig) -> tuple[CurriculumState, str]:
         """The state saved at ``path``, else at its ``.prev`` copy, else a fresh one; never
-        raises on a bad file: one that cannot be read or is not a valid state is moved aside
-        (``<name>.corrupt-<time>``) with an error logged. Also returns what was restored,
-        in words, for the log."""
+        raises on a corrupt file: one that is not a valid state (not JSON, nested too
+        deeply, too large, of another shape) is moved aside (``<name>.corrupt-<time>``) with
+        an error logged. A file that cannot be read at all (permissions, an I/O error)
+        raises ``OSError``: it may be good, and is left where it is. Also returns what was
+        restored, in words, for the log."""
         path = Path(path)
         notes: list[str] = []
         for candidate in (path, previous_path(path)):
@@ -364,7 +366,7 @@ class CurriculumState:
                 state = cls.load(candidate, cfg)
             except FileNotFoundError:
                 continue
-            except Exception as err:  # whatever is wrong with the file, the service starts
+            except (StateError, ValueError, MemoryError) as err:  # a corrupt file
                 notes.append(f"{candidate} was corrupt ({_short(err)})")
                 _move_aside(candidate, err)
                 continue

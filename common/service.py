@@ -7,8 +7,8 @@ serves), ``serve`` (its main loop, until ``stopping`` is set) and, where it keep
 ``close`` always runs, in this order: the liveliness token is withdrawn (peers see the
 service go), every declared subscriber and queryable is withdrawn and the handlers still
 running are waited for (at most ``DRAIN_S``; none starts after that), then ``on_close``,
-then the session is closed. ``start`` declares the token last, with ``announce``, once
-everything it serves is declared.
+then the session is closed. ``start`` declares the token with ``announce`` once the
+subscribers and queryables it serves are declared.
 
 Each start of a service has a random ``session_id``; its liveliness token names it
 (``common/keys.py``), and a service that must be alone in its run (the learner, the

@@ -25,6 +25,7 @@ INSECURE_WARNING = (
     "router can read this run and take it over (started with --insecure)"
 )
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 2**20  # ``cluster.max_message_bytes``' default
+CONNECT_WARN_S = 10.0  # while no router answers, ``open_client`` says so this often
 
 
 def _common(max_message_bytes: int) -> dict:
@@ -110,12 +111,22 @@ def open_client(
     config = client_config(router, creds, max_message_bytes)
     if creds is None:
         log.warning(INSECURE_WARNING)
+    since = last_said = time.monotonic()
     while True:
         try:
             return zenoh.open(config)
         except zenoh.ZError:
             if stop():
                 raise ConnectionError(f"no Zenoh router at {router}") from None
+            if time.monotonic() - last_said >= CONNECT_WARN_S:
+                last_said = time.monotonic()
+                log.warning(
+                    "no Zenoh router answers at %s for %.0f s: is it up, and %s", router,
+                    last_said - since,
+                    "does it take these credentials (the same CA, a certificate not expired, "
+                    "the router's certificate made for this host name; see the router's log)"
+                    if creds is not None else "does it run --insecure too?",
+                )  # fmt: skip
             time.sleep(0.5)
 
 

@@ -174,7 +174,7 @@ trainer:
 # The distributed services.
 cluster:
   router: tls/127.0.0.1:7447  # tcp/... for services started with --insecure
-  max_message_bytes: 67108864  # also Zenoh's own limit on a reassembled message
+  max_message_bytes: 67108864  # also the learner's and curriculum's Zenoh limit
   learner_batch_env_steps: 1536
   max_policy_lag: 4
   learner_queue_bytes: 1073741824  # rollout bytes that may wait for the learner

@@ -33,7 +33,14 @@ def test_project_services_point_at_real_modules_and_files() -> None:
         assert (ROOT / svc["environment"]["CTS_CONFIG"]).is_file()
         assert svc["environment"]["CTS_ROUTER"] == "tls/router:7447"
         assert svc["environment"]["CTS_CREDENTIALS"] == "/credentials"
-        assert any(v.endswith(":/credentials:ro") for v in svc["volumes"]), name
+        role = "router" if name == "router" else name
+        host = [v.rsplit(":", 2)[0] for v in svc["volumes"] if "credentials" in v]
+        mounts = [h.rsplit("/", 1)[-1] for h in host]
+        if name == "actor":
+            assert mounts == ["actor-bundle"]
+        else:  # the CA's certificate and the role's own identity, nothing else
+            assert sorted(mounts) == sorted(["ca.pem", f"{role}.pem", f"{role}.key"]), name
+        assert all(v.endswith(":ro") for v in svc["volumes"] if "credentials" in v), name
 
 
 def test_image_holds_every_package_the_project_installs() -> None:

@@ -377,9 +377,10 @@ def test_bombs_leave_every_service_answering_with_bounded_memory(
 
 # ---------------------------------------------------------------------- one of each
 def test_a_second_learner_or_curriculum_service_refuses_to_start(secure: Secure) -> None:
+    """Even with the live one's metrics port: the second binds nothing before it checks."""
     for name in ("learner", "curriculum"):
-        proc = secure.spawn(name, *secure.command(name, secure.tmp / f"second-{name}"),
-                            log=f"second-{name}")  # fmt: skip
+        cmd = secure.command(name, secure.tmp / f"second-{name}", port=secure.ports[name])
+        proc = secure.spawn(name, *cmd, log=f"second-{name}")
         assert proc.wait(120) == 3, secure.log(f"second-{name}")
         assert "already running" in secure.log(f"second-{name}")
     assert not (secure.tmp / "second-curriculum" / "curriculum_state.json").exists()

@@ -18,28 +18,43 @@ x-service: &service
     CTS_RUN_DIR: /runs/cts-moe-compact
     CTS_CREDENTIALS: /credentials
     CTS_METRICS_ADDR: 0.0.0.0  # compose's own network: Prometheus scrapes it, nothing else
-  volumes:
-    - runs:/runs
-    - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}:/credentials:ro
+# Each service mounts, read-only, the CA's certificate and its own role's identity only
+# (never ca.key or another role's key).
 services:
   router:
     <<: *service
     command: ["python", "-m", "services.router", "--listen", "tls/0.0.0.0:7447"]
     ports: ["7447:7447"]
+    volumes:
+      - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}/ca.pem:/credentials/ca.pem:ro
+      - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}/router.pem:/credentials/router.pem:ro
+      - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}/router.key:/credentials/router.key:ro
   learner:
     <<: *service
     command: ["python", "-m", "services.learner", "--metrics-port", "9100"]
     depends_on: [router]
+    volumes:
+      - runs:/runs
+      - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}/ca.pem:/credentials/ca.pem:ro
+      - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}/learner.pem:/credentials/learner.pem:ro
+      - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}/learner.key:/credentials/learner.key:ro
   curriculum:
     <<: *service
     command: ["python", "-m", "services.curriculum", "--config", "configs/compact_cpu.yaml",
               "--metrics-port", "9101"]
     depends_on: [router]
+    volumes:
+      - runs:/runs
+      - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}/ca.pem:/credentials/ca.pem:ro
+      - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}/curriculum.pem:/credentials/curriculum.pem:ro
+      - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}/curriculum.key:/credentials/curriculum.key:ro
   actor:
     <<: *service
     command: ["python", "-m", "services.actor", "--run", "cts-moe-compact",
               "--metrics-port", "9102"]
     depends_on: [learner, curriculum]
+    volumes:
+      - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}/actor-bundle:/credentials:ro
   prometheus:
     image: prom/prometheus:v2.53.0
     volumes:

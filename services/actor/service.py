@@ -57,11 +57,12 @@ from common.messages import (
     WeightsHeader,
 )
 from common.models.cts_policy import CTSPolicy
+from common.rollout import RolloutBatch
 from common.service import AlreadyRunningError, Service
 from common.transport import RELIABLE, query, query_reply, wait_for
 from common.wire import DecodeError, decode, encode
 from services.actor.assignments import fixed_assignments
-from services.actor.collector import RolloutCollector
+from services.actor.collector import RolloutCollector, RolloutInfo
 from services.actor.pacing import ChunkWindow
 from sim.curriculum_step import advance_levels, hand_over
 from sim.env import END_CAUSES, EpisodeOutcome, Go1VecEnv
@@ -70,6 +71,10 @@ log = logging.getLogger("actor")
 MAX_CONFIG_BYTES = 1 << 20
 MAX_WAIT_S = 10.0  # longest wait for new weights before collecting on the current ones
 SLOT_TRIES = 3  # a lease refused as ``no_token`` (the token not seen yet) is asked again
+# a lease refused as ``id_in_use`` is asked again for this long before the actor stops: the
+# token of a process of the same id that died without closing its link lasts Zenoh's lease
+# (10 s)
+ID_IN_USE_WAIT_S = 15.0
 
 
 class ActorStopped(Exception):  # noqa: N818 (a signal, not an error)
@@ -338,15 +343,22 @@ class ActorService(Service):
         an answer the actor keeps what it runs. Raises ``AlreadyRunningError`` when the
         service says a live actor already uses this id."""
         req = AssignRequest(actor=self.actor, session=self.session_id, num_slots=self.env.num_envs)
-        for attempt in range(SLOT_TRIES):
-            got, err = query_reply(self.session, self.keys.assign, encode(ASSIGN_REQUEST, req),
-                                   timeout_s)  # fmt: skip
-            if err == b"id_in_use":
-                raise AlreadyRunningError(
-                    f"actor id {self.actor!r} is already used by a live actor of run "
-                    f"{self.run!r}: start this one with another --id"
-                )
-            if err != b"no_token" or attempt == SLOT_TRIES - 1:
+        payload = encode(ASSIGN_REQUEST, req)
+        attempt, in_use_since = 0, None
+        while True:
+            got, err = query_reply(self.session, self.keys.assign, payload, timeout_s)
+            attempt += 1
+            if err == b"id_in_use" and not self.stopping.is_set():
+                in_use_since = in_use_since or time.monotonic()
+                if time.monotonic() - in_use_since > ID_IN_USE_WAIT_S:
+                    raise AlreadyRunningError(
+                        f"actor id {self.actor!r} is already used by a live actor of run "
+                        f"{self.run!r} (for more than {ID_IN_USE_WAIT_S:.0f} s, so not a "
+                        "process of that id that just died): start this one with another --id"
+                    )
+                time.sleep(1.0)
+                continue
+            if err != b"no_token" or attempt >= SLOT_TRIES:
                 break
             time.sleep(0.5)  # our token has not reached the service yet
         if err is not None:
@@ -460,15 +472,13 @@ class ActorService(Service):
         )
         arrays = {f: getattr(batch, f).numpy() for f in batch.__dataclass_fields__}
         payload = encode(ROLLOUT, header, arrays)
-        self._pub_rollout.put(payload)
-        m, lab = self.metrics, self.metrics.labels
-        m.publish_s.labels(*lab).inc(time.perf_counter() - t0)
-        m.published.labels(*lab).inc()
-        m.bytes.labels(*lab).inc(len(payload))
-        m.steps.labels(*lab).inc(batch.num_steps * batch.num_envs)
-        m.rate.labels(*lab).set(batch.num_steps * batch.num_envs / max(info.seconds, 1e-9))
-        self.window.sent(self.chunk)
-        self.chunk += 1
+        limit = self.cfg.cluster.max_message_bytes
+        if len(payload) <= limit:
+            self._publish(payload, batch, info, time.perf_counter() - t0)
+        else:  # Zenoh would drop it on the way, without a word
+            self.drops.drop("rollout", "too_large", f"a chunk of {len(payload)} bytes > "
+                            f"cluster.max_message_bytes {limit}: run fewer envs per actor or "
+                            "raise the limit (and the router's --max-message-bytes)")  # fmt: skip
         self._report(info.outcomes)
         with self._lock:
             need = self._need_slots and bool(self._curricula)
@@ -478,6 +488,20 @@ class ActorService(Service):
         if need_weights and (got := query(self.session, self.keys.weights_latest, None, 2.0)):
             self._take_weights(got)
         self._export_levels()
+
+    def _publish(
+        self, payload: bytes, batch: RolloutBatch, info: RolloutInfo, encode_s: float
+    ) -> None:
+        t0 = time.perf_counter()
+        self._pub_rollout.put(payload)
+        m, lab = self.metrics, self.metrics.labels
+        m.publish_s.labels(*lab).inc(encode_s + time.perf_counter() - t0)
+        m.published.labels(*lab).inc()
+        m.bytes.labels(*lab).inc(len(payload))
+        m.steps.labels(*lab).inc(batch.num_steps * batch.num_envs)
+        m.rate.labels(*lab).set(batch.num_steps * batch.num_envs / max(info.seconds, 1e-9))
+        self.window.sent(self.chunk)
+        self.chunk += 1
 
     def _export_levels(self) -> None:
         run, actor = self.metrics.labels

@@ -81,10 +81,14 @@ def main(argv: list[str] | None = None) -> int:
 
     run_dir = args.run_dir or Path(cfg.trainer.log_dir) / cfg.name
     router = args.router or default_router(args.credentials, cfg.cluster.router)
-    service = CurriculumService(
-        cfg, run_dir, router, metrics_port=args.metrics_port, lease_grace_s=args.lease_grace_s,
-        credentials=args.credentials,
-    )  # fmt: skip
+    try:
+        service = CurriculumService(
+            cfg, run_dir, router, metrics_port=args.metrics_port,
+            lease_grace_s=args.lease_grace_s, credentials=args.credentials,
+        )  # fmt: skip
+    except OSError as err:  # a state file that cannot be read (not a corrupt one)
+        print(f"error: cannot read the curriculum state: {err}", file=sys.stderr)
+        return 2
     try:
         service.run_forever()
     except AlreadyRunningError as err:

@@ -41,6 +41,7 @@ exception in a handler is logged and counted as ``handler_error``.
 
 from __future__ import annotations
 
+import errno
 import logging
 import threading
 import time
@@ -134,6 +135,11 @@ class CurriculumService(Service):
         """The state's metrics are computed from the state at scrape time (a collector), so
         a scrape always shows the current pool; the drop counter counts as drops happen."""
         self.registry.register(_StateCollector(self))
+        self.write_failures = self.counter(
+            "curriculum_state_write_failures", "State file writes that failed (kept in memory, "
+            "tried again)", "reason",
+        )  # fmt: skip
+        self._write_error_logged = -1e18
 
     def _restore(self) -> tuple[CurriculumState, int]:
         """The saved state, else its previous good copy, else a fresh one (a corrupt file is
@@ -154,10 +160,10 @@ class CurriculumService(Service):
             self.cfg.name, self.router, self.state_path, self.restored, actors,
             self.lease_grace_s, self.metrics_port or "off",
         )  # fmt: skip
-        self.serve_metrics(self.metrics_port)
         s = self.open_session()
         k = self.keys
         self.ensure_alone(k.curricula_alive, "a curriculum service")
+        self.serve_metrics(self.metrics_port)  # after: a refused second service binds nothing
         self.declare(
             s.declare_queryable(k.assign, self.guard("assign", self._on_assign)),
             s.declare_queryable(k.curriculum_state, self.guard("state", self._on_state)),
@@ -380,11 +386,19 @@ class CurriculumService(Service):
             return False
 
     def _write(self, data: dict[str, Any]) -> bool:
+        """Save the state; a failure (a full disk, whatever the exception) is counted and
+        logged at most once per ``cluster.drop_log_s``, and the caller tries again later."""
         try:
             save_json_atomic(data, self.state_path)
             return True
-        except OSError:
-            log.exception("cannot write the curriculum state to %s", self.state_path)
+        except OSError as err:
+            reason = errno.errorcode.get(err.errno or 0, "write_error").lower()
+            self.write_failures.labels(self.cfg.name, reason).inc()
+            now = time.monotonic()
+            if now - self._write_error_logged >= self.cfg.cluster.drop_log_s:
+                self._write_error_logged = now
+                log.error("cannot write the curriculum state (kept in memory, tried again "
+                          "every %.1f s): %s", SAVE_INTERVAL_S, err)  # fmt: skip
             return False
 
     def _episode_counts(self) -> dict[tuple[str, str], int]:

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from torch.utils.tensorboard import SummaryWriter
 
+from common.atomic_file import WriteError
 from common.config import TRAIN_TASKS, RunConfig, load_config, make_config
 from common.curriculum_state import CurriculumState, StateError
 from common.messages import Outcomes
@@ -40,11 +41,12 @@ from common.models.cts_policy import CTSPolicy
 from common.rollout import RolloutBatch
 from services.actor.collector import RolloutCollector, RolloutInfo
 from services.learner.checkpoint import (
+    NonFiniteStateError,
     learner_state,
     restore_newest,
     save_checkpoint,
 )
-from services.learner.cts_ppo import CTSPPO, UpdateStats
+from services.learner.cts_ppo import CTSPPO, BadBatchError, UpdateStats
 from services.learner.report import (
     iteration_scalars,
     level_scalars,
@@ -132,7 +134,11 @@ class Trainer:
         while self.iteration < end:
             batch, info = self.collect()
             t0 = time.perf_counter()
-            stats = self.alg.update(batch)
+            try:
+                stats = self.alg.update(batch)
+            except BadBatchError as err:  # undone: collect again on the same weights
+                print(f"skipped a batch: {err}", flush=True)
+                continue
             update_s = time.perf_counter() - t0
             self.iteration += 1
             done = Iteration(info, stats, reward_per_task(batch))
@@ -175,12 +181,18 @@ class Trainer:
         )
 
     # ------------------------------------------------------------------ checkpoints
-    def save(self) -> Path:
-        self.curriculum.save(self.curriculum_path)
-        state = learner_state(self.cfg, self.iteration, self.alg)
-        return save_checkpoint(
-            self.ckpt_dir, self.iteration, state, self.cfg.trainer.keep_checkpoints
-        )
+    def save(self) -> Path | None:
+        """The curriculum state and a checkpoint; a failed write (a full disk) is reported
+        and training goes on, the earlier files kept. None if the checkpoint failed."""
+        try:
+            self.curriculum.save(self.curriculum_path)
+            state = learner_state(self.cfg, self.iteration, self.alg)
+            return save_checkpoint(
+                self.ckpt_dir, self.iteration, state, self.cfg.trainer.keep_checkpoints
+            )
+        except (WriteError, NonFiniteStateError) as err:
+            print(f"not saved at iteration {self.iteration}: {err}", flush=True)
+            return None
 
     def _resumed(self, iteration: int, path: Path) -> None:
         self.iteration = iteration

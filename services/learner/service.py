@@ -198,8 +198,8 @@ class LearnerService(Service):
             self.max_level = dict(load_checkpoint(path).get("curriculum_max_level", {}))
             log.info("resumed from %s at iteration %d", path, self.iteration)
         self.metrics = LearnerMetrics(self, cfg.cluster.max_policy_lag)
-        port = cfg.cluster.metrics_port_learner if metrics_port is None else metrics_port
-        self.serve_metrics(port)
+        default_port = cfg.cluster.metrics_port_learner
+        self.metrics_port = default_port if metrics_port is None else metrics_port
         self.chunks: queue.Queue[Chunk] = queue.Queue()
         # at most this many env-steps wait: more would be older than the allowed lag anyway
         lag = cfg.cluster.max_policy_lag
@@ -222,6 +222,7 @@ class LearnerService(Service):
         s = self.open_session()
         k = self.keys
         self.ensure_alone(k.learners_alive, "a learner")
+        self.serve_metrics(self.metrics_port)  # after: a refused second learner binds nothing
         self.declare(
             s.declare_queryable(k.config, self.guard("config", self._on_config_query)),
             s.declare_queryable(k.weights_latest, self.guard("weights", self._on_weights_query)),
@@ -267,11 +268,12 @@ class LearnerService(Service):
             first = bool(live) and live[0] == session
             if session in live:
                 live.remove(session)
-            if not live:
+            others = bool(live)
+            if not others:
                 del self._sessions[actor]
             self._last_chunk.pop((actor, session), None)
-        if first:
-            self.forget_actor(actor)
+        if first:  # the id's chunks came from this session; another one may take over
+            self.forget_actor(actor, gone=not others)
 
     def _sender_refused(self, key: str, h: RolloutHeader) -> str | None:
         """Why a chunk is not the actor's it claims to be (queue lock held): another actor's
@@ -290,12 +292,14 @@ class LearnerService(Service):
         self._last_chunk[(h.actor, h.session)] = h.chunk
         return None
 
-    def forget_actor(self, actor: str) -> None:
-        """An actor is gone: its chunk count leaves the weights messages, and a chunk of it
-        that arrives late does not bring it back until its token shows again (its chunks
-        are used as usual)."""
+    def forget_actor(self, actor: str, gone: bool = True) -> None:
+        """An actor is gone: its chunk count leaves the weights messages, and (``gone``) a
+        chunk of it that arrives late does not bring it back until its token shows again
+        (its chunks are used as usual). ``gone=False``: another live session of the id takes
+        over, and its chunks count from its own numbers."""
         with self._queue_lock:
-            self._gone.add(actor)
+            if gone:
+                self._gone.add(actor)
             self._received.pop(actor, None)
             if not self._queued_of.get(actor):
                 self._queued_of.pop(actor, None)
