@@ -491,3 +491,28 @@ def test_a_corrupt_state_file_starts_the_service_from_its_previous_good_copy(
     log = service.log.read_text()
     assert "was corrupt" in log and "restored 3 slots" in log, log[-2000:]
     assert list(service.run_dir.glob("curriculum_state.json.corrupt-*"))
+
+
+def test_a_failed_state_write_is_counted_and_logged_once_a_minute(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    import errno
+
+    from common.atomic_file import WriteError
+    from common.config import make_config
+    from services.curriculum import service as module
+
+    svc = module.CurriculumService(make_config({"name": RUN}), tmp_path, "tcp/127.0.0.1:1",
+                                   metrics_port=0)  # fmt: skip
+
+    def full_disk(data, path) -> None:
+        raise WriteError(path, OSError(errno.ENOSPC, "No space left on device"))
+
+    monkeypatch.setattr(module, "save_json_atomic", full_disk)
+    with caplog.at_level("ERROR"):
+        assert svc._write(svc.state.to_dict()) is False
+        assert svc._write(svc.state.to_dict()) is False
+    assert svc.write_failures.labels(RUN, "enospc")._value.get() == 2
+    assert len([r for r in caplog.records if "cannot write the curriculum state" in r.message]) == 1
+    monkeypatch.undo()
+    assert svc._write(svc.state.to_dict()) is True

@@ -183,3 +183,38 @@ def test_a_full_disk_is_counted_and_training_goes_on_with_the_old_checkpoints(
     monkeypatch.setattr(torch, "save", real_save)  # the disk has room again
     learner.iteration = 6
     assert learner.save() is not None and len(list_checkpoints(ckpt_dir)) == 2
+
+
+def test_a_second_session_of_an_id_takes_over_its_pacing_when_the_first_goes(tmp_path) -> None:
+    """Two live sessions of one id (a restart while the dead process's token lasts): only
+    the first one's chunks count; when its token goes the second's do, and the id stays
+    paced (it is in ``chunks_done``)."""
+    from types import SimpleNamespace
+
+    import zenoh
+
+    from common.keys import Keys
+
+    cfg = small_config(trainer={"steps_per_env": 8}, cluster={"learner_batch_env_steps": 1000})
+    learner = LearnerService(cfg, tmp_path, "tcp/127.0.0.1:1", metrics_port=0)
+    keys = Keys(cfg.name)
+    old, new = "1" * 16, "2" * 16
+
+    def token(session: str, kind: zenoh.SampleKind) -> None:
+        learner._on_actor_alive(SimpleNamespace(key_expr=keys.alive("actor", "a", session),
+                                                kind=kind))  # fmt: skip
+
+    def refused(session: str, number: int) -> str | None:
+        header = chunk("a", 6, 8).header.model_copy(update={"session": session, "chunk": number})
+        with learner._queue_lock:
+            return learner._sender_refused(keys.rollout("a"), header)
+
+    token(old, zenoh.SampleKind.PUT)
+    token(new, zenoh.SampleKind.PUT)
+    assert refused(old, 0) is None and refused(new, 0) == "id_in_use"
+    token(old, zenoh.SampleKind.DELETE)
+    assert refused(new, 0) is None
+    learner._arrive(chunk("a", 6, 8))
+    assert "a" in learner.chunks_done() and "a" not in learner._gone
+    token(new, zenoh.SampleKind.DELETE)
+    assert refused(new, 1) == "no_token" and "a" in learner._gone

@@ -205,3 +205,32 @@ def test_the_trainers_levels_move_under_the_curriculum_rule_from_the_next_episod
     tr.save()
     again = Trainer(cfg, tmp_path, resume=True)
     np.testing.assert_array_equal(again.env.level, now)
+
+
+def test_a_bad_batch_is_skipped_and_a_full_disk_does_not_stop_training(
+    tmp_path: Path, monkeypatch, capsys
+) -> None:
+    from services.learner import inprocess
+    from services.learner.cts_ppo import BadBatchError
+
+    cfg = tiny_run()
+    tr = Trainer(cfg, tmp_path, resume=False)
+    update, calls = tr.alg.update, []
+
+    def first_batch_bad(batch):
+        calls.append(1)
+        if len(calls) == 1:
+            raise BadBatchError("the update left critic.mean non-finite: undone")
+        return update(batch)
+
+    monkeypatch.setattr(tr.alg, "update", first_batch_bad)
+
+    def full_disk(*args, **kwargs):
+        raise inprocess.WriteError("checkpoints/model_000002.pt", OSError(28, "No space left"))
+
+    monkeypatch.setattr(inprocess, "save_checkpoint", full_disk)
+    history = tr.train(2)
+    assert len(history) == 2 and tr.iteration == 2 and len(calls) == 3
+    out = capsys.readouterr().out
+    assert "skipped a batch: the update left critic.mean non-finite" in out
+    assert "not saved at iteration 2" in out
