@@ -370,6 +370,7 @@ def test_bombs_leave_every_service_answering_with_bounded_memory(
     decode(got, CURRICULUM_STATE, CurriculumStateMsg, 1 << 26)
     for name, before in rss.items():
         grown = secure.rss_mib(name) - before
+        print(f"{name}: resident memory {before:.0f} MiB, grew by {grown:.0f} MiB")
         assert grown < RSS_BOUND_MIB, f"{name}: resident memory grew by {grown:.0f} MiB"
     assert all(p.poll() is None for n, p in secure.procs.items() if n in ("router", "learner",
                                                                           "curriculum"))
