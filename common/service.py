@@ -39,6 +39,7 @@ from common.transport import DEFAULT_MAX_MESSAGE_BYTES, open_client
 ERROR_LOG_INTERVAL_S = 60.0  # a channel's handler traceback is logged at most this often
 DRAIN_S = 5.0  # close waits at most this long for running handlers
 ALONE_QUERY_S = 2.0  # how long ``ensure_alone`` listens for another instance's token
+ALREADY_RUNNING = 3  # the exit status of a service refused beside a live one
 
 
 class AlreadyRunningError(RuntimeError):
@@ -169,9 +170,10 @@ class Service:
         """Make ``serve`` return (thread-safe, and safe in a signal handler)."""
         self.stopping.set()
 
-    def run_forever(self) -> None:
+    def run_forever(self) -> int:
         """Start (unless started), serve until SIGTERM or SIGINT, then close (and put the
-        signal handlers back)."""
+        signal handlers back). Returns the exit status: 0, or ``ALREADY_RUNNING`` (logged)
+        when another instance holds this one's place (``AlreadyRunningError``)."""
         previous = {}
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGTERM, signal.SIGINT):
@@ -180,6 +182,9 @@ class Service:
             if self.session is None:
                 self.start()
             self.serve()
+        except AlreadyRunningError as err:
+            self.log.error("%s", err)
+            return ALREADY_RUNNING
         except ConnectionError:
             if not self.stopping.is_set():
                 raise
@@ -188,6 +193,7 @@ class Service:
             self.close()
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
+        return 0
 
     def _on_signal(self, signum: int, _frame: object) -> None:
         self.log.info("received %s, shutting down", signal.Signals(signum).name)

@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 import zenoh
 from batches import random_batch
+from test_cluster import CONFIG as CLUSTER_CONFIG
 from test_cluster import free_port, metric, wait_until
 
 from common.config import load_config
@@ -45,29 +46,7 @@ from common.wire import decode, encode
 from services.learner.checkpoint import list_checkpoints, load_checkpoint, non_finite_keys
 
 RUN = "security-test"
-CONFIG = """
-name: security-test
-env:
-  num_envs: 6
-  sim:
-    episode_length_s: 0.4
-trainer:
-  steps_per_env: 8
-  save_interval: 2
-cluster:
-  learner_batch_env_steps: 48
-  max_message_bytes: 8000000
-policy:
-  privileged_hidden: [16]
-  heightmap_hidden: [16]
-  history_hidden: [16]
-  router_hidden: [16]
-  expert_hidden: [16]
-  critic_hidden: [16]
-  depth_channels: [2, 2, 2]
-  depth_out: 8
-  gru_hidden: 8
-"""
+CONFIG = CLUSTER_CONFIG.replace("name: cluster-test", f"name: {RUN}")  # the same tiny run
 S1, S2 = "1111111111111111", "2222222222222222"  # two actor session ids
 RSS_BOUND_MIB = 200  # what a service's resident memory may grow by under the bombs
 

@@ -8,7 +8,6 @@ cluster's ``ca.pem`` and an actor identity (``actor.pem``, ``actor.key``): the
 from __future__ import annotations
 
 import argparse
-import logging
 import os
 import socket
 import sys
@@ -25,7 +24,6 @@ from common.cli import (
 )
 from common.config import RunConfig
 from common.keys import Keys
-from common.service import AlreadyRunningError
 from services.actor.service import ActorService
 
 
@@ -67,13 +65,7 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
     router = args.router or default_router(creds, RunConfig().cluster.router)
     service = ActorService(actor, args.run, router, args.metrics_port, credentials=creds)
-    try:
-        service.start()
-        service.run_forever()
-    except AlreadyRunningError as err:
-        logging.getLogger("actor").error("%s", err)
-        service.close()
-        sys.exit(3)
+    sys.exit(service.run_forever())
 
 
 if __name__ == "__main__":

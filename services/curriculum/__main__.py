@@ -76,7 +76,6 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    from common.service import AlreadyRunningError
     from services.curriculum.service import CurriculumService
 
     run_dir = args.run_dir or Path(cfg.trainer.log_dir) / cfg.name
@@ -89,12 +88,8 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as err:  # a state file that cannot be read (not a corrupt one)
         print(f"error: cannot read the curriculum state: {err}", file=sys.stderr)
         return 2
-    try:
-        service.run_forever()
-    except AlreadyRunningError as err:
-        logging.getLogger("curriculum").error("%s", err)
-        return 3
-    return 3 if service.refused else 0
+    status = service.run_forever()
+    return 3 if service.refused else status
 
 
 if __name__ == "__main__":

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 from pathlib import Path
 
@@ -17,7 +16,6 @@ from common.cli import (
     setup_logging,
 )
 from common.config import load_config, make_config
-from common.service import AlreadyRunningError
 from services.learner.service import LearnerService
 
 
@@ -57,13 +55,7 @@ def main(argv: list[str] | None = None) -> None:
     port = None if args.metrics_port is None else int(args.metrics_port)
     router = args.router or default_router(creds, cfg.cluster.router)
     service = LearnerService(cfg, run_dir, router, port, int(args.threads), creds)
-    try:
-        service.start()
-        service.run_forever()
-    except AlreadyRunningError as err:
-        logging.getLogger("learner").error("%s", err)
-        service.close()
-        sys.exit(3)
+    sys.exit(service.run_forever())
 
 
 if __name__ == "__main__":
