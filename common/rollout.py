@@ -33,8 +33,8 @@ from sim.rewards import RewardManager
 
 _TORCH = {"float32": torch.float32, "int64": torch.int64, "bool": torch.bool}
 
-# What the env and the policy guarantee, as the learner reads it without importing the
-# simulator (tests check these against ``sim.env`` and ``CTSPolicy``):
+# What ``sim.env`` and the policy guarantee, mirrored here so that the learner need not
+# import MuJoCo (tests check these against ``sim.env`` and ``CTSPolicy``):
 ACTION_CLIP = 100.0  # the env clips actions to +-this (action units)
 RUNAWAY_SPEED = 1e3  # the env resets a robot with any |qvel| above this (m/s, rad/s)
 ACTION_STD_RANGE = (1e-6, 1e6)  # the action distribution clamps its std to this
