@@ -76,10 +76,12 @@ class Cluster:
         learner_threads, threads = thread_split(
             os.cpu_count() or 1, a.actors, self.cfg.cluster.max_policy_lag == 0
         )
+        iterations = ["--iterations", str(a.iterations)] if a.iterations else []
         self._spawn(
             "learner",
             "services.learner",
             *common,
+            *iterations,
             "--metrics-port",
             str(base),
             "--threads",
@@ -160,11 +162,22 @@ class Cluster:
             if code is None:
                 continue
             del self.procs[name]
-            print(
-                f"{name} exited with code {code} (log: {self.logs / (name + '.log')})", flush=True
-            )
+            if name == "learner" and code == 0:  # it stops on its own only when complete
+                print(self.complete_message(), flush=True)
+            else:
+                log = self.logs / f"{name}.log"
+                print(f"{name} exited with code {code} (log: {log})", flush=True)
             if not name.startswith("actor"):
                 self.stop.set()  # the cluster cannot go on without it
+
+    def complete_message(self) -> str:
+        """What the console says when the learner has done the run's iterations."""
+        done = self.args.iterations or self.cfg.trainer.iterations
+        return (
+            f"run {self.cfg.name} is complete: the learner has done its {done} iterations "
+            f"(trainer.iterations); to train on: ./scripts/cluster --iterations {2 * done} "
+            "(with the same --config and run folder)"
+        )
 
     def shutdown(self) -> None:
         actors = [n for n in self.procs if n.startswith("actor")]
@@ -188,6 +201,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--run-dir", type=Path, help="default: <trainer.log_dir>/<name>")
     parser.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1")
     parser.add_argument(
+        "--iterations",
+        type=int,
+        help="train until this iteration (default: the config's trainer.iterations); a "
+        "complete run started again with more goes on from its checkpoint",
+    )
+    parser.add_argument(
         "--credentials",
         type=Path,
         help="the cluster's credentials folder (default <run-dir>/credentials, made if missing)",
@@ -204,6 +223,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.actors < 1:
         parser.error(f"--actors must be at least 1, got {args.actors}")
+    if args.iterations is not None and args.iterations < 1:
+        parser.error(f"--iterations must be at least 1, got {args.iterations}")
     cluster = Cluster(args)
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: cluster.stop.set())

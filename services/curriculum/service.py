@@ -88,6 +88,8 @@ SUMMARY_MIN_INTERVAL_S = 0.25  # and after changes, at most this often
 SAVE_INTERVAL_S = 0.5  # the state file is rewritten at most this often
 TICK_S = 0.05
 CONFIG_BYTES = 1 << 20  # the largest config reply taken
+# fields the learner may set on its own (``--iterations``): how long the run goes
+LEARNERS_OWN = {"trainer.iterations"}
 
 
 class CurriculumService(Service):
@@ -295,7 +297,7 @@ class CurriculumService(Service):
         except (DecodeError, ValueError) as err:
             self.drops.drop("config", "bad_config", repr(err)[:200])
             return
-        diffs = config_differences(self.cfg, theirs)
+        diffs = [d for d in config_differences(self.cfg, theirs) if d not in LEARNERS_OWN]
         if diffs:
             self.refused = diffs
             log.error(

@@ -45,12 +45,24 @@ def main(argv: list[str] | None = None) -> None:
         default=int(env_default("threads", "0")),
         help="torch threads for the update (env CTS_THREADS; default: trainer.torch_threads)",
     )
+    parser.add_argument(
+        "--iterations",
+        type=int,
+        default=env_default("iterations"),
+        help="train until this iteration (env CTS_ITERATIONS; default trainer.iterations); "
+        "a complete run resumed with more goes on",
+    )
     add_router_flag(parser)
     add_security_flags(parser)
     args = parser.parse_args(argv)
     setup_logging("learner")
     creds = credentials_from_args(parser, args, "learner")
     cfg = load_config(args.config) if args.config else make_config()
+    if args.iterations is not None:
+        if int(args.iterations) < 1:
+            parser.error(f"--iterations must be at least 1, got {args.iterations}")
+        trainer = cfg.trainer.model_copy(update={"iterations": int(args.iterations)})
+        cfg = cfg.model_copy(update={"trainer": trainer})
     run_dir = args.run_dir or Path(cfg.trainer.log_dir) / cfg.name
     port = None if args.metrics_port is None else int(args.metrics_port)
     router = args.router or default_router(creds, cfg.cluster.router)

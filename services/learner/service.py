@@ -14,7 +14,10 @@ Message flow (keys in ``common/keys.py``):
 - checkpoints every ``trainer.save_interval`` iterations and on exit, and resumes from the
   newest checkpoint on start: the iteration (and so the weights version) continues. The
   checkpoint also keeps the highest curriculum level any slot has held per terrain, from
-  the curriculum summaries (``curriculum_summary``), for the evaluation's level table.
+  the curriculum summaries (``curriculum_summary``), for the evaluation's level table;
+- writes each iteration's scalars to TensorBoard (``run_dir/tensorboard``), the same ones
+  the in-process trainer writes, and stops once ``trainer.iterations`` are done, saying
+  that the run is complete (``--iterations`` goes on).
 
 A chunk made by weights newer than the learner's (published before a restart, lost since)
 is dropped as ``future_version``; actors take whatever version the learner publishes.
@@ -43,6 +46,7 @@ import numpy as np
 import torch
 import zenoh
 from prometheus_client import Histogram
+from torch.utils.tensorboard import SummaryWriter
 
 from common.atomic_file import WriteError
 from common.config import NUM_LEVELS, TRAIN_TASKS, RunConfig
@@ -82,10 +86,12 @@ from services.learner.report import (
     iteration_scalars,
     level_scalars,
     reward_per_task,
+    write_tensorboard,
 )
 
 log = logging.getLogger("learner")
 REPUBLISH_S = 5.0  # while waiting for a batch, the current weights go out again this often
+TENSORBOARD_FLUSH_S = 10.0
 
 
 @dataclass
@@ -216,6 +222,7 @@ class LearnerService(Service):
         self._weights = weights_message(self.alg.policy, self.session_id, self.iteration)
         self._weights_lock = threading.Lock()
         self._config_msg = encode(CONFIG, ConfigReply(config=cfg.model_dump(mode="json")))
+        self.writer: SummaryWriter | None = None  # TensorBoard, from ``start``
 
     # ------------------------------------------------------------------ transport
     def start(self) -> None:
@@ -223,6 +230,8 @@ class LearnerService(Service):
         k = self.keys
         self.ensure_alone(k.learners_alive, "a learner")
         self.serve_metrics(self.metrics_port)  # after: a refused second learner binds nothing
+        # the in-process trainer's scalars, by iteration (``report.iteration_scalars``)
+        self.writer = SummaryWriter(self.run_dir / "tensorboard", flush_secs=TENSORBOARD_FLUSH_S)
         self.declare(
             s.declare_queryable(k.config, self.guard("config", self._on_config_query)),
             s.declare_queryable(k.weights_latest, self.guard("weights", self._on_weights_query)),
@@ -354,7 +363,10 @@ class LearnerService(Service):
         except DecodeError as err:
             self.drops.drop("curriculum_summary", err.reason, err.detail)
             return
-        self.metrics.report.write(level_scalars(summary.mean_level))  # known terrains only
+        levels = level_scalars(summary.mean_level)  # known terrains only
+        self.metrics.report.write(levels)
+        if self.writer is not None:
+            write_tensorboard(self.writer, levels, self.iteration)
         with self._max_level_lock:
             for terrain, counts in summary.level_counts.items():
                 held = [lv for lv, c in enumerate(counts[:NUM_LEVELS]) if c > 0]
@@ -455,7 +467,10 @@ class LearnerService(Service):
         episodes = [e for c in chunks for e in c.header.episodes]
         std = float(self.alg.policy.distribution.std_param.detach().mean())
         rate = samples / max(wall_s, 1e-9)
-        m.report.write(iteration_scalars(s, rewards, episodes, std, update_s, rate))
+        scalars = iteration_scalars(s, rewards, episodes, std, update_s, rate)
+        m.report.write(scalars)
+        if self.writer is not None:
+            write_tensorboard(self.writer, scalars, self.iteration)
         for c in chunks:
             m.received.labels(run, c.header.actor).inc()
             m.lag.labels(run).observe(self.iteration - 1 - c.header.policy_version)
@@ -520,8 +535,23 @@ class LearnerService(Service):
         """Iterate until stopped (SIGTERM/SIGINT) or ``trainer.iterations`` are done."""
         while not self.stopping.is_set() and self.iteration < self.cfg.trainer.iterations:
             self.step()
+        if self.complete():
+            log.info("%s", self.complete_message())
+
+    def complete(self) -> bool:
+        """Whether the run has done its ``trainer.iterations``."""
+        return self.iteration >= self.cfg.trainer.iterations
+
+    def complete_message(self) -> str:
+        return (
+            f"run {self.cfg.name} is complete: {self.iteration} iterations of "
+            f"trainer.iterations {self.cfg.trainer.iterations}; to train on, start it again "
+            "with more (--iterations N, or CTS_ITERATIONS)"
+        )
 
     def on_close(self) -> None:
         if self.iteration and self.announced:  # not a learner that refused to start
             self.save()
+        if self.writer is not None:
+            self.writer.close()
         log.info("learner stopped at iteration %d", self.iteration)
