@@ -15,6 +15,12 @@ SPEC = yaml.safe_load(COMPOSE.read_text())
 SERVICES = SPEC["services"]
 
 
+def _default(value: str) -> str:
+    """The default of a compose ``${VAR:-default}`` value (the value itself otherwise)."""
+    m = re.fullmatch(r"\$\{\w+:-(.*)\}", value)
+    return m.group(1) if m else value
+
+
 def test_project_services_point_at_real_modules_and_files() -> None:
     built = {n: s for n, s in SERVICES.items() if "build" in s}
     assert set(built) == {"router", "learner", "curriculum", "actor"}
@@ -30,7 +36,8 @@ def test_project_services_point_at_real_modules_and_files() -> None:
         cmd = svc["command"]
         assert cmd[:2] == ["python", "-m"], name
         assert importlib.util.find_spec(cmd[2]) is not None, f"{name}: no module {cmd[2]}"
-        assert (ROOT / svc["environment"]["CTS_CONFIG"]).is_file()
+        assert (ROOT / _default(svc["environment"]["CTS_CONFIG"])).is_file()
+        assert "--config" not in cmd and "--run" not in cmd, f"{name}: the config is CTS_CONFIG"
         assert svc["environment"]["CTS_ROUTER"] == "tls/router:7447"
         assert svc["environment"]["CTS_CREDENTIALS"] == "/credentials"
         role = "router" if name == "router" else name
@@ -98,3 +105,45 @@ def test_only_the_router_is_published_beyond_this_machine() -> None:
                 assert str(port).startswith("127.0.0.1:"), f"{name} publishes {port}"
     grafana = SERVICES["grafana"]["environment"]
     assert grafana["GF_SECURITY_ADMIN_PASSWORD"].startswith("${GRAFANA_ADMIN_PASSWORD:?")
+
+
+def test_services_restart_wait_on_health_and_keep_their_data() -> None:
+    from common.config import RunConfig
+
+    for name, svc in SERVICES.items():
+        assert svc.get("restart") == "unless-stopped", name
+    built = {n: s for n, s in SERVICES.items() if "build" in s}
+    for name, svc in built.items():
+        assert svc["healthcheck"]["test"][0] == "CMD", name
+        for dep, cond in (svc.get("depends_on") or {}).items():
+            assert cond == {"condition": "service_healthy"}, f"{name} -> {dep}"
+    # the run folder is the config's trainer.log_dir under the image's working directory
+    workdir = next(
+        ln.split()[1] for ln in (ROOT / "deploy/compose/Dockerfile").read_text().splitlines()
+        if ln.startswith("WORKDIR ")
+    )
+    runs = f"runs:{workdir}/{RunConfig().trainer.log_dir}"
+    for name in ("learner", "curriculum"):
+        assert runs in SERVICES[name]["volumes"], name
+    assert "prometheus:/prometheus" in SERVICES["prometheus"]["volumes"]
+    assert set(SPEC["volumes"]) == {"runs", "prometheus"}
+    image = SERVICES["actor"]["image"]
+    assert all(s["image"] == image for s in built.values())
+
+
+def test_the_actor_takes_its_run_name_from_the_config_it_is_given(
+    tmp_path, monkeypatch
+) -> None:
+    from services.actor.__main__ import run_name
+
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text("name: my-run\n")
+    monkeypatch.delenv("CTS_RUN", raising=False)
+    monkeypatch.setenv("CTS_CONFIG", str(cfg))
+    assert run_name(None) == "my-run"
+    monkeypatch.setenv("CTS_RUN", "other")
+    assert run_name(None) == "other"
+    assert run_name("flag") == "flag"
+    monkeypatch.delenv("CTS_CONFIG")
+    monkeypatch.delenv("CTS_RUN")
+    assert run_name(None) == "cts-moe"

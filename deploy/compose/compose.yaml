@@ -3,28 +3,38 @@
 # remote actors use to reach this machine):
 #   python -m common.credentials runs/credentials --host <this host>
 # then `GRAFANA_ADMIN_PASSWORD=... docker compose up --scale actor=4` runs four actors.
-# Only the router's port (TLS) is published beyond this machine; Prometheus and Grafana
-# listen on 127.0.0.1. Actors on other machines join with the actor bundle:
-#   python -m services.actor --run cts-moe-compact --router tls/<this host>:7447 \
+# Every service reads the run's config from CTS_CONFIG (the run name, and so the keys and
+# the run folder runs/<name> in the `runs` volume, come from it). Only the router's port
+# (TLS) is published beyond this machine; Prometheus and Grafana listen on 127.0.0.1.
+# Actors on other machines join with the actor bundle:
+#   python -m services.actor --run <name> --router tls/<this host>:7447 \
 #     --credentials runs/credentials/actor-bundle
 name: cts-moe
 x-service: &service
+  image: ${CTS_IMAGE:-cts-moe:latest}
   build:
     context: ../..
     dockerfile: deploy/compose/Dockerfile
+  restart: unless-stopped
   environment:
     CTS_ROUTER: tls/router:7447
-    CTS_CONFIG: configs/compact_cpu.yaml
-    CTS_RUN_DIR: /runs/cts-moe-compact
+    CTS_CONFIG: ${CTS_CONFIG:-configs/compact_cpu.yaml}
     CTS_CREDENTIALS: /credentials
     CTS_METRICS_ADDR: 0.0.0.0  # compose's own network: Prometheus scrapes it, nothing else
 # Each service mounts, read-only, the CA's certificate and its own role's identity only
-# (never ca.key or another role's key).
+# (never ca.key or another role's key), and has a healthcheck on its metrics endpoint (the
+# router: its TLS port); the others start once what they need is healthy.
 services:
   router:
     <<: *service
     command: ["python", "-m", "services.router", "--listen", "tls/0.0.0.0:7447"]
     ports: ["7447:7447"]
+    healthcheck:
+      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 3)"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 10s
     volumes:
       - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}/ca.pem:/credentials/ca.pem:ro
       - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}/router.pem:/credentials/router.pem:ro
@@ -32,36 +42,59 @@ services:
   learner:
     <<: *service
     command: ["python", "-m", "services.learner", "--metrics-port", "9100"]
-    depends_on: [router]
+    depends_on:
+      router: {condition: service_healthy}
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request as u; u.urlopen('http://127.0.0.1:9100/metrics', timeout=3)"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 60s
     volumes:
-      - runs:/runs
+      - runs:/app/runs
       - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}/ca.pem:/credentials/ca.pem:ro
       - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}/learner.pem:/credentials/learner.pem:ro
       - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}/learner.key:/credentials/learner.key:ro
   curriculum:
     <<: *service
-    command: ["python", "-m", "services.curriculum", "--config", "configs/compact_cpu.yaml",
-              "--metrics-port", "9101"]
-    depends_on: [router]
+    command: ["python", "-m", "services.curriculum", "--metrics-port", "9101"]
+    depends_on:
+      router: {condition: service_healthy}
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request as u; u.urlopen('http://127.0.0.1:9101/metrics', timeout=3)"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 30s
     volumes:
-      - runs:/runs
+      - runs:/app/runs
       - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}/ca.pem:/credentials/ca.pem:ro
       - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}/curriculum.pem:/credentials/curriculum.pem:ro
       - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}/curriculum.key:/credentials/curriculum.key:ro
   actor:
     <<: *service
-    command: ["python", "-m", "services.actor", "--run", "cts-moe-compact",
-              "--metrics-port", "9102"]
-    depends_on: [learner, curriculum]
+    command: ["python", "-m", "services.actor", "--metrics-port", "9102"]
+    depends_on:
+      learner: {condition: service_healthy}
+      curriculum: {condition: service_healthy}
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request as u; u.urlopen('http://127.0.0.1:9102/metrics', timeout=3)"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 120s
     volumes:
       - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}/actor-bundle:/credentials:ro
   prometheus:
     image: prom/prometheus:v2.53.0
+    restart: unless-stopped
     volumes:
       - ./prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - prometheus:/prometheus
     ports: ["127.0.0.1:9090:9090"]
   grafana:
     image: grafana/grafana:11.1.0
+    restart: unless-stopped
     environment:
       GF_AUTH_ANONYMOUS_ENABLED: "true"
       GF_AUTH_ANONYMOUS_ORG_ROLE: Viewer
@@ -73,3 +106,4 @@ services:
     depends_on: [prometheus]
 volumes:
   runs:
+  prometheus:

@@ -22,17 +22,30 @@ from common.cli import (
     env_default,
     setup_logging,
 )
-from common.config import RunConfig
+from common.config import ConfigError, RunConfig, load_config
 from common.keys import Keys
 from services.actor.service import ActorService
+
+
+def run_name(flag: str | None) -> str:
+    """The run to join: ``--run``, else ``CTS_RUN``, else the name of the config file that
+    ``CTS_CONFIG`` names (as the other services of a compose cluster read it), else the
+    default run's."""
+    if flag:
+        return flag
+    if run := env_default("run"):
+        return run
+    if path := env_default("config"):
+        return load_config(path).name
+    return RunConfig().name
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
         "--run",
-        default=env_default("run", "cts-moe"),
-        help="run name (env CTS_RUN; default cts-moe)",
+        help="run name (env CTS_RUN; else the name in the config CTS_CONFIG names; default "
+        "cts-moe)",
     )
     parser.add_argument(
         "--id",
@@ -57,6 +70,10 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     setup_logging("actor")
     creds = credentials_from_args(parser, args, "actor")
+    try:
+        args.run = run_name(args.run)
+    except (ConfigError, OSError) as err:
+        parser.error(f"CTS_CONFIG: {err}")
     actor = args.id or f"{socket.gethostname()}-{os.getpid()}".replace(".", "-")[-64:]
     try:
         Keys(args.run).rollout(actor)
