@@ -89,11 +89,35 @@ def test_dashboard_queries_metrics_the_services_export() -> None:
     source += (ROOT / "common" / "metrics.py").read_text()
     source += "".join(f'"learner_{m}"' for m in METRICS)  # the report's gauges
     for panel in panels:
-        expr = panel["targets"][0]["expr"]
-        for name in re.findall(r"\b((?:curriculum|learner|actor)_[a-z_]+)", expr):
-            base = re.sub(r"_(total|bucket|count|sum)$", "", name)
-            assert f'"{base}"' in source, f"{panel['title']}: no metric {base}"
+        for target in panel["targets"]:
+            expr = target["expr"]
+            for name in re.findall(r"\b((?:curriculum|learner|actor)_[a-z_]+)", expr):
+                base = re.sub(r"_(total|bucket|count|sum)$", "", name)
+                assert f'"{base}"' in source, f"{panel['title']}: no metric {base}"
     assert any("curriculum_level_mean" in p["targets"][0]["expr"] for p in panels)
+
+
+def test_dashboard_panels_have_units_ranges_and_the_run_variable() -> None:
+    from common.config import NUM_LEVELS
+
+    board = json.loads((COMPOSE.parent / "grafana" / "dashboards" / "cts-moe.json").read_text())
+    assert [v["name"] for v in board["templating"]["list"]] == ["run"]
+    for panel in board["panels"]:
+        defaults = panel["fieldConfig"]["defaults"]
+        assert defaults.get("unit"), f"{panel['title']}: no unit"
+        for target in panel["targets"]:
+            assert 'run=~"$run"' in target["expr"], f"{panel['title']}: not filtered by $run"
+        if defaults["unit"] == "percentunit":
+            assert (defaults.get("min"), defaults.get("max")) == (0, 1), panel["title"]
+    level = next(p for p in board["panels"] if "curriculum_level_mean" in p["targets"][0]["expr"])
+    assert level["fieldConfig"]["defaults"]["max"] == NUM_LEVELS - 1
+    assert "curriculum_slots" in level["targets"][0]["expr"]  # a terrain without slots: none
+    success = [p for p in board["panels"] if "outcome=\"success\"" in p["targets"][0]["expr"]]
+    assert any("rate(curriculum_episodes_total" in p["targets"][0]["expr"] for p in success)
+    drops = next(p for p in board["panels"] if "messages_dropped" in p["targets"][0]["expr"])
+    assert drops["targets"][0]["expr"].endswith("or vector(0)")  # 0, not "No data"
+    lag = next(p for p in board["panels"] if "policy_lag" in p["targets"][0]["expr"])
+    assert "sum by (le)" in lag["targets"][0]["expr"]
 
 
 def test_only_the_router_is_published_beyond_this_machine() -> None:
