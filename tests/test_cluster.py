@@ -224,6 +224,9 @@ def test_cluster_trains_and_every_service_serves_curriculum_levels(cluster, sess
             f"a chunk of {actor} in an update",
         )
         assert metric(cluster.ports[actor], "actor_policy_version") >= 1  # took new weights
+        # the learner's own per-actor figures (how remote actors show in Prometheus)
+        assert metric(lp, "learner_actor_env_steps_total", actor=actor) >= 48
+        assert metric(lp, "learner_actor_collect_seconds_total", actor=actor) > 0
     cp = cluster.ports["curriculum"]
     wait_until(lambda: metric(cp, "curriculum_episodes_total") > 0, 60, "outcomes")
     wait_until(

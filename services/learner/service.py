@@ -164,6 +164,16 @@ class LearnerMetrics:
             registry=svc.registry,
         )
         self.received = svc.counter("learner_rollouts_received", "Rollout chunks accepted", "actor")
+        # per actor, from the chunks themselves: actors on other machines, which no
+        # Prometheus scrapes, show up here too
+        self.actor_steps = svc.counter(
+            "learner_actor_env_steps", "Env-steps in the chunks received from each actor", "actor"
+        )
+        self.actor_seconds = svc.counter(
+            "learner_actor_collect_seconds",
+            "Actor wall time spent on the chunks received from it, s",
+            "actor",
+        )
         self.env_steps = svc.counter("learner_env_steps", "Env-steps used in updates")
         self.report = PrometheusReport(svc)
         self.bad_batches = svc.counter(
@@ -321,10 +331,12 @@ class LearnerService(Service):
             return
         with self._queue_lock:
             refused = self._sender_refused(str(sample.key_expr), chunk.header)
+        h = chunk.header
         if refused:
-            h = chunk.header
             self.drops.drop("rollout", refused, f"{h.actor} session {h.session} chunk {h.chunk}")
             return
+        self.metrics.actor_steps.labels(self.cfg.name, h.actor).inc(h.num_steps * h.num_envs)
+        self.metrics.actor_seconds.labels(self.cfg.name, h.actor).inc(h.seconds)
         self._arrive(chunk)
 
     def _arrive(self, chunk: Chunk) -> None:
