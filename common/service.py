@@ -72,6 +72,7 @@ class Service:
         self.session: zenoh.Session | None = None
         self._token: Any = None
         self.announced = False  # the token was declared: the service ran (``on_close``)
+        self.yielded = False  # it stopped for another live instance: it saves nothing
         self._declared: list[Any] = []
         self._error_logged: dict[str, float] = {}
         self._error_lock = threading.Lock()
@@ -109,8 +110,10 @@ class Service:
         self.announced = True
 
     def ensure_alone(self, pattern: str, what: str) -> None:
-        """Raise ``AlreadyRunningError`` if a liveliness token matching ``pattern`` is live
-        (``what``: how the message names the other instance)."""
+        """Raise ``AlreadyRunningError`` if a liveliness token matching ``pattern`` (whose
+        last element is a session id) is live; ``what`` names the other instance. Then keep
+        watching: of two instances that passed this check at once, or one that comes back
+        after being cut off, the one with the larger session id stops (``yield_to``)."""
         assert self.session is not None
         replies = self.session.liveliness().get(pattern, timeout=ALONE_QUERY_S)
         live = [str(r.ok.key_expr) for r in replies if r.ok is not None]
@@ -119,6 +122,28 @@ class Service:
                 f"{what} of run {self.run!r} is already running ({live[0]}): refusing to "
                 "start a second one; stop it first, or use another run name"
             )
+
+        def on_token(sample: zenoh.Sample) -> None:
+            other = Keys.last_chunk(str(sample.key_expr))
+            if sample.kind == zenoh.SampleKind.PUT and other != self.session_id:
+                self.yield_to(other, what)
+
+        watch = self.session.liveliness().declare_subscriber(
+            pattern, self.guard("liveliness", on_token), history=True
+        )
+        self.declare(watch)
+
+    def yield_to(self, other: str, what: str) -> None:
+        """Another instance with session id ``other`` is live: stop if ours is the larger
+        (exit status ``ALREADY_RUNNING``, no state saved: ``yielded``)."""
+        if other > self.session_id or self.yielded:
+            return
+        self.yielded = True
+        self.log.error(
+            "%s of run %r with session %s is live beside this one (%s): this one stops and "
+            "saves nothing", what, self.run, other, self.session_id,
+        )  # fmt: skip
+        self.request_stop()
 
     def declare(self, *entities: Any) -> None:
         """Keep Zenoh subscribers, queryables and publishers to undeclare at ``close``."""
@@ -182,6 +207,8 @@ class Service:
             if self.session is None:
                 self.start()
             self.serve()
+            if self.yielded:
+                return ALREADY_RUNNING
         except AlreadyRunningError as err:
             self.log.error("%s", err)
             return ALREADY_RUNNING

@@ -117,3 +117,17 @@ def test_run_forever_puts_the_signal_handlers_back() -> None:
     before = signal.getsignal(signal.SIGTERM)
     Probe().run_forever()
     assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_of_two_live_instances_the_one_with_the_larger_session_id_stops(caplog) -> None:
+    from common.service import ALREADY_RUNNING
+
+    a, b = Probe(), Probe()
+    a.session_id, b.session_id = "1" * 16, "2" * 16
+    a.yield_to(b.session_id, "a probe")
+    b.yield_to(a.session_id, "a probe")
+    assert (a.yielded, a.stopping.is_set()) == (False, False)
+    assert (b.yielded, b.stopping.is_set()) == (True, True)
+    assert "this one stops and saves nothing" in caplog.text
+    assert b.run_forever() == ALREADY_RUNNING  # serve ran, then the yield decides the status
+    assert a.run_forever() == 0

@@ -185,7 +185,7 @@ class CurriculumService(Service):
         """Stop the ticker and save the state (the handlers are already withdrawn), unless
         the service never ran (it refused to start beside a live one)."""
         self._stop_ticker.set()
-        if not self.announced:
+        if not self.announced or self.yielded:
             return
         if self._ticker is not None:
             self._ticker.join(timeout=5.0)

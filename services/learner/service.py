@@ -562,7 +562,7 @@ class LearnerService(Service):
         )
 
     def on_close(self) -> None:
-        if self.iteration and self.announced:  # not a learner that refused to start
+        if self.iteration and self.announced and not self.yielded:  # it ran, and alone
             self.save()
         if self.writer is not None:
             self.writer.close()
