@@ -140,11 +140,7 @@ def query(
     session: zenoh.Session, key: str, payload: bytes | None, timeout_s: float
 ) -> bytes | None:
     """Payload of the first OK reply to a query on ``key``, or None (no answer in time)."""
-    replies = session.get(key, payload=payload, timeout=timeout_s)
-    for reply in replies:
-        if reply.ok is not None:
-            return reply.ok.payload.to_bytes()
-    return None
+    return query_reply(session, key, payload, timeout_s)[0]
 
 
 def query_reply(

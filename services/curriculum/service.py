@@ -55,6 +55,7 @@ from prometheus_client.registry import Collector
 from pydantic import BaseModel
 
 from common import transport
+from common.actor_sessions import ActorSessions
 from common.config import TRAIN_TASKS, RunConfig, config_differences
 from common.credentials import Credentials
 from common.curriculum_state import (
@@ -115,8 +116,7 @@ class CurriculumService(Service):
         self.max_bytes = cfg.cluster.max_message_bytes
 
         self._lock = threading.Lock()
-        self._sessions: dict[str, list[str]] = {}  # actor -> its live sessions, oldest first
-        self._last_episode: dict[tuple[str, str], int] = {}  # (actor, session) -> episode
+        self._sessions = ActorSessions()  # which process speaks for each actor id
         self.state, self.restored = self._restore()
         # the Prometheus counters count this process's episodes (a restart resets them)
         self._base_episodes = self._episode_counts()
@@ -215,7 +215,7 @@ class CurriculumService(Service):
             query.reply_err(err.reason.encode())
             return
         with self._lock:
-            refused = self._sender_refused(req.actor, req.session)
+            refused = self._sessions.refused(req.actor, req.session)
             if refused:
                 self.drops.drop("assign", refused, f"{req.actor} session {req.session}")
                 query.reply_err(refused.encode())
@@ -248,7 +248,7 @@ class CurriculumService(Service):
         if not msg.outcomes:
             return
         with self._lock:
-            refused = self._sender_refused(msg.actor, msg.session)
+            refused = self._sessions.refused(msg.actor, msg.session)
             fresh = [] if refused else self._fresh(msg)
             if fresh and self.state.apply(msg.model_copy(update={"outcomes": fresh})):
                 self._changed()
@@ -259,25 +259,16 @@ class CurriculumService(Service):
         for _ in range(len(msg.outcomes) - len(fresh)):  # each replayed outcome
             self.drops.drop("outcomes", "replay", detail)
 
-    def _sender_refused(self, actor: str, session: str) -> str | None:
-        """Why ``actor``'s ``session`` may not lease or report (lock held): no live token
-        (``no_token``), or not the id's first live session (``id_in_use``)."""
-        live = self._sessions.get(actor, [])
-        if session not in live:
-            return "no_token"
-        return None if live[0] == session else "id_in_use"
-
     def _fresh(self, msg: Outcomes) -> list:
         """The outcomes numbered above every one this session sent before, in order (lock
         held); the rest are replays."""
-        key = (msg.actor, msg.session)
-        last = self._last_episode.get(key, -1)
+        last = self._sessions.last(msg.actor, msg.session)
         fresh = []
         for o in msg.outcomes:
             if o.episode > last:
                 fresh.append(o)
                 last = o.episode
-        self._last_episode[key] = last
+        self._sessions.took(msg.actor, msg.session, last)
         return fresh
 
     def _on_learner(self, sample: zenoh.Sample) -> None:
@@ -309,20 +300,13 @@ class CurriculumService(Service):
     def _on_alive(self, sample: zenoh.Sample) -> None:
         actor, session = Keys.actor_token(str(sample.key_expr))
         with self._lock:
-            live = self._sessions.setdefault(actor, [])
             if sample.kind == zenoh.SampleKind.PUT:
-                if session not in live:
-                    live.append(session)
-                if len(live) == 1 and self.state.confirm(actor):
+                first = self._sessions.appeared(actor, session) == 1
+                if first and self.state.confirm(actor):
                     n = len(self.state.leased_to(actor))
                     log.info("actor %s is alive: its %d restored slots stay leased", actor, n)
                 return
-            first = bool(live) and live[0] == session
-            if session in live:
-                live.remove(session)
-            if not live:
-                del self._sessions[actor]
-            self._last_episode.pop((actor, session), None)
+            first, _ = self._sessions.went(actor, session)
             released = self.state.release(actor) if first else []
             if released:
                 self._changed()

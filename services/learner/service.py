@@ -48,6 +48,7 @@ import zenoh
 from prometheus_client import Histogram
 from torch.utils.tensorboard import SummaryWriter
 
+from common.actor_sessions import ActorSessions
 from common.atomic_file import WriteError
 from common.config import NUM_LEVELS, TRAIN_TASKS, RunConfig
 from common.credentials import Credentials
@@ -226,8 +227,7 @@ class LearnerService(Service):
         self._received: dict[str, int] = {}  # actor -> number of its last chunk received
         self._queued_of: dict[str, int] = {}  # actor -> its chunks waiting in the queue
         self._gone: set[str] = set()  # actors whose token went away, until it is back
-        self._sessions: dict[str, list[str]] = {}  # actor -> its live sessions, oldest first
-        self._last_chunk: dict[tuple[str, str], int] = {}  # (actor, session) -> chunk number
+        self._sessions = ActorSessions()  # which process speaks for each actor id
         self._share = 0  # chunks per actor asked for in the last weights
         self._weights = weights_message(self.alg.policy, self.session_id, self.iteration)
         self._weights_lock = threading.Lock()
@@ -275,22 +275,14 @@ class LearnerService(Service):
     def _on_actor_alive(self, sample: zenoh.Sample) -> None:
         actor, session = Keys.actor_token(str(sample.key_expr))
         with self._queue_lock:
-            live = self._sessions.setdefault(actor, [])
             if sample.kind == zenoh.SampleKind.PUT:
-                if session not in live:
-                    live.append(session)
+                n = self._sessions.appeared(actor, session)
                 self._gone.discard(actor)
-                if len(live) > 1:
+                if n > 1:
                     log.warning("actor id %s is used by %d processes: only the first "
-                                "one's chunks are taken", actor, len(live))  # fmt: skip
+                                "one's chunks are taken", actor, n)  # fmt: skip
                 return
-            first = bool(live) and live[0] == session
-            if session in live:
-                live.remove(session)
-            others = bool(live)
-            if not others:
-                del self._sessions[actor]
-            self._last_chunk.pop((actor, session), None)
+            first, others = self._sessions.went(actor, session)
         if first:  # the id's chunks came from this session; another one may take over
             self.forget_actor(actor, gone=not others)
 
@@ -300,15 +292,11 @@ class LearnerService(Service):
         is not the id's first (``id_in_use``), or a number it sent before (``duplicate``)."""
         if Keys.last_chunk(key) != h.actor:
             return "actor_mismatch"
-        live = self._sessions.get(h.actor, [])
-        if h.session not in live:
-            return "no_token"
-        if live[0] != h.session:
-            return "id_in_use"
-        last = self._last_chunk.get((h.actor, h.session), -1)
-        if h.chunk <= last:
+        if refused := self._sessions.refused(h.actor, h.session):
+            return refused
+        if h.chunk <= self._sessions.last(h.actor, h.session):
             return "duplicate"
-        self._last_chunk[(h.actor, h.session)] = h.chunk
+        self._sessions.took(h.actor, h.session, h.chunk)
         return None
 
     def forget_actor(self, actor: str, gone: bool = True) -> None:
