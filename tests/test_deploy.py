@@ -1,4 +1,4 @@
-"""The compose cluster (no Docker engine here: validated, not run)."""
+"""The compose files, checked statically (tests/test_compose.py builds and runs them)."""
 
 from __future__ import annotations
 
@@ -30,9 +30,15 @@ def test_project_services_point_at_real_modules_and_files() -> None:
         dockerfile = context / svc["build"]["dockerfile"]
         assert dockerfile.is_file(), f"{name}: missing {dockerfile}"
         for line in dockerfile.read_text().splitlines():
-            if line.startswith("COPY "):
+            # the wheelhouse is written by deploy/images/build-wheelhouse before a build
+            if line.startswith("COPY ") and "--from=" not in line:
                 for src in line.split()[1:-1]:
-                    assert (context / src).exists(), f"{name}: COPY source {src} missing"
+                    if src != "deploy/wheelhouse":
+                        assert (context / src).exists(), f"{name}: COPY source {src} missing"
+        wheelhouse = (ROOT / "deploy/images/build-wheelhouse").read_text()
+        assert "out=deploy/wheelhouse" in wheelhouse
+        dockerignore = (ROOT / ".dockerignore").read_text().split()
+        assert "deploy/wheelhouse" not in dockerignore and ".venv" in dockerignore
         cmd = svc["command"]
         assert cmd[:2] == ["python", "-m"], name
         assert importlib.util.find_spec(cmd[2]) is not None, f"{name}: no module {cmd[2]}"
@@ -124,7 +130,8 @@ def test_only_the_router_is_published_beyond_this_machine() -> None:
     for name, svc in SERVICES.items():
         for port in svc.get("ports", []):
             if name == "router":
-                assert port == "7447:7447" and "tls/0.0.0.0:7447" in svc["command"]
+                assert port == "${CTS_ROUTER_PORT:-7447}:7447"
+                assert "tls/0.0.0.0:7447" in svc["command"]
             else:
                 assert str(port).startswith("127.0.0.1:"), f"{name} publishes {port}"
     grafana = SERVICES["grafana"]["environment"]

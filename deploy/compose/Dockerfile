@@ -1,15 +1,29 @@
-# Image for the project's services: the locked CPU environment (requirements/cpu.lock,
-# torch's CPU build), then the project. Dependencies go in before the sources, so that a
-# code edit does not reinstall them.
-FROM python:3.11-slim
-ENV PIP_NO_CACHE_DIR=1 MUJOCO_GL=disable
+# Image for the project's services. It builds without any index: the locked CPU environment
+# (requirements/cpu.lock, torch's CPU build) is installed from the wheelhouse that
+# deploy/images/build-wheelhouse writes into the build context, checked against the lock's
+# hashes. Dependencies go in before the sources, so that a code edit does not reinstall them.
+#
+#   BASE_IMAGE   any image with CPython 3.11 and its venv module at python3: python:3.11-slim
+#                (default), or the Debian image deploy/images/build-debian-base makes
+ARG BASE_IMAGE=python:3.11-slim
+
+FROM ${BASE_IMAGE} AS dependencies
+COPY requirements/cpu.lock /tmp/cpu.lock
+COPY deploy/wheelhouse /wheels
+RUN test -f /wheels/lock.txt && cmp -s /wheels/lock.txt /tmp/cpu.lock \
+      || { echo "deploy/wheelhouse does not match requirements/cpu.lock:" \
+                "run deploy/images/build-wheelhouse" >&2; exit 1; } \
+ && python3 -m venv /opt/venv \
+ && /opt/venv/bin/python -m pip install --quiet --no-cache-dir --disable-pip-version-check \
+      --no-index --find-links /wheels --no-deps --require-hashes -r /tmp/cpu.lock
+
+FROM ${BASE_IMAGE}
+COPY --from=dependencies /opt/venv /opt/venv
+ENV PATH=/opt/venv/bin:$PATH PYTHONPATH=/app PYTHONUNBUFFERED=1 MUJOCO_GL=disable
 WORKDIR /app
-COPY scripts/install-lock ./scripts/
-COPY requirements/cpu.lock ./requirements/
-RUN scripts/install-lock python requirements/cpu.lock
 COPY pyproject.toml README.md ./
 COPY common ./common
 COPY sim ./sim
 COPY services ./services
+COPY evaluation ./evaluation
 COPY configs ./configs
-RUN pip install --no-deps --no-build-isolation .

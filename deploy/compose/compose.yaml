@@ -28,7 +28,7 @@ services:
   router:
     <<: *service
     command: ["python", "-m", "services.router", "--listen", "tls/0.0.0.0:7447"]
-    ports: ["7447:7447"]
+    ports: ["${CTS_ROUTER_PORT:-7447}:7447"]
     healthcheck:
       test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 3)"]
       interval: 10s
@@ -42,6 +42,7 @@ services:
   learner:
     <<: *service
     command: ["python", "-m", "services.learner", "--metrics-port", "9100"]
+    stop_grace_period: 60s  # it checkpoints on the way out
     depends_on:
       router: {condition: service_healthy}
     healthcheck:
@@ -58,6 +59,7 @@ services:
   curriculum:
     <<: *service
     command: ["python", "-m", "services.curriculum", "--metrics-port", "9101"]
+    stop_grace_period: 30s  # it saves its state on the way out
     depends_on:
       router: {condition: service_healthy}
     healthcheck:
@@ -88,10 +90,17 @@ services:
   prometheus:
     image: prom/prometheus:v2.53.0
     restart: unless-stopped
+    # The console page "curriculum per terrain": /consoles/curriculum.html
+    command:
+      - --config.file=/etc/prometheus/prometheus.yml
+      - --storage.tsdb.path=/prometheus
+      - --web.console.templates=/etc/prometheus/cts-consoles
+      - --web.console.libraries=/etc/prometheus/cts-consoles
     volumes:
       - ./prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - ./prometheus/consoles:/etc/prometheus/cts-consoles:ro
       - prometheus:/prometheus
-    ports: ["127.0.0.1:9090:9090"]
+    ports: ["127.0.0.1:${CTS_PROMETHEUS_PORT:-9090}:9090"]
   grafana:
     image: grafana/grafana:11.1.0
     restart: unless-stopped
@@ -102,7 +111,7 @@ services:
     volumes:
       - ./grafana/provisioning:/etc/grafana/provisioning:ro
       - ./grafana/dashboards:/var/lib/grafana/dashboards:ro
-    ports: ["127.0.0.1:3000:3000"]
+    ports: ["127.0.0.1:${CTS_GRAFANA_PORT:-3000}:3000"]
     depends_on: [prometheus]
 volumes:
   runs:

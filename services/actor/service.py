@@ -119,6 +119,15 @@ class ActorMetrics:
             "actor", "terrain",
         )  # fmt: skip
         self.labels = (run, actor)
+        # Every task's outcome series exist from the start at 0, so that a ratio of rates
+        # (successes with a leg contact over successes) reads 0 or "no successes yet" from
+        # the data, never a missing series
+        for task in TRAIN_TASKS:
+            for outcome in ("success", "failure", "neither"):
+                self.episodes.labels(run, actor, task, outcome)
+                self.leg_contact.labels(run, actor, task, outcome)
+            for cause in END_CAUSES:
+                self.ends.labels(run, actor, task, cause)
 
 
 def decode_weights(

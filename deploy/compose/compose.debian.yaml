@@ -1,0 +1,21 @@
+# Override for machines that cannot pull images from a registry: the services' image is
+# built on the Debian base image that deploy/images/build-debian-base makes, and Prometheus
+# is Debian's own package on that base. Grafana has no Debian package: start the services
+# by name to leave it out.
+#   deploy/images/build-debian-base && deploy/images/build-wheelhouse
+#   docker compose -f deploy/compose/compose.yaml -f deploy/compose/compose.debian.yaml \
+#     up --scale actor=2 router learner curriculum actor prometheus
+x-debian-base: &debian-base
+  build:
+    args: {BASE_IMAGE: "${CTS_BASE_IMAGE:-cts-moe-base:bookworm}"}
+services:
+  router: *debian-base
+  learner: *debian-base
+  curriculum: *debian-base
+  actor: *debian-base
+  prometheus:
+    image: cts-moe-prometheus:latest
+    build:
+      context: ../images
+      dockerfile: prometheus.Dockerfile
+      args: {BASE_IMAGE: "${CTS_BASE_IMAGE:-cts-moe-base:bookworm}"}
