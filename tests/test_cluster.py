@@ -9,6 +9,7 @@ learner and its curriculum service restarted.
 from __future__ import annotations
 
 import functools
+import math
 import os
 import signal
 import socket
@@ -346,6 +347,8 @@ def test_a_restarted_learner_resumes_and_actors_follow(cluster) -> None:
     saved = sorted((cluster.run_dir / "checkpoints").glob("model_*.pt"))[-1]
     at = int(saved.stem.split("_")[1])
     cluster.spawn("learner")
+    wait_until(lambda: not math.isnan(cluster.iteration()), 120, "the new learner's metrics")
+    assert cluster.iteration() >= at  # from its first scrape on: where it resumed, never 0
     wait_until(lambda: cluster.iteration() >= at + 2, 180, "iterations after the restart")
     assert f"resumed from {saved}" in cluster.log("learner")
     wait_until(

@@ -86,21 +86,47 @@ def test_prometheus_scrapes_the_ports_the_services_serve() -> None:
         assert int(cmd[cmd.index("--metrics-port") + 1]) == targets[name], name
 
 
-def test_dashboard_queries_metrics_the_services_export() -> None:
-    board = COMPOSE.parent / "grafana" / "dashboards" / "cts-moe.json"
-    panels = json.loads(board.read_text())["panels"]
+def _unexported(text: str) -> set[str]:
+    """The project metric names ``text`` queries that no service exports."""
     from services.learner.report import METRICS
 
     source = "\n".join(p.read_text() for p in (ROOT / "services").rglob("*.py"))
     source += (ROOT / "common" / "metrics.py").read_text()
     source += "".join(f'"learner_{m}"' for m in METRICS)  # the report's gauges
+    names = re.findall(r"\b((?:curriculum|learner|actor)_[a-z_]+)", text)
+    bases = {re.sub(r"_(total|bucket|count|sum)$", "", n) for n in names}
+    return {b for b in bases if f'"{b}"' not in source}
+
+
+def test_dashboard_queries_metrics_the_services_export() -> None:
+    board = COMPOSE.parent / "grafana" / "dashboards" / "cts-moe.json"
+    panels = json.loads(board.read_text())["panels"]
     for panel in panels:
         for target in panel["targets"]:
-            expr = target["expr"]
-            for name in re.findall(r"\b((?:curriculum|learner|actor)_[a-z_]+)", expr):
-                base = re.sub(r"_(total|bucket|count|sum)$", "", name)
-                assert f'"{base}"' in source, f"{panel['title']}: no metric {base}"
+            assert not _unexported(target["expr"]), panel["title"]
     assert any("curriculum_level_mean" in p["targets"][0]["expr"] for p in panels)
+
+
+def test_console_page_queries_metrics_the_services_export() -> None:
+    page = (COMPOSE.parent / "prometheus" / "consoles" / "curriculum.html").read_text()
+    assert "curriculum_level_mean" in page and "curriculum_episodes_total" in page
+    assert not _unexported(page)
+    prom = SERVICES["prometheus"]
+    consoles = next(v for v in prom["volumes"] if "consoles" in v).split(":")
+    assert (COMPOSE.parent / consoles[0] / "curriculum.html").is_file()
+    assert f"--web.console.templates={consoles[1]}" in prom["command"]
+
+
+def test_debian_override_builds_the_same_services_on_the_local_base() -> None:
+    override = yaml.safe_load((COMPOSE.parent / "compose.debian.yaml").read_text())
+    services = override["services"]
+    built = {n for n, s in SERVICES.items() if "build" in s}
+    assert built <= set(services)
+    for name in built:
+        assert "cts-moe-base:bookworm" in services[name]["build"]["args"]["BASE_IMAGE"], name
+    prom = services["prometheus"]["build"]
+    assert (COMPOSE.parent / prom["context"] / prom["dockerfile"]).is_file()
+    assert services["grafana"]["profiles"] == ["grafana"]  # no Debian package of Grafana
 
 
 def test_dashboard_panels_have_units_ranges_and_the_run_variable() -> None:

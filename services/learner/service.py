@@ -215,6 +215,10 @@ class LearnerService(Service):
             self.max_level = dict(load_checkpoint(path).get("curriculum_max_level", {}))
             log.info("resumed from %s at iteration %d", path, self.iteration)
         self.metrics = LearnerMetrics(self, cfg.cluster.max_policy_lag)
+        # a resumed learner shows where it is before its first iteration; counters from 0
+        self.metrics.iteration.labels(cfg.name).set(self.iteration)
+        for counter in (self.metrics.env_steps, self.metrics.bad_batches):
+            counter.labels(cfg.name)
         default_port = cfg.cluster.metrics_port_learner
         self.metrics_port = default_port if metrics_port is None else metrics_port
         self.chunks: queue.Queue[Chunk] = queue.Queue()
