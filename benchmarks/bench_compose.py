@@ -1,0 +1,127 @@
+"""Throughput in containers against processes: the compose cluster against the same cluster
+as processes (``python -m services.cluster``), same config, same number of actors, one
+after the other on this machine.
+
+    python benchmarks/bench_compose.py [--minutes 5] [--warmup 2] [--actors 2] [--debian]
+
+Both sides: env-steps/s into the learner's updates (``learner_env_steps_total``) between
+the end of the warm-up and ``--minutes`` later; the processes side read from the learner's
+endpoint, the compose side through its Prometheus (published on 127.0.0.1). Both run on
+mutual TLS. ``--debian`` builds on the Debian base image and Prometheus from Debian
+(``compose.debian.yaml``; ``deploy/images/build-debian-base`` first), for machines without
+an image registry. Needs Docker with Compose v2 and ``deploy/wheelhouse``
+(``deploy/images/build-wheelhouse``). The ratio is compose / processes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import secrets
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.parse
+import urllib.request
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_cluster import free_port, scrape
+
+ROOT = Path(__file__).resolve().parents[1]
+COMPOSE_DIR = ROOT / "deploy" / "compose"
+STEPS = "learner_env_steps_total"
+
+
+def measure(read, warmup_s: float, window_s: float) -> float:
+    """Env-steps/s of ``read()`` (a counter, nan while unreachable) over ``window_s`` after
+    ``warmup_s`` of training (counted from the first env-step)."""
+    end = time.monotonic() + 900
+    while not read() > 0:
+        if time.monotonic() > end:
+            raise RuntimeError("no env-steps after 15 min")
+        time.sleep(2)
+    time.sleep(warmup_s)
+    t0, n0 = time.monotonic(), read()
+    time.sleep(window_s)
+    return (read() - n0) / (time.monotonic() - t0)
+
+
+def run_processes(config: str, actors: int, warmup_s: float, window_s: float) -> float:
+    port = free_port()
+    with tempfile.TemporaryDirectory() as tmp:
+        p = subprocess.Popen(
+            [sys.executable, "-m", "services.cluster", "--config", config, "--actors",
+             str(actors), "--run-dir", tmp, "--port", str(free_port()),
+             "--metrics-base", str(port)],
+            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        try:
+            return measure(lambda: scrape(port, STEPS), warmup_s, window_s)
+        finally:
+            p.send_signal(signal.SIGINT)
+            p.wait(120)
+
+
+def run_compose(config: str, actors: int, warmup_s: float, window_s: float, debian: bool) -> float:
+    prometheus = free_port()
+    with tempfile.TemporaryDirectory() as tmp:
+        from common.credentials import make_credentials
+
+        env = dict(
+            os.environ, COMPOSE_PROJECT_NAME=f"cts-moe-bench-{os.getpid()}", CTS_CONFIG=config,
+            CTS_CREDENTIALS_DIR=str(make_credentials(Path(tmp) / "credentials")),
+            CTS_ROUTER_PORT=str(free_port()), CTS_PROMETHEUS_PORT=str(prometheus),
+            GRAFANA_ADMIN_PASSWORD=secrets.token_hex(16),
+        )  # fmt: skip
+        files = ["-f", "compose.yaml"] + (["-f", "compose.debian.yaml"] if debian else [])
+
+        def compose(*args: str) -> None:
+            subprocess.run(["docker", "compose", *files, *args], cwd=COMPOSE_DIR, env=env,
+                           check=True, capture_output=True)  # fmt: skip
+
+        def read() -> float:
+            q = urllib.parse.urlencode({"query": f"sum({STEPS})"})
+            try:
+                with urllib.request.urlopen(
+                    f"http://127.0.0.1:{prometheus}/api/v1/query?{q}", timeout=10
+                ) as r:
+                    result = json.load(r)["data"]["result"]
+            except OSError:
+                return float("nan")
+            return float(result[0]["value"][1]) if result else float("nan")
+
+        compose("build")
+        services = ["router", "learner", "curriculum", "actor", "prometheus"]
+        compose("up", "-d", "--scale", f"actor={actors}", *services)
+        try:
+            return measure(read, warmup_s, window_s)
+        finally:
+            compose("down", "-v")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", default="configs/compact_cpu.yaml")
+    ap.add_argument("--actors", type=int, default=2)
+    ap.add_argument("--minutes", type=float, default=5.0, help="measured window per side")
+    ap.add_argument("--warmup", type=float, default=2.0, help="minutes of training first")
+    ap.add_argument("--debian", action="store_true", help="the Debian images")
+    args = ap.parse_args()
+    warmup, window = args.warmup * 60, args.minutes * 60
+    print(f"config {args.config}, {args.actors} actors, {os.cpu_count()} cores; "
+          f"{args.warmup:g} min warm-up, {args.minutes:g} min measured per side")  # fmt: skip
+    procs = run_processes(args.config, args.actors, warmup, window)
+    print(f"processes (services.cluster): {procs:8,.0f} env-steps/s", flush=True)
+    comp = run_compose(args.config, args.actors, warmup, window, args.debian)
+    print(f"compose ({'Debian' if args.debian else 'default'} images): {comp:8,.0f} env-steps/s")
+    print(f"compose / processes: x{comp / procs:.2f}")
+
+
+if __name__ == "__main__":
+    main()
