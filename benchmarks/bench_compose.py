@@ -4,19 +4,18 @@ after the other on this machine.
 
     python benchmarks/bench_compose.py [--minutes 5] [--warmup 2] [--actors 2] [--debian]
 
-Both sides: env-steps/s into the learner's updates (``learner_env_steps_total``) between
-the end of the warm-up and ``--minutes`` later; the processes side read from the learner's
-endpoint, the compose side through its Prometheus (published on 127.0.0.1). Both run on
-mutual TLS. ``--debian`` builds on the Debian base image and Prometheus from Debian
-(``compose.debian.yaml``; ``deploy/images/build-debian-base`` first), for machines without
-an image registry. Needs Docker with Compose v2 and ``deploy/wheelhouse``
+Both sides: env-steps/s into the learner's updates (``learner_env_steps_total``, read
+from the learner's own endpoint; in compose from inside its container) between the end of
+the warm-up and ``--minutes`` later. Both run on mutual TLS; compose without Prometheus and
+Grafana, which the processes side does not run either. ``--debian`` builds on the Debian
+base image (``compose.debian.yaml``; ``deploy/images/build-debian-base`` first), for
+machines without an image registry. Needs Docker with Compose v2 and ``deploy/wheelhouse``
 (``deploy/images/build-wheelhouse``). The ratio is compose / processes.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import secrets
 import signal
@@ -24,8 +23,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import urllib.parse
-import urllib.request
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -49,7 +46,10 @@ def measure(read, warmup_s: float, window_s: float) -> float:
     time.sleep(warmup_s)
     t0, n0 = time.monotonic(), read()
     time.sleep(window_s)
-    return (read() - n0) / (time.monotonic() - t0)
+    rate = (read() - n0) / (time.monotonic() - t0)
+    if not rate > 0:
+        raise RuntimeError(f"no env-steps/s measured ({rate})")
+    return rate
 
 
 def run_processes(config: str, actors: int, warmup_s: float, window_s: float) -> float:
@@ -69,14 +69,13 @@ def run_processes(config: str, actors: int, warmup_s: float, window_s: float) ->
 
 
 def run_compose(config: str, actors: int, warmup_s: float, window_s: float, debian: bool) -> float:
-    prometheus = free_port()
     with tempfile.TemporaryDirectory() as tmp:
         from common.credentials import make_credentials
 
         env = dict(
             os.environ, COMPOSE_PROJECT_NAME=f"cts-moe-bench-{os.getpid()}", CTS_CONFIG=config,
             CTS_CREDENTIALS_DIR=str(make_credentials(Path(tmp) / "credentials")),
-            CTS_ROUTER_PORT=str(free_port()), CTS_PROMETHEUS_PORT=str(prometheus),
+            CTS_ROUTER_PORT=str(free_port()),
             GRAFANA_ADMIN_PASSWORD=secrets.token_hex(16),
         )  # fmt: skip
         files = ["-f", "compose.yaml"] + (["-f", "compose.debian.yaml"] if debian else [])
@@ -86,20 +85,27 @@ def run_compose(config: str, actors: int, warmup_s: float, window_s: float, debi
                            check=True, capture_output=True)  # fmt: skip
 
         def read() -> float:
-            q = urllib.parse.urlencode({"query": f"sum({STEPS})"})
-            try:
-                with urllib.request.urlopen(
-                    f"http://127.0.0.1:{prometheus}/api/v1/query?{q}", timeout=10
-                ) as r:
-                    result = json.load(r)["data"]["result"]
-            except OSError:
+            """The learner's counter, from its own endpoint inside its container."""
+            get = (
+                "import urllib.request as u; print(u.urlopen("
+                "'http://127.0.0.1:9100/metrics', timeout=5).read().decode())"
+            )
+            p = subprocess.run(
+                ["docker", "compose", *files, "exec", "-T", "learner", "python", "-c", get],
+                cwd=COMPOSE_DIR, env=env, capture_output=True, text=True,
+            )  # fmt: skip
+            if p.returncode != 0:
                 return float("nan")
-            return float(result[0]["value"][1]) if result else float("nan")
+            return sum(
+                float(line.rsplit(" ", 1)[1])
+                for line in p.stdout.splitlines()
+                if line.startswith(STEPS + "{")
+            )
 
         compose("build")
-        services = ["router", "learner", "curriculum", "actor", "prometheus"]
-        compose("up", "-d", "--scale", f"actor={actors}", *services)
         try:
+            compose("up", "-d", "--scale", f"actor={actors}", "router", "learner", "curriculum",
+                    "actor")  # fmt: skip
             return measure(read, warmup_s, window_s)
         finally:
             compose("down", "-v")

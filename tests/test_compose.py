@@ -356,8 +356,10 @@ def test_a_killed_actor_and_a_crashed_learner_are_recovered(cluster: Cluster) ->
     wait_for(f"a checkpoint (iteration > {save})",
              lambda: (cluster.iteration() or 0) > save + 2, 600)  # fmt: skip
     learner = cluster.container("learner")
-    reached = cluster.iteration() or 0
-    os.kill(int(cluster.inspect(learner, ".State.Pid")), signal.SIGKILL)
+    pid = int(cluster.inspect(learner, ".State.Pid"))
+    # the engine runs here, so the container's process is one of this machine's
+    assert b"services.learner" in Path(f"/proc/{pid}/cmdline").read_bytes(), pid
+    os.kill(pid, signal.SIGKILL)
     wait_for("the learner's container restarted by its policy",
              lambda: int(cluster.inspect(learner, ".RestartCount")) >= 1, 120)  # fmt: skip
     resumed = wait_for(
@@ -366,7 +368,13 @@ def test_a_killed_actor_and_a_crashed_learner_are_recovered(cluster: Cluster) ->
                            cluster.logs("learner")), 180,
     )  # fmt: skip
     ckpt, at = (int(v) for v in resumed[-1])
-    assert ckpt == at and at >= save and at % save == 0 and at <= reached + 1, resumed
+    # the newest checkpoint before the crash: the last multiple of save_interval the dead
+    # learner reached (or the one before it, if it died while writing that one)
+    logs = cluster.logs("learner")
+    before_crash = logs[: logs.rindex("resumed from")]
+    reached = max(int(n) for n in re.findall(r" it (\d+) \|", before_crash))
+    newest = reached // save * save
+    assert ckpt == at and at >= save and at in (newest, newest - save), (resumed, reached)
     restarted = time.time()
     wait_for(
         "the restarted learner training past its checkpoint",
@@ -395,11 +403,11 @@ def test_down_and_up_continue_at_the_same_iteration_and_levels(cluster: Cluster)
     cluster.compose("up", "-d", "router", "learner", "curriculum", "prometheus")
     again = wait_for("the learner scraped after up", lambda: cluster.iteration(since=up_at), 300)
     assert again == iteration
-    assert f"at iteration {iteration:.0f}" in cluster.logs("learner")
+    assert re.search(rf"resumed from \S+ at iteration {iteration:.0f}\b", cluster.logs("learner"))
     fresh_slots = cluster.fresh(slots_q, up_at, of="curriculum_slots_free")
     wait_for("the curriculum scraped after up", lambda: cluster.query(fresh_slots), 120)
     assert cluster.by_label(fresh_slots, "terrain", "level") == slots
-    assert f"restored {sum(slots.values()):.0f} slots" in cluster.logs("curriculum")
+    assert re.search(rf"restored {sum(slots.values()):.0f} slots\b", cluster.logs("curriculum"))
     fresh_levels = cluster.fresh("curriculum_level_mean", up_at, of="curriculum_slots_free")
     assert cluster.by_label(fresh_levels, "terrain") == pytest.approx(levels)
     cluster.compose("up", "-d", "--scale", f"actor={ACTORS}", *SERVICES)

@@ -1,7 +1,8 @@
 # Image for the project's services. It builds without any index: the locked CPU environment
 # (requirements/cpu.lock, torch's CPU build) is installed from the wheelhouse that
 # deploy/images/build-wheelhouse writes into the build context, checked against the lock's
-# hashes. Dependencies go in before the sources, so that a code edit does not reinstall them.
+# hashes (without that folder the COPY below fails: run deploy/images/build-wheelhouse).
+# Dependencies go in before the sources, so that a code edit does not reinstall them.
 #
 #   BASE_IMAGE   any image with CPython 3.11 and its venv module at python3: python:3.11-slim
 #                (default), or the Debian image deploy/images/build-debian-base makes
