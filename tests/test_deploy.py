@@ -21,24 +21,34 @@ def _default(value: str) -> str:
     return m.group(1) if m else value
 
 
-def test_project_services_point_at_real_modules_and_files() -> None:
+PROJECT = {n: SERVICES[n] for n in ("router", "learner", "curriculum", "actor")}
+
+
+def test_one_build_makes_the_image_every_project_service_runs() -> None:
     built = {n: s for n, s in SERVICES.items() if "build" in s}
-    assert set(built) == {"router", "learner", "curriculum", "actor"}
-    for name, svc in built.items():
-        context = (COMPOSE.parent / svc["build"]["context"]).resolve()
-        assert context == ROOT, name
-        dockerfile = context / svc["build"]["dockerfile"]
-        assert dockerfile.is_file(), f"{name}: missing {dockerfile}"
-        for line in dockerfile.read_text().splitlines():
-            # the wheelhouse is written by deploy/images/build-wheelhouse before a build
-            if line.startswith("COPY ") and "--from=" not in line:
-                for src in line.split()[1:-1]:
-                    if src != "deploy/wheelhouse":
-                        assert (context / src).exists(), f"{name}: COPY source {src} missing"
-        wheelhouse = (ROOT / "deploy/images/build-wheelhouse").read_text()
-        assert "out=deploy/wheelhouse" in wheelhouse
-        dockerignore = (ROOT / ".dockerignore").read_text().split()
-        assert "deploy/wheelhouse" not in dockerignore and ".venv" in dockerignore
+    assert set(built) == {"router"}  # built once; the others never pull it
+    image = built["router"]["image"]
+    for name, svc in PROJECT.items():
+        assert svc["image"] == image, name
+        assert name == "router" or svc["pull_policy"] == "never", name
+    context = (COMPOSE.parent / built["router"]["build"]["context"]).resolve()
+    assert context == ROOT
+    dockerfile = context / built["router"]["build"]["dockerfile"]
+    assert dockerfile.is_file(), f"missing {dockerfile}"
+    for line in dockerfile.read_text().splitlines():
+        # the wheelhouse is written by deploy/images/build-wheelhouse before a build
+        if line.startswith("COPY ") and "--from=" not in line:
+            for src in line.split()[1:-1]:
+                if src != "deploy/wheelhouse":
+                    assert (context / src).exists(), f"COPY source {src} missing"
+    wheelhouse = (ROOT / "deploy/images/build-wheelhouse").read_text()
+    assert "out=deploy/wheelhouse" in wheelhouse
+    dockerignore = (ROOT / ".dockerignore").read_text().split()
+    assert "deploy/wheelhouse" not in dockerignore and ".venv" in dockerignore
+
+
+def test_project_services_point_at_real_modules_and_files() -> None:
+    for name, svc in PROJECT.items():
         cmd = svc["command"]
         assert cmd[:2] == ["python", "-m"], name
         assert importlib.util.find_spec(cmd[2]) is not None, f"{name}: no module {cmd[2]}"
@@ -62,7 +72,7 @@ def test_image_holds_every_package_the_project_installs() -> None:
 
     include = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
     packages = {p.rstrip("*") for p in include["packages"]["find"]["include"]}
-    build = SERVICES["actor"]["build"]
+    build = SERVICES["router"]["build"]
     dockerfile = ((COMPOSE.parent / build["context"]) / build["dockerfile"]).read_text()
     copied = {line.split()[1] for line in dockerfile.splitlines() if line.startswith("COPY ")}
     runtime = packages - {"evaluation"}
@@ -120,10 +130,7 @@ def test_console_page_queries_metrics_the_services_export() -> None:
 def test_debian_override_builds_the_same_services_on_the_local_base() -> None:
     override = yaml.safe_load((COMPOSE.parent / "compose.debian.yaml").read_text())
     services = override["services"]
-    built = {n for n, s in SERVICES.items() if "build" in s}
-    assert built <= set(services)
-    for name in built:
-        assert "cts-moe-base:bookworm" in services[name]["build"]["args"]["BASE_IMAGE"], name
+    assert "cts-moe-base:bookworm" in services["router"]["build"]["args"]["BASE_IMAGE"]
     prom = services["prometheus"]["build"]
     assert (COMPOSE.parent / prom["context"] / prom["dockerfile"]).is_file()
     assert services["grafana"]["profiles"] == ["grafana"]  # no Debian package of Grafana
@@ -169,8 +176,7 @@ def test_services_restart_wait_on_health_and_keep_their_data() -> None:
 
     for name, svc in SERVICES.items():
         assert svc.get("restart") == "unless-stopped", name
-    built = {n: s for n, s in SERVICES.items() if "build" in s}
-    for name, svc in built.items():
+    for name, svc in PROJECT.items():
         assert svc["healthcheck"]["test"][0] == "CMD", name
         for dep, cond in (svc.get("depends_on") or {}).items():
             assert cond == {"condition": "service_healthy"}, f"{name} -> {dep}"
@@ -184,8 +190,6 @@ def test_services_restart_wait_on_health_and_keep_their_data() -> None:
         assert runs in SERVICES[name]["volumes"], name
     assert "prometheus:/prometheus" in SERVICES["prometheus"]["volumes"]
     assert set(SPEC["volumes"]) == {"runs", "prometheus"}
-    image = SERVICES["actor"]["image"]
-    assert all(s["image"] == image for s in built.values())
 
 
 def test_the_actor_takes_its_run_name_from_the_config_it_is_given(

@@ -5,14 +5,10 @@
 #   deploy/images/build-debian-base && deploy/images/build-wheelhouse
 #   docker compose -f deploy/compose/compose.yaml -f deploy/compose/compose.debian.yaml \
 #     up --scale actor=2
-x-debian-base: &debian-base
-  build:
-    args: {BASE_IMAGE: "${CTS_BASE_IMAGE:-cts-moe-base:bookworm}"}
 services:
-  router: *debian-base
-  learner: *debian-base
-  curriculum: *debian-base
-  actor: *debian-base
+  router:  # builds the image every project service runs
+    build:
+      args: {BASE_IMAGE: "${CTS_BASE_IMAGE:-cts-moe-base:bookworm}"}
   prometheus:
     image: cts-moe-prometheus:latest
     build:

@@ -10,11 +10,11 @@
 #   python -m services.actor --run <name> --router tls/<this host>:7447 \
 #     --credentials runs/credentials/actor-bundle
 name: cts-moe
+# One image for every project service. The router's `build` makes it; the others use it
+# and never pull it (`pull_policy: never`; `up` builds before it creates any container),
+# so a build runs once.
 x-service: &service
   image: ${CTS_IMAGE:-cts-moe:latest}
-  build:
-    context: ../..
-    dockerfile: deploy/compose/Dockerfile
   restart: unless-stopped
   environment:
     CTS_ROUTER: tls/router:7447
@@ -27,6 +27,9 @@ x-service: &service
 services:
   router:
     <<: *service
+    build:
+      context: ../..
+      dockerfile: deploy/compose/Dockerfile
     command: ["python", "-m", "services.router", "--listen", "tls/0.0.0.0:7447"]
     ports: ["${CTS_ROUTER_PORT:-7447}:7447"]
     healthcheck:
@@ -41,6 +44,7 @@ services:
       - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}/router.key:/credentials/router.key:ro
   learner:
     <<: *service
+    pull_policy: never
     command: ["python", "-m", "services.learner", "--metrics-port", "9100"]
     stop_grace_period: 60s  # it checkpoints on the way out
     depends_on:
@@ -58,6 +62,7 @@ services:
       - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}/learner.key:/credentials/learner.key:ro
   curriculum:
     <<: *service
+    pull_policy: never
     command: ["python", "-m", "services.curriculum", "--metrics-port", "9101"]
     stop_grace_period: 30s  # it saves its state on the way out
     depends_on:
@@ -75,6 +80,7 @@ services:
       - ${CTS_CREDENTIALS_DIR:-../../runs/credentials}/curriculum.key:/credentials/curriculum.key:ro
   actor:
     <<: *service
+    pull_policy: never
     command: ["python", "-m", "services.actor", "--metrics-port", "9102"]
     depends_on:
       learner: {condition: service_healthy}
