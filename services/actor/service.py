@@ -81,6 +81,9 @@ class ActorStopped(Exception):  # noqa: N818 (a signal, not an error)
     """Raised between env steps to end the actor's loop."""
 
 
+OUTCOME_LABELS = ("success", "failure", "neither")  # an episode's outcome, as a label
+
+
 class ActorMetrics:
     def __init__(self, svc: Service, run: str, actor: str) -> None:
         g, c = svc.gauge, svc.counter
@@ -123,7 +126,7 @@ class ActorMetrics:
         # (successes with a leg contact over successes) reads 0 or "no successes yet" from
         # the data, never a missing series
         for task in TRAIN_TASKS:
-            for outcome in ("success", "failure", "neither"):
+            for outcome in OUTCOME_LABELS:
                 self.episodes.labels(run, actor, task, outcome)
                 self.leg_contact.labels(run, actor, task, outcome)
             for cause in END_CAUSES:
@@ -410,7 +413,7 @@ class ActorService(Service):
         m, (run, actor) = self.metrics, self.metrics.labels
         for o in outcomes:
             name = TRAIN_TASKS[o.task] if o.task < len(TRAIN_TASKS) else str(o.task)
-            kind = "success" if o.success else "failure" if o.failure else "neither"
+            kind = OUTCOME_LABELS[0 if o.success else 1 if o.failure else 2]
             m.episodes.labels(run, actor, name, kind).inc()
             m.ends.labels(run, actor, name, o.ended_by).inc()
             if o.leg_contact:
