@@ -146,7 +146,7 @@ def _docker_ready() -> None:
         pytest.fail("Docker Compose v2 is missing: run the compose test with scripts/test-compose")
 
 
-def _build_images(env: dict[str, str]) -> None:
+def _build_images() -> None:
     """Step 1: the Debian base image (once per machine), the wheelhouse, the images."""
     have_base = subprocess.run(["docker", "image", "inspect", BASE_IMAGE], capture_output=True)
     if have_base.returncode != 0:
@@ -174,7 +174,7 @@ def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cluster]:
     artifacts = Path(os.environ.get("CTS_COMPOSE_ARTIFACTS", tmp / "artifacts"))
     artifacts.mkdir(parents=True, exist_ok=True)
     c = Cluster(env, prometheus_port, artifacts)
-    _build_images(env)
+    _build_images()
     c.compose("build", timeout=1800)
     try:
         c.compose("up", "-d", "--scale", f"actor={ACTORS}", *SERVICES)
