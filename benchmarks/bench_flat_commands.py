@@ -11,7 +11,9 @@ at reset and again every ``resample_interval_s``, with a random spawn heading.
 
 - The bound: a perfect follower integrates the same kind of commands exactly (Monte
   Carlo, 50,000 episodes); its distance is its commanded distance, so it never fails, and
-  it succeeds when the commands carry it more than 4 m from its spawn.
+  it succeeds when the commands carry it more than 4 m from its spawn. It is printed for
+  both command schemes: the env's heading commands (w_z from the heading error) and the
+  uniform w_z the env drew before them, so that the two caps stand side by side.
 - The policy: ``--envs`` flat level-0 episodes of the whole episode length, as training
   runs them (sampled actions, the teacher path unless ``--student``). Per episode it
   records the outcome, the commands and the mean velocity error per command component, and
@@ -34,12 +36,17 @@ sys.path.insert(0, str(ROOT))
 
 from common.config import STUDENT, TEACHER, TRAIN_TASKS, load_config  # noqa: E402
 from evaluation.episodes import load_policy  # noqa: E402
+from sim.commands import heading_yaw_rate  # noqa: E402
 from sim.env import Go1VecEnv  # noqa: E402
 
 
-def perfect_follower(cfg, episodes: int, rng: np.random.Generator) -> np.ndarray:
+SCHEMES = ("heading", "uniform w_z")
+
+
+def perfect_follower(cfg, episodes: int, rng: np.random.Generator, scheme: str) -> np.ndarray:
     """Distance from the spawn (m) at the end of ``episodes`` episodes of exact command
-    following, commands resampled as the env does."""
+    following, commands resampled as the env does; ``scheme``: w_z from a drawn heading
+    (``sim.commands.heading_yaw_rate``) or drawn uniformly from its range."""
     c, dt = cfg.env.commands, cfg.env.sim.policy_dt
     steps = round(cfg.env.sim.episode_length_s / dt)
     every = round(c.resample_interval_s / dt)
@@ -49,6 +56,9 @@ def perfect_follower(cfg, episodes: int, rng: np.random.Generator) -> np.ndarray
             vx = rng.uniform(*c.velocity_vx, episodes)
             vy = rng.uniform(*c.velocity_vy, episodes)
             wz = rng.uniform(*c.velocity_wz, episodes)
+            heading = rng.uniform(-np.pi, np.pi, episodes)
+        if scheme == "heading":
+            wz = heading_yaw_rate(heading, yaw, c)
         co, si = np.cos(yaw), np.sin(yaw)
         pos[:, 0] += (co * vx - si * vy) * dt
         pos[:, 1] += (si * vx + co * vy) * dt
@@ -103,17 +113,22 @@ def run_policy(cfg, checkpoint: Path, envs: int, student: bool, seed: int) -> li
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--checkpoint", type=Path, required=True)
+    parser.add_argument("--checkpoint", type=Path, help="without one: the bounds only")
     parser.add_argument("--config", type=Path, default=ROOT / "configs" / "compact_cpu.yaml")
     parser.add_argument("--envs", type=int, default=64)
     parser.add_argument("--student", action="store_true")
     parser.add_argument("--seed", type=int, default=7)
     args = parser.parse_args()
     cfg = load_config(args.config)
-    d = perfect_follower(cfg, 50_000, np.random.default_rng(args.seed))
-    bound = float((d > cfg.env.terrain.tile_size / 2).mean())
-    print(f"perfect follower: success {100 * bound:.1f} %, failure 0 % "
-          f"(median distance {np.median(d):.2f} m)")  # fmt: skip
+    shares = {}
+    for scheme in SCHEMES:
+        d = perfect_follower(cfg, 50_000, np.random.default_rng(args.seed), scheme)
+        shares[scheme] = float((d > cfg.env.terrain.tile_size / 2).mean())
+        print(f"perfect follower, {scheme} commands: success {100 * shares[scheme]:.1f} %, "
+              f"failure 0 % (median distance {np.median(d):.2f} m)")  # fmt: skip
+    bound = shares["heading"]  # the env's scheme
+    if args.checkpoint is None:
+        return
     rows = run_policy(cfg, args.checkpoint, args.envs, args.student, args.seed)
     succ = np.mean([r["success"] for r in rows])
     fail = np.mean([r["failure"] for r in rows])

@@ -78,6 +78,12 @@ class RobotConfig(_Model):
     latency_steps: int = Field(
         0, ge=0, le=20, description="explicit delayed-PD model: action latency, physics steps"
     )
+    # passive joint terms beside the PD law (MJCF joint damping, frictionloss, armature)
+    joint_damping: tuple[float, float, float] = Field(
+        (1.0, 2.0, 2.0), description="passive damping of abduction, hip, knee, N*m*s/rad"
+    )
+    joint_friction: float = Field(0.2, ge=0, description="dry friction loss per joint, N*m")
+    joint_armature: float = Field(0.01, ge=0, description="reflected rotor inertia, kg*m^2")
 
     @field_validator("default_pose")
     @classmethod
@@ -138,6 +144,9 @@ class CommandConfig(_Model):
     velocity_vy: Range = (-0.5, 0.5)
     velocity_wz: Range = (-0.8, 0.8)
     point_vx: Range = (0.0, 1.0)
+    heading_stiffness: float = Field(
+        0.5, gt=0, description="velocity tasks: w_z = k * heading error (1/s), within velocity_wz"
+    )
     resample_interval_s: float = Field(10.0, gt=0, description="command resampling interval, s")
     waypoint_radius: float = Field(0.2, gt=0, description="waypoint counts as reached within, m")
 

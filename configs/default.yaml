@@ -17,6 +17,9 @@ env:
     default_pose: [-0.1, 0.8, -1.5, 0.1, 0.8, -1.5, -0.1, 1.0, -1.5, 0.1, 1.0, -1.5]
     spawn_height: 0.32
     latency_steps: 0
+    joint_damping: [1.0, 2.0, 2.0]
+    joint_friction: 0.2
+    joint_armature: 0.01
   terrain:
     tile_size: 8.0
     platform_size: 2.0
@@ -36,6 +39,7 @@ env:
     velocity_vy: [-0.5, 0.5]
     velocity_wz: [-0.8, 0.8]
     point_vx: [0.0, 1.0]
+    heading_stiffness: 0.5
     resample_interval_s: 10.0
     waypoint_radius: 0.2
   observations:

@@ -1,9 +1,13 @@
 """Task-dependent velocity commands and waypoints for the point-tracking tasks.
 
-Velocity tasks sample (v_x, v_y, w_z) uniformly over the broad ranges; point-tracking tasks
-(gap, climb up, climb down) sample forward v_x only, the others 0 (paper appendix,
-"Task-Dependent Commands"). Evaluation terrains are driven with forward commands too. Which
-terrain is which is its registry entry's ``point_tracking`` (``sim.terrains``).
+Velocity tasks sample (v_x, v_y) uniformly over the broad ranges and a world heading; their
+yaw-rate command follows the heading, ``w_z = clip(k * (heading - yaw), w_z range)``
+(legged_gym's and IsaacLab's heading commands, within the paper's w_z range), so a robot
+that follows its commands walks straight in one world direction between resamplings.
+Point-tracking tasks (gap, climb up, climb down) sample forward v_x only, the others 0
+(paper appendix, "Task-Dependent Commands"). Evaluation terrains are driven with forward
+commands too. Which terrain is which is its registry entry's ``point_tracking``
+(``sim.terrains``).
 """
 
 from __future__ import annotations
@@ -23,17 +27,26 @@ def is_point_task(task_ids: np.ndarray) -> np.ndarray:
 
 def sample_commands(
     task_ids: np.ndarray, cfg: CommandConfig, rng: np.random.Generator
-) -> np.ndarray:
-    """Commands [N, 3] = (v_x m/s, v_y m/s, w_z rad/s) for envs of the given tasks."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """Commands [N, 3] = (v_x m/s, v_y m/s, w_z rad/s) and world headings [N] (rad) for envs
+    of the given tasks; w_z is 0 until ``heading_yaw_rate`` sets it (velocity tasks), and
+    stays 0 on point-tracking tasks."""
     n = task_ids.shape[0]
-    cmd = np.empty((n, 3), np.float32)
+    cmd = np.zeros((n, 3), np.float32)
     cmd[:, 0] = rng.uniform(*cfg.velocity_vx, n)
     cmd[:, 1] = rng.uniform(*cfg.velocity_vy, n)
-    cmd[:, 2] = rng.uniform(*cfg.velocity_wz, n)
+    heading = rng.uniform(-np.pi, np.pi, n).astype(np.float32)
     point = is_point_task(task_ids)
     cmd[point, 0] = rng.uniform(*cfg.point_vx, int(point.sum()))
-    cmd[point, 1:] = 0.0
-    return cmd
+    cmd[point, 1] = 0.0
+    return cmd, heading
+
+
+def heading_yaw_rate(heading: np.ndarray, yaw: np.ndarray, cfg: CommandConfig) -> np.ndarray:
+    """Yaw-rate commands [N] (rad/s) turning robots of yaw [N] towards ``heading`` [N] (rad):
+    ``clip(heading_stiffness * wrap(heading - yaw), velocity_wz)``."""
+    error = (heading - yaw + np.pi) % (2 * np.pi) - np.pi
+    return np.clip(cfg.heading_stiffness * error, *cfg.velocity_wz).astype(np.float32)
 
 
 class WaypointTracker:

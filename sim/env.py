@@ -23,7 +23,7 @@ from common.obs_spec import PROPRIO_DIM
 from sim import go1
 from sim import observations as obs_terms
 from sim.actuator import DelayedPDActuator
-from sim.commands import WaypointTracker, is_point_task, sample_commands
+from sim.commands import WaypointTracker, heading_yaw_rate, is_point_task, sample_commands
 from sim.depth_camera import DepthCamera
 from sim.math_utils import quat_to_rot, to_body, yaw_of, yaw_quat
 from sim.reward_terms import RewardState
@@ -142,6 +142,7 @@ class Go1VecEnv:
             iterations=cfg.sim.solver_iterations,
             ls_iterations=cfg.sim.solver_ls_iterations,
             extra_assets=self.terrain.assets_xml,
+            robot=cfg.robot,
         )
         if mujoco.get_mju_user_warning() is None:
             mujoco.set_mju_user_warning(_mujoco_warning)
@@ -233,6 +234,7 @@ class Go1VecEnv:
         self.actions, self.last_actions, self.last_last_actions = z12(), z12(), z12()
         self.torques, self.dof_acc, self._last_dof_vel = z12(), z12(), z12()
         self.commands = np.zeros((n, 3), np.float32)
+        self.heading = np.zeros(n, np.float32)  # world heading the w_z command follows, rad
         self.fixed_commands: np.ndarray | None = None  # [N, 3]: evaluation, see fix_commands
         self.episode_step = np.zeros(n, np.int64)
         self.spawn_xy = np.zeros((n, 2), np.float32)
@@ -323,7 +325,9 @@ class Go1VecEnv:
         ids = np.arange(self.num_envs)
         self._reset_ids(ids)
         q = self.qpos
-        return self._observe(ids, self._scan(q, yaw_of(quat_to_rot(q[:, 3:7]))))
+        yaw = yaw_of(quat_to_rot(q[:, 3:7]))
+        self._follow_headings(yaw)
+        return self._observe(ids, self._scan(q, yaw))
 
     def _reset_ids(self, ids: np.ndarray) -> None:
         if ids.size == 0:
@@ -356,7 +360,8 @@ class Go1VecEnv:
             courses.append(wp)
         self.waypoints.reset(ids, courses)
         if self.fixed_commands is None:
-            self.commands[ids] = sample_commands(self.task[ids], cfg.commands, rng)
+            cmd, heading = sample_commands(self.task[ids], cfg.commands, rng)
+            self.commands[ids], self.heading[ids] = cmd, heading
         else:
             self.commands[ids] = self.fixed_commands[ids]
         for buf in (self.actions, self.last_actions, self.last_last_actions, self.torques,
@@ -454,7 +459,9 @@ class Go1VecEnv:
         if cfg.domain_rand.enabled:
             self._push()
         if done.size:  # reset robots moved: scan again where they are now
-            terrain_h[done] = self._scan(q[done], yaw_of(quat_to_rot(q[done, 3:7])))
+            yaw[done] = yaw_of(quat_to_rot(q[done, 3:7]))
+            terrain_h[done] = self._scan(q[done], yaw[done])
+        self._follow_headings(yaw)
         obs = self._observe(done, terrain_h)
         return StepResult(obs, reward, terminated, timed_out, outcomes, terms, lin_vel, ang_vel)
 
@@ -574,7 +581,17 @@ class Go1VecEnv:
             (self.episode_step % self._resample_steps == 0) & (self.episode_step > 0)
         )
         if due.size:
-            self.commands[due] = sample_commands(self.task[due], self.cfg.commands, self.rng)
+            self.commands[due], self.heading[due] = sample_commands(
+                self.task[due], self.cfg.commands, self.rng
+            )
+
+    def _follow_headings(self, yaw: np.ndarray) -> None:
+        """Velocity tasks' yaw-rate commands from their heading error at yaw [N] (rad), for
+        the coming step; fixed (evaluation) commands and point-tracking tasks keep theirs."""
+        if self.fixed_commands is not None:
+            return
+        vel = ~is_point_task(self.task)
+        self.commands[vel, 2] = heading_yaw_rate(self.heading[vel], yaw[vel], self.cfg.commands)
 
     def _push(self) -> None:
         due = np.flatnonzero((self.episode_step % self._push_steps == 0) & (self.episode_step > 0))

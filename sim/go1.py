@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from common.config import RobotConfig
+
 LEGS = ("FR", "FL", "RR", "RL")  # Unitree SDK order
 JOINTS_PER_LEG = ("hip", "thigh", "calf")
 JOINT_NAMES = tuple(f"{leg}_{j}_joint" for leg in LEGS for j in JOINTS_PER_LEG)
@@ -102,12 +104,17 @@ def scene_xml(
     iterations: int = 10,
     ls_iterations: int = 20,
     extra_assets: str = "",
+    robot: RobotConfig | None = None,
 ) -> str:
-    """Full MJCF: terrain geoms (already XML, contype 0 / conaffinity 1) plus robots.
+    """Full MJCF: terrain geoms (already XML, contype 0 / conaffinity 1) plus robots, whose
+    joints carry the passive terms of ``robot`` (default: ``RobotConfig()``).
 
     The sparse Jacobian is forced (MuJoCo picks dense below 60 dofs): with it, constraint
     islands keep robots independent, so a non-finite state stays in its own robot.
     """
+    rob = robot or RobotConfig()
+    passive = f'armature="{rob.joint_armature}" frictionloss="{rob.joint_friction}"'
+    d_abd, d_hip, d_knee = rob.joint_damping
     robots = "".join(robot_xml(f"r{i}_", (0.0, 2.0 * i, 0.32)) for i in range(num_robots))
     actuators = "".join(
         f'<motor name="r{i}_{j}" joint="r{i}_{j}" ctrlrange="{-lim} {lim}" ctrllimited="true"/>'
@@ -127,13 +134,13 @@ def scene_xml(
       <geom contype="1" conaffinity="0" condim="3" density="0" group="1" priority="1"/>
     </default>
     <default class="abduction">
-      <joint axis="1 0 0" range="-0.863 0.863" damping="1" armature="0.01" frictionloss="0.2"/>
+      <joint axis="1 0 0" range="-0.863 0.863" damping="{d_abd}" {passive}/>
     </default>
     <default class="hip">
-      <joint axis="0 1 0" range="-0.686 4.501" damping="2" armature="0.01" frictionloss="0.2"/>
+      <joint axis="0 1 0" range="-0.686 4.501" damping="{d_hip}" {passive}/>
     </default>
     <default class="knee">
-      <joint axis="0 1 0" range="-2.818 -0.888" damping="2" armature="0.01" frictionloss="0.2"/>
+      <joint axis="0 1 0" range="-2.818 -0.888" damping="{d_knee}" {passive}/>
     </default>
   </default>
   <asset>{extra_assets}</asset>

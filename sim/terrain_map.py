@@ -28,14 +28,17 @@ from sim.height_grid import HeightGrid
 from sim.terrains import (
     BORDER_COLOUR,
     NUM_LEVELS,
+    RIM,
     SLAB_MARGIN,
     TERRAIN_SPECS,
     TerrainSpec,
     TileSpec,
+    framed,
     level_parameter,
     normalised_vertices,
     obstacle_positions,
     platform_span,
+    shifted,
     tile_spec,
     to_cells,
 )
@@ -106,11 +109,13 @@ def box_xml(
 
 
 def ramp_xml(
-    ramp: tuple[float, float, float, float], ox: float, oy: float, width: float, rgba: str
+    ramp: tuple[float, float, float, float], ox: float, oy: float, span: tuple[float, float],
+    rgba: str,
 ) -> str:
-    """Rotated box whose top face is the ramp plane; thick enough to fill down to height
-    ``min(z0, z1)`` under the whole ramp."""
+    """Rotated box whose top face is the ramp plane over tile-local y in ``span``; thick
+    enough to fill down to height ``min(z0, z1)`` under the whole ramp."""
     x0, x1, z0, z1 = ramp
+    y0, width = span[0], span[1] - span[0]
     run, rise = x1 - x0, z1 - z0
     alpha = math.atan2(rise, run)
     thick = run * abs(math.sin(alpha)) + SLAB_MARGIN
@@ -120,7 +125,7 @@ def ramp_xml(
     size = (0.5 * math.hypot(run, rise), 0.5 * width, 0.5 * thick)
     quat = (math.cos(-alpha / 2), 0.0, math.sin(-alpha / 2), 0.0)
     return (
-        f'<geom type="box" pos="{_vec((cx, oy + 0.5 * width, cz))}" size="{_vec(size)}" '
+        f'<geom type="box" pos="{_vec((cx, oy + y0 + 0.5 * width, cz))}" size="{_vec(size)}" '
         f'quat="{_vec(quat)}" rgba="{rgba}"/>'
     )
 
@@ -169,7 +174,7 @@ def tile_geoms(
             geoms.append(box_xml(*xs, *ys, top, bottom, rgba))
     side = spec.surface.shape[0] * cell
     if spec.ramp is not None:
-        geoms.append(ramp_xml(spec.ramp, ox, oy, side, rgba))
+        geoms.append(ramp_xml(spec.ramp, ox, oy, spec.ramp_y or (0.0, side), rgba))
     if spec.hfield is not None:
         asset, geom = hfield_xml(f"{terrain}_{level}", spec.hfield, ox, oy, side, bottom, rgba)
         assets.append(asset)
@@ -251,12 +256,14 @@ def _validate(cfg: TerrainConfig, seed: int) -> None:
 
 
 def _spawn_local(cfg: TerrainConfig, terrain: str) -> tuple[float, float]:
-    """Tile-local platform centre, m (centred for velocity tasks, at the course start else)."""
+    """Tile-local spawn point, m: the platform centre for velocity tasks; for a course, the
+    middle of its start platform between the tile's rim and the platform's end."""
     cell = cfg.horizontal_scale
     n, p = to_cells(cfg.tile_size, cell), to_cells(cfg.platform_size, cell)
     a, b = platform_span(n, p)
     yc = 0.5 * (a + b) * cell
-    return (0.5 * p * cell, yc) if SPEC[terrain].point_tracking else (yc, yc)
+    start = 0.5 * (to_cells(RIM, cell) + p) * cell
+    return (start, yc) if SPEC[terrain].point_tracking else (yc, yc)
 
 
 def build_terrain_map(cfg: TerrainConfig, seed: int = 0) -> TerrainMap:
@@ -272,6 +279,7 @@ def build_terrain_map(cfg: TerrainConfig, seed: int = 0) -> TerrainMap:
     for t, terrain in enumerate(TERRAIN_SPECS):
         for lv in range(cols):
             spec = tile_spec(cfg, terrain, t, lv, int(seed))
+            spec = framed(spec, cell) if terrain.rim else spec
             specs[t, lv] = spec
             i0, j0 = b + lv * n, b + t * n
             heights[i0 : i0 + n, j0 : j0 + n] = spec.surface
@@ -308,17 +316,6 @@ def build_terrain_map(cfg: TerrainConfig, seed: int = 0) -> TerrainMap:
         params=params,
         spawns=spawns,
         goals=tuple(goals),
-    )
-
-
-def shifted(spec: TileSpec, dz: float) -> TileSpec:
-    """The tile raised by ``dz`` m (surface, boxes, ramp and height field alike)."""
-    ramp = None if spec.ramp is None else (*spec.ramp[:2], spec.ramp[2] + dz, spec.ramp[3] + dz)
-    return TileSpec(
-        surface=spec.surface + np.float32(dz),
-        box_tops=None if spec.box_tops is None else spec.box_tops + np.float32(dz),
-        ramp=ramp,
-        hfield=None if spec.hfield is None else spec.hfield + dz,
     )
 
 

@@ -35,6 +35,7 @@ OBSTACLE_END_MARGIN = 0.5  # no obstacle within this distance of the tile end, m
 ROUGH_BLEND = 0.5  # rough noise fades in over this distance from the platform, m
 ROUGH_OCTAVE2 = 0.35  # amplitude of the second (double-frequency) noise octave
 SLAB_MARGIN = 0.02  # extra ramp-box thickness below the fill depth, m
+RIM = 0.3  # width of the flush rim, at the border height 0, around a framed tile, m
 
 
 # --------------------------------------------------------------------------- parameters
@@ -68,13 +69,15 @@ class TileSpec:
 
     surface: [n, n] collision height at cell centres, m.
     box_tops: [n, n] tops of the axis-aligned boxes (merged into rectangles), or None.
-    ramp: ``(x0, x1, z0, z1)``: plane from (x0, z0) to (x1, z1) over the tile width, or None.
+    ramp: ``(x0, x1, z0, z1)``: plane from (x0, z0) to (x1, z1), or None.
+    ramp_y: ``(y0, y1)``: the ramp's extent across the tile, m (None: the whole width).
     hfield: [nv, nv] height-field vertex heights indexed (x, y), m, or None.
     """
 
     surface: np.ndarray
     box_tops: np.ndarray | None = None
     ramp: tuple[float, float, float, float] | None = None
+    ramp_y: tuple[float, float] | None = None
     hfield: np.ndarray | None = None
 
 
@@ -91,16 +94,18 @@ def platform_span(n: int, platform_cells: int) -> tuple[int, int]:
 def stairs_surface(
     n: int, platform_cells: int, tread_cells: int, step: float, up: bool
 ) -> np.ndarray:
-    """Pyramid stairs [n, n]: square rings of ``tread_cells`` around a centred platform.
+    """Pyramid stairs [n, n]: square rings of ``tread_cells`` around a centred platform,
+    the outer ring at 0 so that the tile meets its neighbours flush.
 
-    up: platform at 0, ring k at k*step. Otherwise ring k at (rings - k)*step (outer ring 0).
+    up: an inverted pyramid, the platform sunk ``rings * step`` and ring k at
+    ``(k - rings) * step``. Otherwise a raised one, ring k at ``(rings - k) * step``.
     """
     a, b = platform_span(n, platform_cells)
     idx = np.arange(n)
     d1 = np.maximum(np.maximum(a - idx, idx - (b - 1)), 0)  # cells outside the platform
     dist = np.maximum(d1[:, None], d1[None, :])
     ring = (dist + tread_cells - 1) // max(tread_cells, 1)
-    level = ring if up else ring.max() - ring
+    level = ring - ring.max() if up else ring.max() - ring
     return level.astype(np.float64) * step
 
 
@@ -121,10 +126,11 @@ def gap_surface(cfg: TerrainConfig, n: int, width: float) -> np.ndarray:
 
 def climb_surface(cfg: TerrainConfig, n: int, height: float, up: bool) -> np.ndarray:
     """Staircase of big steps along x [n, n]: each obstacle raises (up) or lowers the surface
-    by ``height``; climb_down starts at ``K * height`` and ends at 0."""
+    by ``height``, ending at the border height 0: climb_up starts sunk ``K * height``,
+    climb_down raised ``K * height``."""
     cells = _obstacle_cells(cfg)
     section = np.searchsorted(cells, np.arange(n), side="right")
-    level = section if up else len(cells) - section
+    level = section - len(cells) if up else len(cells) - section
     return np.repeat((level * height)[:, None], n, axis=1).astype(np.float64)
 
 
@@ -154,7 +160,8 @@ def rough_vertices(
 ) -> np.ndarray:
     """Height-field vertex heights [nv, nv] (x, y), m: two octaves of value noise with lattice
     spacing ``100 / frequency`` m, peak-to-peak exactly ``height``, 0 on the start platform
-    (x in [0, platform], centred in y), blended in over ``ROUGH_BLEND``."""
+    (x in [0, platform], centred in y) and on the tile's edges, blended in over
+    ``ROUGH_BLEND``."""
     nv = max(to_cells(cfg.tile_size, cfg.rough_cell), 1) + 1
     v = np.linspace(0.0, cfg.tile_size, nv)
     spacing = 100.0 / frequency
@@ -163,7 +170,9 @@ def rough_vertices(
     y0, y1 = 0.5 * (cfg.tile_size - p), 0.5 * (cfg.tile_size + p)
     dx = np.maximum(v - p, 0.0)[:, None]
     dy = np.maximum(np.maximum(y0 - v, v - y1), 0.0)[None, :]
-    z = noise * _smoothstep(np.hypot(dx, dy) / ROUGH_BLEND)
+    edge = np.minimum(v, cfg.tile_size - v)  # to the nearer tile edge, per axis
+    fade = _smoothstep(edge[:, None] / ROUGH_BLEND) * _smoothstep(edge[None, :] / ROUGH_BLEND)
+    z = noise * _smoothstep(np.hypot(dx, dy) / ROUGH_BLEND) * fade
     ptp = float(z.max() - z.min())
     return z * (height / ptp) if ptp > 0 else np.zeros_like(z)
 
@@ -210,12 +219,13 @@ def rough_tile(
 
 
 def slope_tile(cfg: TerrainConfig, n: int, angle_deg: float, up: bool) -> TileSpec:
-    """Platform then a plane ramp along +x at ``angle_deg``.
+    """Platform then a plane ramp along +x at ``angle_deg``, ending at the border height 0.
 
-    up: platform at 0, ramp rising to the top. Down: platform raised, ramp falling to 0.
-    The ramp box must fill down to height 0 without poking out of the tile, which bounds its
-    run: slope_up keeps a short top landing where a steep ramp would otherwise overhang the
-    next tile (at 30 deg the ramp spans about 4.8 of the 6 m after the platform).
+    up: platform sunk, ramp rising to 0. Down: platform raised, ramp falling to 0.
+    The ramp box must fill down to the platform's height without poking out of the tile
+    or into its rim, which bounds its run: slope_up keeps a short top landing where a steep
+    ramp would otherwise overhang the next tile (at 30 deg the ramp spans about 4.8 of the
+    6 m after the platform).
     """
     cell = cfg.horizontal_scale
     if angle_deg <= 0:
@@ -227,7 +237,7 @@ def slope_tile(cfg: TerrainConfig, n: int, angle_deg: float, up: bool) -> TileSp
     if up:
         run = (room - SLAB_MARGIN * s) / (1 + s * s)
     else:
-        run = min(room, (x0 - SLAB_MARGIN * s) / (s * s))
+        run = min(room - RIM, (x0 - RIM - SLAB_MARGIN * s) / (s * s))
     run_cells = max(math.floor(run / cell + 1e-9), 1)
     x1 = x0 + run_cells * cell
     rise = run_cells * cell * tan
@@ -236,10 +246,42 @@ def slope_tile(cfg: TerrainConfig, n: int, angle_deg: float, up: bool) -> TileSp
     profile = ramp if up else rise - ramp
     tops = np.where(xc < x1, 0.0, rise) if up else np.where(xc < x0, rise, 0.0)
     z0, z1 = (0.0, rise) if up else (rise, 0.0)
-    return TileSpec(
+    tile = TileSpec(
         surface=np.repeat(profile[:, None], n, axis=1),
         box_tops=np.repeat(tops[:, None], n, axis=1),
         ramp=(x0, x1, z0, z1),
+    )
+    return shifted(tile, -rise) if up else tile
+
+
+def shifted(spec: TileSpec, dz: float) -> TileSpec:
+    """The tile raised by ``dz`` m (surface, boxes, ramp and height field alike)."""
+    ramp = None if spec.ramp is None else (*spec.ramp[:2], spec.ramp[2] + dz, spec.ramp[3] + dz)
+    return TileSpec(
+        surface=spec.surface + np.float32(dz),
+        box_tops=None if spec.box_tops is None else spec.box_tops + np.float32(dz),
+        ramp=ramp,
+        ramp_y=spec.ramp_y,
+        hfield=None if spec.hfield is None else spec.hfield + dz,
+    )
+
+
+def framed(spec: TileSpec, cell: float) -> TileSpec:
+    """The tile inside a rim ``RIM`` wide at the border height 0 on all four sides, so that
+    it meets its neighbours flush wherever its own surface does not reach 0 at its edge
+    (a gap's pits, a climb's or a slope's start); the ramp stops short of the rim."""
+    if spec.hfield is not None:
+        raise ValueError("a height-field tile is not framed: it fades to 0 at its edges")
+    rim = to_cells(RIM, cell)
+    inner = np.zeros(spec.surface.shape, bool)
+    inner[rim:-rim, rim:-rim] = True
+    side = spec.surface.shape[1] * cell
+    return TileSpec(
+        surface=np.where(inner, spec.surface, 0.0),
+        box_tops=None if spec.box_tops is None else np.where(inner, spec.box_tops, 0.0),
+        ramp=spec.ramp,
+        ramp_y=None if spec.ramp is None else (rim * cell, side - rim * cell),
+        hfield=spec.hfield,
     )
 
 
@@ -308,6 +350,8 @@ class TerrainSpec:
     obstacles: bool = False  # waypoints on the landings between the course's obstacles
     pits: bool = False  # pits ``floor_depth`` below its surface: falls count from the surface
     on_grid: bool = False  # its parameter is a width, realised in whole grid cells
+    rim: bool = False  # framed by a flush rim on the training map (``framed``): its surface
+    # does not reach the border height 0 along every edge by itself
     course_label: str = ""  # its label on the evaluation course (default: ``label``)
 
 
@@ -319,18 +363,20 @@ TERRAIN_SPECS: tuple[TerrainSpec, ...] = (
     TerrainSpec("descend", "D", functools.partial(stairs_tile, **_down), "step_height",
                 "0.52 0.47 0.40 1", course_label="A+D"),  # a pyramid: up, then down
     TerrainSpec("gap", "G", gap_tile, "gap_width", "0.45 0.55 0.62 1", point_tracking=True,
-                obstacles=True, pits=True, on_grid=True),
+                obstacles=True, pits=True, on_grid=True, rim=True),
     TerrainSpec("climb_up", "CU", functools.partial(climb_tile, **_up), "obstacle_height",
-                "0.60 0.50 0.55 1", point_tracking=True, obstacles=True),
+                "0.60 0.50 0.55 1", point_tracking=True, obstacles=True, rim=True),
     TerrainSpec("climb_down", "CD", functools.partial(climb_tile, **_down), "obstacle_height",
-                "0.52 0.43 0.48 1", point_tracking=True, obstacles=True),
+                "0.52 0.43 0.48 1", point_tracking=True, obstacles=True, rim=True),
     # evaluation only: never trained on
     TerrainSpec("rough", "R*", rough_ground_tile, "rough_height", "0.45 0.58 0.45 1",
                 train=False, point_tracking=True),
     TerrainSpec("slope_up", "SL*", functools.partial(ramp_tile, **_up), "slope_deg",
-                "0.62 0.60 0.45 1", train=False, point_tracking=True, course_label="SL* up"),
+                "0.62 0.60 0.45 1", train=False, point_tracking=True, rim=True,
+                course_label="SL* up"),
     TerrainSpec("slope_down", "SL*", functools.partial(ramp_tile, **_down), "slope_deg",
-                "0.55 0.52 0.38 1", train=False, point_tracking=True, course_label="SL* down"),
+                "0.55 0.52 0.38 1", train=False, point_tracking=True, rim=True,
+                course_label="SL* down"),
 )  # fmt: skip
 BORDER_COLOUR = "0.40 0.42 0.45 1"
 

@@ -4,7 +4,7 @@ import numpy as np
 
 from common.config import TERRAINS, CommandConfig
 from sim.actuator import DelayedPDActuator
-from sim.commands import WaypointTracker, sample_commands
+from sim.commands import WaypointTracker, heading_yaw_rate, sample_commands
 
 LIMIT = np.array([23.7, 23.7, 35.55] * 4, np.float32)
 
@@ -40,13 +40,27 @@ def test_latency_delays_targets_by_k_physics_steps() -> None:
 def test_commands_per_task() -> None:
     cfg, rng = CommandConfig(), np.random.default_rng(0)
     ids = np.array([TERRAINS.index(t) for t in ["flat", "gap", "climb_up", "ascend"] * 500])
-    cmd = sample_commands(ids, cfg, rng)
+    cmd, heading = sample_commands(ids, cfg, rng)
     point = np.isin(ids, [TERRAINS.index(t) for t in ("gap", "climb_up")])
     assert np.all(cmd[point, 1:] == 0) and np.all((cmd[point, 0] >= 0) & (cmd[point, 0] <= 1))
     vel = cmd[~point]
     assert vel[:, 0].min() < -0.9 and vel[:, 0].max() > 0.9
     assert np.abs(vel[:, 1]).max() <= 0.5 and np.abs(vel[:, 1]).max() > 0.45
-    assert np.abs(vel[:, 2]).max() <= 0.8 and np.abs(vel[:, 2]).max() > 0.75
+    assert np.abs(heading).max() <= np.pi and heading.min() < -3.0 and heading.max() > 3.0
+
+
+def test_the_yaw_rate_command_turns_towards_the_heading_within_the_papers_range() -> None:
+    cfg = CommandConfig()
+    heading = np.array([0.5, -0.5, 3.0, -3.0, 0.1], np.float32)
+    yaw = np.array([0.0, 0.0, -3.0, 3.0, 0.1], np.float32)
+    w = heading_yaw_rate(heading, yaw, cfg)
+    # k * error, the error wrapped the short way round (6 rad apart is 0.28 rad the other way)
+    np.testing.assert_allclose(w[:2], [0.25, -0.25], rtol=1e-5)
+    np.testing.assert_allclose(w[2:4], [-0.5 * (2 * np.pi - 6.0), 0.5 * (2 * np.pi - 6.0)],
+                               rtol=1e-4)  # fmt: skip
+    assert w[4] == 0.0
+    far = heading_yaw_rate(np.array([3.0], np.float32), np.array([0.0], np.float32), cfg)
+    assert far[0] == cfg.velocity_wz[1], "clipped to the paper's w_z range"
 
 
 def test_waypoints_advance_and_goal() -> None:

@@ -11,9 +11,11 @@ import numpy as np
 import pytest
 
 from common.config import NUM_LEVELS, TERRAINS, TerrainConfig
+from evaluation.course import course_tiles
 from sim.go1 import scene_xml
 from sim.height_grid import HeightGrid
-from sim.terrain_map import TerrainMap, build_terrain_map
+from sim.terrain_map import BORDER, TerrainMap, build_course_map, build_terrain_map
+from sim.terrains import RIM, TERRAIN_SPECS
 
 CFG = TerrainConfig()
 CELL = CFG.horizontal_scale
@@ -64,6 +66,68 @@ def centreline(tm: TerrainMap, name: str, level: int) -> np.ndarray:
     return t[:, t.shape[1] // 2]
 
 
+def inner(t: np.ndarray) -> np.ndarray:
+    """A framed tile's cells inside its rim [n - 2r, n - 2r]."""
+    r = round(RIM / CELL)
+    return t[r:-r, r:-r]
+
+
+FLUSH = 0.03  # m: the largest step allowed where two tiles (or a tile and the border) meet
+
+
+def junction_steps(heights: np.ndarray, b: int, n: int, rows: int, cols: int) -> np.ndarray:
+    """Largest height step across each tile's four edges [rows, cols] (m), between its edge
+    cells and the cells just outside: tile (row, col) spans cells [b + col n, b + (col+1) n)
+    along x and [b + row n, ...) along y of ``heights`` [x, y]."""
+    out = np.zeros((rows, cols))
+    for r in range(rows):
+        for c in range(cols):
+            i0, i1, j0, j1 = b + c * n, b + (c + 1) * n, b + r * n, b + (r + 1) * n
+            h = heights.astype(np.float64)
+            steps = (
+                np.abs(h[i0, j0:j1] - h[i0 - 1, j0:j1]), np.abs(h[i1 - 1, j0:j1] - h[i1, j0:j1]),
+                np.abs(h[i0:i1, j0] - h[i0:i1, j0 - 1]), np.abs(h[i0:i1, j1 - 1] - h[i0:i1, j1]),
+            )  # fmt: skip
+            out[r, c] = max(float(s.max()) for s in steps)
+    return out
+
+
+def test_every_tile_meets_its_neighbours_and_the_border_flush(tm: TerrainMap) -> None:
+    """No step over a few centimetres where tiles meet, on any terrain at any level: a robot
+    walks off its tile onto the next one (or the border) without meeting a cliff."""
+    n, b = round(tm.tile_size / CELL), round(BORDER / CELL)
+    steps = junction_steps(tm.grid.heights, b, n, len(TERRAINS), NUM_LEVELS)
+    cliffs = {f"{TERRAINS[t]} level {lv}": round(float(steps[t, lv]), 3)
+              for t, lv in zip(*np.nonzero(steps > FLUSH), strict=True)}  # fmt: skip
+    assert not cliffs, f"steps over {FLUSH} m at tile edges: {cliffs}"
+
+
+@pytest.mark.parametrize("level", [0, 2, 5])
+def test_the_course_tiles_meet_flush(level: int) -> None:
+    """Along the evaluation course each tile starts where the one before ends, across the
+    whole width of the junction, not only on the centreline."""
+    tiles = course_tiles(level)
+    course, _ = build_course_map(CFG, tiles, seed=0)
+    n, b = round(course.tile_size / CELL), round(BORDER / CELL)
+    h = course.grid.heights.astype(np.float64)
+    steps = [float(np.abs(h[b + k * n] - h[b + k * n - 1]).max()) for k in range(1, len(tiles))]
+    cliffs = {f"{tiles[k - 1][0]} -> {tiles[k][0]}": round(s, 3)
+              for k, s in enumerate(steps, start=1) if s > FLUSH}  # fmt: skip
+    assert not cliffs, f"steps over {FLUSH} m between course tiles: {cliffs}"
+
+
+def test_framed_tiles_keep_a_flush_rim(tm: TerrainMap) -> None:
+    r = round(RIM / CELL)
+    for spec in TERRAIN_SPECS:
+        if not spec.rim:
+            continue
+        for lv in LEVELS:
+            t = tile(tm, spec.name, lv)
+            rim = np.concatenate([t[:r].ravel(), t[-r:].ravel(), t[:, :r].ravel(),
+                                  t[:, -r:].ravel()])  # fmt: skip
+            assert np.abs(rim).max() == 0.0, (spec.name, lv)
+
+
 def test_parameters_are_linear_over_the_paper_ranges(tm: TerrainMap) -> None:
     for name, (lo, hi) in PAPER.items():
         for lv in LEVELS:
@@ -110,16 +174,18 @@ def test_gap_width_and_depth(tm: TerrainMap) -> None:
     for lv in LEVELS:
         width = tm.parameter(TID["gap"], lv)
         nominal = PAPER["gap"][0] + (PAPER["gap"][1] - PAPER["gap"][0]) * lv / (NUM_LEVELS - 1)
+        t = inner(tile(tm, "gap", lv))
+        assert np.all(t == t[:, :1]), "pits span the tile inside its rim"
         t = tile(tm, "gap", lv)
-        assert np.all(t == t[:, :1]), "pits span the whole tile width"
-        pits = [(a, b) for a, b, h in runs(t[:, 0]) if h < 0]
+        c = t.shape[1] // 2
+        pits = [(a, b) for a, b, h in runs(t[:, c]) if h < 0]
         assert len(pits) == len(OBSTACLES_X)
         for (a, b), xc in zip(pits, OBSTACLES_X, strict=True):
             assert (b - a) * CELL == pytest.approx(width, abs=1e-6)
             assert abs((b - a) * CELL - nominal) <= 0.01 + 1e-9
             assert 0.5 * (a + b) * CELL == pytest.approx(xc, abs=CELL)
-            assert t[a, 0] == pytest.approx(-CFG.floor_depth, abs=1e-6)
-            assert t[a - 1, 0] == 0.0 and t[b, 0] == 0.0
+            assert t[a, c] == pytest.approx(-CFG.floor_depth, abs=1e-6)
+            assert t[a - 1, c] == 0.0 and t[b, c] == 0.0
 
 
 @pytest.mark.parametrize("name", ["climb_up", "climb_down"])
@@ -127,23 +193,29 @@ def test_climb_riser_heights(tm: TerrainMap, name: str) -> None:
     sign = 1.0 if name == "climb_up" else -1.0
     for lv in LEVELS:
         h = tm.parameter(TID[name], lv)
-        t = tile(tm, name, lv)
+        t = inner(tile(tm, name, lv))
         assert np.all(t == t[:, :1])
-        r = runs(t[:, 0])
+        rim = round(RIM / CELL)
+        r = runs(centreline(tm, name, lv)[rim:])
         np.testing.assert_allclose(np.diff([z for _, _, z in r]), sign * h, atol=1e-3)
-        risers = [a * CELL for a, _, _ in r[1:]]
+        risers = [(rim + a) * CELL for a, _, _ in r[1:]]
         np.testing.assert_allclose(risers, OBSTACLES_X, atol=CELL)
-        assert r[-1][2] == pytest.approx(0.0 if name == "climb_down" else 3 * h, abs=1e-6)
+        # both climbs end at the border height; they start 3 risers below or above it
+        assert r[-1][2] == pytest.approx(0.0, abs=1e-6)
+        assert r[0][2] == pytest.approx(-3 * sign * h, abs=1e-6)
 
 
 @pytest.mark.parametrize("name", ["slope_up", "slope_down"])
 def test_slope_incline(tm: TerrainMap, name: str) -> None:
     for lv in LEVELS:
         deg = tm.parameter(TID[name], lv)
-        t = tile(tm, name, lv).astype(np.float64)
+        t = inner(tile(tm, name, lv)).astype(np.float64)
         assert np.allclose(t, t[:, :1], atol=1e-6)
-        p = t[:, 0]
-        platform = p[: round(CFG.platform_size / CELL)]
+        rim = round(RIM / CELL)
+        p = centreline(tm, name, lv).astype(np.float64)
+        assert p[-1] == 0.0, "the slope ends at the border height"
+        p = p[rim:]
+        platform = p[: round(CFG.platform_size / CELL) - rim]
         assert np.ptp(platform) == 0.0
         if deg == 0.0:
             assert np.ptp(p) == 0.0
@@ -213,12 +285,14 @@ def test_geometry_is_compact(tm: TerrainMap, model: mujoco.MjModel) -> None:
     assert np.all(counts[TID["flat"]] == 1)
     assert np.all(counts[TID["ascend"]] <= 4 * rings + 1)
     assert np.all(counts[TID["descend"]] <= 4 * rings + 1)
-    assert np.all(counts[TID["gap"]] == 2 * k + 1)
-    assert np.all(counts[TID["climb_up"]] == k + 1)
-    assert np.all(counts[TID["climb_down"]] == k + 1)
+    # framed tiles: the back rim, two side strips, the sections inside (the last one merged
+    # with the far rim where both are at 0); a gap's pits each split the strips they cross
+    assert np.all(counts[TID["gap"]] == 4 * k + 1)
+    assert np.all(counts[TID["climb_up"]] == k + 4)
+    assert np.all(counts[TID["climb_down"]] == k + 4)
     assert np.all(counts[TID["rough"]] == 1)
-    assert np.all(counts[TID["slope_up"]] <= 3)
-    assert np.all(counts[TID["slope_down"]] <= 3)
+    assert np.all(counts[TID["slope_up"]] <= 7)
+    assert np.all(counts[TID["slope_down"]] <= 7)
     assert model.ngeom == counts.sum() + 4  # plus the border frame
     assert model.nhfield == NUM_LEVELS
     types = model.geom_type
@@ -233,9 +307,10 @@ def test_spawn_point_is_on_the_platform(tm: TerrainMap) -> None:
             ox, oy = tm.tile_origin(t, lv)
             lx, ly = sp[0] - ox, sp[1] - oy
             centred = name in ("flat", "ascend", "descend")
-            assert lx == pytest.approx(tm.tile_size / 2 if centred else CFG.platform_size / 2)
+            start = (RIM + CFG.platform_size) / 2  # between the rim and the platform's end
+            assert lx == pytest.approx(tm.tile_size / 2 if centred else start)
             assert ly == pytest.approx(tm.tile_size / 2)
-            r = np.linspace(-0.95, 0.95, 11)
+            r = np.linspace(-0.8, 0.8, 11)
             xs, ys = np.meshgrid(sp[0] + r, sp[1] + r)
             around = tm.grid.sample(xs, ys)
             assert np.abs(around - sp[2]).max() < 1e-5, (name, lv)

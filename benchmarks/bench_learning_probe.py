@@ -1,0 +1,208 @@
+"""A short learning probe that can rank a change: a few terrains, several seeds, in process.
+
+    python benchmarks/bench_learning_probe.py --terrains flat ascend --minutes 8 --seeds 3
+        [--config configs/compact_cpu.yaml] [--set env.robot.kd=0.8 ...] [--out DIR]
+        [--eval-episodes 2]
+
+Trains the in-process trainer (``services.learner.inprocess.Trainer``: the same env, update
+and curriculum rule as the cluster, without its timing) on ``--terrains`` only, for
+``--minutes`` of wall time per seed, the seeds one after the other (seed k runs with
+``seed = k``). ``--set PATH=VALUE`` changes one config field (YAML value), so that two arms
+of an A/B differ in that field only. Every ``--interval`` seconds it records, per terrain,
+the mean curriculum level and the success and failure shares of the episodes that ended in
+the last interval. At the end of each seed it evaluates the final policy on every probe
+terrain by the paper's protocol (levels 0-1, v_x 0.5 / 0.75 / 1.0 m/s, w_z 0,
+``--eval-episodes`` each) through the teacher path and through the deployable student path.
+
+It prints, per time point and terrain, the mean over seeds and the spread (min-max) of
+level, success and failure, then the evaluation (eta and success, mean and spread over
+seeds, teacher and student), and writes every figure to ``probe.json`` in ``--out``.
+One CPU-heavy job at a time: the figures are wall-clock bound.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from common.config import TERRAINS, TRAIN_TASKS, RunConfig, load_config  # noqa: E402
+from evaluation.episodes import EpisodeRunner  # noqa: E402
+from evaluation.protocol import eta_summary, protocol_grid  # noqa: E402
+from services.learner.inprocess import Trainer  # noqa: E402
+from sim.terrains import TERRAIN_SPECS  # noqa: E402
+
+LABEL = {s.name: s.label for s in TERRAIN_SPECS}
+
+
+def with_setting(data: dict, path: str, value: object) -> dict:
+    """``data`` with the dotted ``path`` set to ``value`` (nested dicts made as needed)."""
+    node = data
+    keys = path.split(".")
+    for k in keys[:-1]:
+        node = node.setdefault(k, {})
+    node[keys[-1]] = value
+    return data
+
+
+def probe_config(base: Path, terrains: list[str], settings: list[str], seed: int) -> RunConfig:
+    """The base config file restricted to ``terrains``, with each ``PATH=VALUE`` applied."""
+    data = yaml.safe_load(base.read_text()) or {}
+    with_setting(data, "trainer.tasks", list(terrains))
+    with_setting(data, "seed", seed)
+    for item in settings:
+        path, sep, text = item.partition("=")
+        if not sep:
+            sys.exit(f"--set needs PATH=VALUE, got {item!r}")
+        with_setting(data, path, yaml.safe_load(text))
+    with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as f:
+        yaml.safe_dump(data, f)
+    return load_config(f.name)
+
+
+class OutcomeLog:
+    """Every finished episode of the trainer's envs: (wall s, task name, success, failure)."""
+
+    def __init__(self, trainer: Trainer) -> None:
+        self.rows: list[tuple[float, str, bool, bool]] = []
+        self.t0 = time.perf_counter()
+        inner = trainer.env.on_episode_end
+
+        def record(outcomes) -> None:
+            now = time.perf_counter() - self.t0
+            self.rows += [(now, TRAIN_TASKS[o.task], o.success, o.failure) for o in outcomes]
+            inner(outcomes)
+
+        trainer.env.on_episode_end = record
+
+    def window(self, task: str, start: float, end: float) -> tuple[int, float, float]:
+        """(episodes, success share, failure share) of ``task`` ending in [start, end)."""
+        rows = [r for r in self.rows if r[1] == task and start <= r[0] < end]
+        if not rows:
+            return 0, float("nan"), float("nan")
+        return len(rows), float(np.mean([r[2] for r in rows])), float(np.mean([r[3] for r in rows]))
+
+
+def evaluate(cfg: RunConfig, trainer: Trainer, terrains: list[str], episodes: int, seed: int,
+             student: bool) -> dict[str, dict[str, float]]:  # fmt: skip
+    """Protocol evaluation of the trainer's policy: terrain -> eta, eta std, success."""
+    specs = protocol_grid(episodes, tuple(LABEL[t] for t in terrains), (0, 1))
+    runner = EpisodeRunner(cfg, trainer.policy, min(len(specs), 36), seed=1000 + seed,
+                           student=student, terrain_seed=cfg.seed)  # fmt: skip
+    trainer.policy.eval()
+    records = runner.run(specs).records
+    trainer.policy.train()
+    out = {}
+    for t in terrains:
+        rs = [r for r in records if r.terrain == LABEL[t]]
+        eta, std, _ = eta_summary(rs)[(LABEL[t], "0-1")]
+        out[t] = {"eta": eta, "eta_std": std, "success": float(np.mean([r.success for r in rs]))}
+    return out
+
+
+def run_seed(args: argparse.Namespace, seed: int, out: Path) -> dict:
+    cfg = probe_config(args.config, args.terrains, args.set, seed)
+    run_dir = out / f"seed{seed}"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with (run_dir / "train.log").open("w") as train_log, contextlib.redirect_stdout(train_log):
+        return train_and_evaluate(args, cfg, seed, run_dir)
+
+
+def train_and_evaluate(args: argparse.Namespace, cfg: RunConfig, seed: int, run_dir: Path
+                       ) -> dict:  # fmt: skip
+    trainer = Trainer(cfg, run_dir, resume=False)
+    log = OutcomeLog(trainer)
+    budget = args.minutes * 60.0
+    samples, next_at, last = [], args.interval, 0.0
+    env_steps = 0
+    while (now := time.perf_counter() - log.t0) < budget:
+        trainer.train(1)
+        env_steps += cfg.env.num_envs * cfg.trainer.steps_per_env
+        now = time.perf_counter() - log.t0
+        if now >= next_at:
+            levels = trainer.mean_levels()
+            row = {"wall_s": round(now, 1), "iteration": trainer.iteration,
+                   "env_steps": env_steps, "terrains": {}}  # fmt: skip
+            for t in args.terrains:
+                n, succ, fail = log.window(t, last, now)
+                row["terrains"][t] = {"level": levels[t], "episodes": n, "success": succ,
+                                      "failure": fail}  # fmt: skip
+            samples.append(row)
+            last, next_at = now, next_at + args.interval
+    trainer.save()
+    evals = {
+        path: evaluate(cfg, trainer, args.terrains, args.eval_episodes, seed, path == "student")
+        for path in ("teacher", "student")
+    }
+    return {"seed": seed, "iterations": trainer.iteration, "env_steps": env_steps,
+            "samples": samples, "evaluation": evals}  # fmt: skip
+
+
+def spread(values: list[float]) -> str:
+    v = [x for x in values if x == x]
+    if not v:
+        return "   -            "
+    return f"{np.mean(v):5.2f} ({min(v):4.2f}-{max(v):4.2f})"
+
+
+def report(runs: list[dict], terrains: list[str]) -> str:
+    lines = []
+    points = min(len(r["samples"]) for r in runs)
+    head = "  ".join(f"{t + ' level / success / failure':<56}" for t in terrains)
+    lines.append(f"{'min':>5}  {head}")
+    for k in range(points):
+        cells = []
+        for t in terrains:
+            vals = [[r["samples"][k]["terrains"][t][f] for r in runs]
+                    for f in ("level", "success", "failure")]  # fmt: skip
+            cells.append(" / ".join(spread(v) for v in vals))
+        minute = np.mean([r["samples"][k]["wall_s"] for r in runs]) / 60
+        lines.append(f"{minute:5.1f}  " + "  ".join(f"{c:<56}" for c in cells))
+    lines.append("")
+    lines.append("evaluation, levels 0-1 (mean over seeds (min-max)):")
+    for t in terrains:
+        for path in ("teacher", "student"):
+            eta = [r["evaluation"][path][t]["eta"] for r in runs]
+            succ = [r["evaluation"][path][t]["success"] for r in runs]
+            lines.append(f"  {t:<10} {path:<8} eta {spread(eta)}  success {spread(succ)}")
+    its = [r["iterations"] for r in runs]
+    lines.append(f"iterations per seed: {its}")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--terrains", nargs="+", default=["flat", "ascend"], choices=TRAIN_TASKS)
+    parser.add_argument("--minutes", type=float, default=8.0, help="per seed")
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--first-seed", type=int, default=0)
+    parser.add_argument("--config", type=Path, default=ROOT / "configs/compact_cpu.yaml")
+    parser.add_argument("--set", action="append", default=[], metavar="PATH=VALUE")
+    parser.add_argument("--interval", type=float, default=60.0, help="s between samples")
+    parser.add_argument("--eval-episodes", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=Path("runs/probe"))
+    args = parser.parse_args()
+    assert set(args.terrains) <= set(TERRAINS)
+    args.out.mkdir(parents=True, exist_ok=True)
+    runs = []
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
+        print(f"seed {seed}: {args.minutes} min on {args.terrains} {args.set}", flush=True)
+        runs.append(run_seed(args, seed, args.out))
+        (args.out / "probe.json").write_text(json.dumps(
+            {"terrains": args.terrains, "settings": args.set, "minutes": args.minutes,
+             "config": str(args.config), "runs": runs}, indent=1))  # fmt: skip
+    print(report(runs, args.terrains), flush=True)
+
+
+if __name__ == "__main__":
+    main()
