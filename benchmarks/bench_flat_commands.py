@@ -39,7 +39,6 @@ from evaluation.episodes import load_policy  # noqa: E402
 from sim.commands import heading_yaw_rate  # noqa: E402
 from sim.env import Go1VecEnv  # noqa: E402
 
-
 SCHEMES = ("heading", "uniform w_z")
 
 
