@@ -17,14 +17,16 @@ Prometheus endpoints and records, per terrain:
   the successes, in which a hip or thigh touched something (cumulative).
 Every checkpoint is kept, so that earlier ones can be evaluated afterwards (time-to-walk).
 It writes ``learning.csv`` (one row per sample and terrain) and ``learning.png`` (each
-figure against env-steps and against wall time), stops the cluster with Ctrl-C's path (the
-learner writes a checkpoint), and runs the evaluation command on that checkpoint through
-the student path: flat and ascend, levels 0-2, v_x 0.5 / 0.75 / 1.0 m/s, ``--eval-episodes``
-each, printing eta and success per terrain and level bucket (``eval/`` holds its tables).
+figure against wall time; the episode length as a running mean), stops the cluster with
+Ctrl-C's path (the learner writes a checkpoint), and runs the evaluation command on that
+checkpoint through the student path and through the teacher path: every training terrain,
+levels 0-3, v_x 0.5 / 0.75 / 1.0 m/s, ``--eval-episodes`` each, printing eta and success
+per terrain and level bucket (``eval_student/`` and ``eval_teacher/`` hold its tables).
 Then time-to-walk: the checkpoints nearest to every 5 minutes of the run are evaluated
 together on flat ground (levels 0-1, the same commands, ``--eval-episodes`` each; the
 student path) and the first one whose eta is at most 0.20 is named (``time_to_walk/``).
-``--post-only`` runs just these two evaluations on an existing ``--out``.
+``--post-only`` runs just these evaluations on an existing ``--out``; ``--plot-runs A B``
+draws several finished runs into one figure (mean and min-max band).
 """
 
 from __future__ import annotations
@@ -139,44 +141,66 @@ def write_csv(rows: list[dict], path: Path) -> None:
         w.writerows(rows)
 
 
-def plot(rows: list[dict], tasks: tuple[str, ...], path: Path, title: str) -> None:
+SMOOTH = 5  # samples in the episode-length panel's running mean (2.5 min at 30 s)
+
+
+def _running_mean(values: list[float], k: int) -> list[float]:
+    out = []
+    for i in range(len(values)):
+        window = [v for v in values[max(0, i - k + 1) : i + 1] if v == v]
+        out.append(sum(window) / len(window) if window else float("nan"))
+    return out
+
+
+def plot(runs: list[list[dict]], tasks: tuple[str, ...], path: Path, title: str) -> None:
+    """Per terrain against wall time: one run's curves, or over several runs their mean
+    with the band between the lowest and the highest (samples matched by their index)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import numpy as np
 
     panels = [("level_mean", "mean curriculum level", (0, 5)),
               ("success_rate", "success rate (window)", (0, 1)),
-              ("episode_length", "mean episode length (steps)", None),
+              ("episode_length", f"mean episode length (steps, running mean of {SMOOTH})", None),
               ("tracking_fraction", "tracking reward / max", None)]  # fmt: skip
-    fig, axes = plt.subplots(len(panels), 2, figsize=(12, 12), sharex="col")
-    for row, (key, label, ylim) in enumerate(panels):
-        for col, (xkey, xlabel, scale) in enumerate(
-            (("env_steps", "env-steps (millions)", 1e-6), ("wall_s", "wall time (min)", 1 / 60))
-        ):
-            ax = axes[row, col]
-            for t in tasks:
-                pts = [(r[xkey] * scale, r[key]) for r in rows if r["terrain"] == t]
-                ax.plot([p[0] for p in pts], [p[1] for p in pts], label=t)
-            ax.set_ylabel(label)
-            if ylim:
-                ax.set_ylim(*ylim)
-            ax.grid(alpha=0.3)
-            if row == len(panels) - 1:
-                ax.set_xlabel(xlabel)
+    fig, axes = plt.subplots(2, 2, figsize=(12, 8), sharex=True)
+    for ax, (key, label, ylim) in zip(axes.flat, panels, strict=True):
+        for t in tasks:
+            per_run = [[r for r in rows if r["terrain"] == t] for rows in runs]
+            n = min(len(p) for p in per_run)
+            if n == 0:
+                continue
+            x = np.array([float(r["wall_s"]) for r in per_run[0][:n]]) / 60
+            y = np.array([[float(r[key]) for r in p[:n]] for p in per_run])
+            if key == "episode_length":
+                y = np.array([_running_mean(list(v), SMOOTH) for v in y])
+            (line,) = ax.plot(x, np.nanmean(y, axis=0), label=t)
+            if len(runs) > 1:
+                ax.fill_between(x, np.nanmin(y, axis=0), np.nanmax(y, axis=0),
+                                color=line.get_color(), alpha=0.2)  # fmt: skip
+        ax.set_ylabel(label)
+        if ylim:
+            ax.set_ylim(*ylim)
+        ax.grid(alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("wall time (min)")
     axes[0, 0].legend(fontsize=8, ncol=2)
-    fig.suptitle(title)
+    fig.suptitle(title if len(runs) == 1 else f"{title}: mean of {len(runs)} runs, band min-max")
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
 
 
-def evaluate(checkpoint: Path, config: Path, out: Path, episodes: int) -> str:
-    """Runs the evaluation command; returns its tables of eta and success (Markdown)."""
+def evaluate(checkpoint: Path, config: Path, out: Path, episodes: int, teacher: bool) -> str:
+    """Runs the evaluation command (every training terrain, levels 0-3, the student path or
+    the teacher's); returns its tables of eta and success (Markdown)."""
     cmd = [sys.executable, "-m", "evaluation", "--config", str(config), "--out", str(out),
-           "--checkpoint", f"final={checkpoint}@{config}", "--terrains", "F", "A",
-           "--levels", "0", "1", "2", "--commands", "0.5", "0.75", "1.0",
-           "--episodes", str(episodes), "--course-seconds", "5"]  # fmt: skip
+           "--checkpoint", f"final={checkpoint}@{config}", "--terrains", "F", "A", "D", "G",
+           "CU", "CD", "--levels", "0", "1", "2", "3", "--commands", "0.5", "0.75", "1.0",
+           "--episodes", str(episodes), "--course-seconds", "5",
+           *(["--teacher"] if teacher else [])]  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     with (out / "evaluation.log").open("wb") as log:
         subprocess.run(cmd, check=True, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
@@ -233,8 +257,9 @@ def post(out: Path, config: Path, episodes: int) -> None:
     checkpoints = sorted((run_dir / "checkpoints").glob("model_*.pt"))
     if not checkpoints:
         sys.exit("no checkpoint to evaluate")
-    print(f"evaluating {checkpoints[-1].name} (student path)")
-    print(evaluate(checkpoints[-1], config, out / "eval", episodes))
+    for path in ("student", "teacher"):
+        print(f"evaluating {checkpoints[-1].name} ({path} path)")
+        print(evaluate(checkpoints[-1], config, out / f"eval_{path}", episodes, path == "teacher"))
     print(time_to_walk(read_csv(out / "learning.csv"), run_dir, config, out / "time_to_walk",
                        episodes))  # fmt: skip
 
@@ -252,10 +277,18 @@ def main() -> None:
     parser.add_argument("--metrics-base", type=int, default=19100)
     parser.add_argument("--post-only", action="store_true",
                         help="only the evaluations, on the finished run in --out")  # fmt: skip
+    parser.add_argument("--plot-runs", type=Path, nargs="+", metavar="DIR",
+                        help="only the figure: the runs in these --out folders together, "
+                        "into --out/learning.png")  # fmt: skip
     args = parser.parse_args()
     from common.config import TRAIN_TASKS
 
     out = args.out.resolve()
+    if args.plot_runs:
+        out.mkdir(parents=True, exist_ok=True)
+        runs = [read_csv(d / "learning.csv") for d in args.plot_runs]
+        plot(runs, TRAIN_TASKS, out / "learning.png", f"{args.config.name}, {args.actors} actors")
+        return
     if args.post_only:
         post(out, out / "config.yaml", args.eval_episodes)
         return
@@ -293,7 +326,7 @@ def main() -> None:
         cluster.send_signal(signal.SIGINT)
         cluster.wait(120)
     title = f"{args.config.name}, {args.actors} actors, {args.minutes:g} min"
-    plot(rec.rows, TRAIN_TASKS, out / "learning.png", title)
+    plot([rec.rows], TRAIN_TASKS, out / "learning.png", title)
     post(out, config, args.eval_episodes)
 
 

@@ -1,6 +1,7 @@
 """The one-command local cluster (``python -m services.cluster``) as a user runs it: a run
-that completes says so, a complete run started again says so at once, a run given more
-iterations goes on from its checkpoint, and the learner writes TensorBoard scalars."""
+that completes says so and ends with the evaluation of its last checkpoint (tables and a
+GIF), a complete run started again says so at once, a run given more iterations goes on
+from its checkpoint, and the learner writes TensorBoard scalars."""
 
 from __future__ import annotations
 
@@ -47,10 +48,19 @@ def test_a_run_says_when_it_is_complete_and_goes_on_when_given_more(tmp_path: Pa
     cfg = tmp_path / "run.yaml"
     cfg.write_text(CONFIG.replace("save_interval: 2", "save_interval: 2\n  iterations: 3"))
     run_dir = tmp_path / "run"
-    out = launch(cfg, run_dir)
+    out = launch(cfg, run_dir, "--evaluation-episodes", "1")
     assert "is complete: the learner has done its 3 iterations" in out, out
     assert "--iterations 6" in out
     assert list_checkpoints(run_dir / "checkpoints")[-1].name == "model_000003.pt"
+    # the end: the last checkpoint's tables printed, a GIF (or, without GL, its path plot)
+    assert f"evaluating {run_dir / 'checkpoints' / 'model_000003.pt'}" in out, out
+    header = next(line for line in out.splitlines() if line.startswith("| Method"))
+    assert all(f"| 0-1 {t} |" in header for t in ("F", "A", "D", "G", "CU", "CD")), header
+    assert "success" in out.lower()
+    eval_dir = run_dir / "eval"
+    assert (eval_dir / "table2_tracking_error.md").is_file()
+    assert (eval_dir / "walk_flat.gif").is_file() or (eval_dir / "walk_flat.png").is_file()
+    assert f"evaluation tables and figures in {eval_dir}" in out
 
     events = EventAccumulator(str(run_dir / "tensorboard"))
     events.Reload()
@@ -58,10 +68,10 @@ def test_a_run_says_when_it_is_complete_and_goes_on_when_given_more(tmp_path: Pa
     assert {"loss/value_loss", "samples_per_second", "curriculum_level_mean/flat"} <= set(tags)
     assert [e.step for e in events.Scalars("loss/value_loss")] == [1, 2, 3]
 
-    again = launch(cfg, run_dir)  # complete: the learner resumes at 3 and stops at once
+    again = launch(cfg, run_dir, "--evaluation-episodes", "0")  # complete: the learner resumes at 3 and stops at once
     assert "is complete: the learner has done its 3 iterations" in again, again
     assert list_checkpoints(run_dir / "checkpoints")[-1].name == "model_000003.pt"
 
-    more = launch(cfg, run_dir, "--iterations", "5")
+    more = launch(cfg, run_dir, "--iterations", "5", "--evaluation-episodes", "0")
     assert "is complete: the learner has done its 5 iterations" in more, more
     assert list_checkpoints(run_dir / "checkpoints")[-1].name == "model_000005.pt"

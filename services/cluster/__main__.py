@@ -8,6 +8,12 @@ one line per learner iteration (iteration, samples/s, mean reward, actors, curri
 per terrain) and stops everything on Ctrl-C: actors first, then the learner (which writes
 a checkpoint), the curriculum service (which saves its state) and the router. Run it again
 with the same run folder and training continues where it stopped.
+
+When the learner has done the run's iterations, the launcher evaluates the last checkpoint
+by the paper's protocol through the deployable student path (every training terrain,
+levels 0-1, v_x 0.5 / 0.75 / 1.0 m/s, ``--evaluation-episodes`` each; 0 skips it), prints
+its tables of tracking error and success, and writes a GIF of the policy walking on flat
+ground (``<run-dir>/eval/``).
 """
 
 from __future__ import annotations
@@ -28,8 +34,10 @@ from common.messages import CURRICULUM_SUMMARY, PROGRESS, CurriculumSummary, Pro
 from common.transport import open_client
 from common.wire import DecodeError, decode
 from services.cluster.cores import thread_split
+from services.learner.checkpoint import list_checkpoints
 
 STOP_TIMEOUT_S = 20.0
+EVAL_TERRAINS = ("F", "A", "D", "G", "CU", "CD")  # the training terrains' protocol labels
 
 
 class Cluster:
@@ -45,6 +53,7 @@ class Cluster:
         self.procs: dict[str, subprocess.Popen] = {}
         self.summary: CurriculumSummary | None = None
         self.stop = threading.Event()
+        self.completed = False  # the learner stopped by itself: the run's iterations are done
 
     def _spawn(self, name: str, module: str, *extra: str) -> None:
         self.logs.mkdir(parents=True, exist_ok=True)
@@ -163,6 +172,7 @@ class Cluster:
                 continue
             del self.procs[name]
             if name == "learner" and code == 0:  # it stops on its own only when complete
+                self.completed = True
                 print(self.complete_message(), flush=True)
             else:
                 log = self.logs / f"{name}.log"
@@ -193,6 +203,26 @@ class Cluster:
                     self.procs[name].wait()
         print("cluster stopped", flush=True)
 
+    def evaluate_last_checkpoint(self, episodes: int) -> None:
+        """The protocol's tables and a GIF of the newest checkpoint, printed and in
+        ``<run-dir>/eval/``; says where they are."""
+        checkpoints = list_checkpoints(self.run_dir / "checkpoints")
+        if not checkpoints:
+            print("no checkpoint to evaluate", flush=True)
+            return
+        last, out = checkpoints[-1], self.run_dir / "eval"
+        config = ["--config", str(self.args.config)] if self.args.config else []
+        print(f"evaluating {last} (student path, levels 0-1, {episodes} episodes per "
+              f"terrain, level and command)", flush=True)  # fmt: skip
+        py = [sys.executable, "-m"]
+        subprocess.run([*py, "evaluation", *config, "--out", str(out), "--checkpoint",
+                        f"{self.cfg.name}={last}", "--terrains", *EVAL_TERRAINS, "--levels",
+                        "0", "1", "--episodes", str(episodes)], check=False)  # fmt: skip
+        subprocess.run([*py, "evaluation.video", *config, "--checkpoint", str(last),
+                        "--terrain", "flat", "--level", "0", "--out",
+                        str(out / "walk_flat.gif")], check=False)  # fmt: skip
+        print(f"evaluation tables and figures in {out}", flush=True)
+
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -215,6 +245,13 @@ def main(argv: list[str] | None = None) -> None:
         "--insecure", action="store_true", help="plain TCP, no TLS and no authentication"
     )
     parser.add_argument(
+        "--evaluation-episodes",
+        type=int,
+        default=2,
+        help="when the run completes: protocol episodes per terrain, level and command of "
+        "the last checkpoint's evaluation (0: none)",
+    )
+    parser.add_argument(
         "--metrics-base",
         type=int,
         default=9100,
@@ -235,6 +272,8 @@ def main(argv: list[str] | None = None) -> None:
         pass  # stopped before the router answered
     finally:
         cluster.shutdown()
+    if cluster.completed and args.evaluation_episodes > 0:
+        cluster.evaluate_last_checkpoint(args.evaluation_episodes)
 
 
 if __name__ == "__main__":
