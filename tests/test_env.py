@@ -525,3 +525,23 @@ def test_an_episodes_total_return_is_the_reward_the_env_gave_not_the_unclipped_t
     for total, given, _ in ended:
         assert total == pytest.approx(given, rel=1e-5, abs=1e-5)
     assert any(abs(total - terms) > 1e-3 for total, _, terms in ended)  # the clip bit
+
+
+def test_velocity_tasks_turn_towards_their_heading_and_point_tasks_do_not_turn() -> None:
+    """The yaw-rate command of a velocity task is the heading controller's at the robot's
+    yaw, after a reset and after every step; a course's stays 0."""
+    from sim.commands import heading_yaw_rate
+    from sim.math_utils import quat_to_rot, yaw_of
+
+    env = make_env(6, seed=3)
+    env.assign(np.arange(6), np.array([FLAT, ASCEND, FLAT, GAP, FLAT, GAP]), np.zeros(6),
+               np.full(6, TEACHER))  # fmt: skip
+    env.reset()
+    for _ in range(3):
+        yaw = yaw_of(quat_to_rot(env.qpos[:, 3:7]))
+        vel = np.array([True, True, True, False, True, False])
+        want = heading_yaw_rate(env.heading[vel], yaw[vel], env.cfg.commands)
+        np.testing.assert_allclose(env.commands[vel, 2], want, atol=1e-6)
+        assert np.all(env.commands[~vel, 2] == 0.0)
+        assert np.abs(env.commands[vel, 2]).max() > 0.0, "random headings ask for turns"
+        env.step(zeros(env))
