@@ -9,14 +9,17 @@ and curriculum rule as the cluster, without its timing) on ``--terrains`` only, 
 ``--minutes`` of wall time per seed, the seeds one after the other (seed k runs with
 ``seed = k``). ``--set PATH=VALUE`` changes one config field (YAML value), so that two arms
 of an A/B differ in that field only. Every ``--interval`` seconds it records, per terrain,
-the mean curriculum level and the success and failure shares of the episodes that ended in
-the last interval. At the end of each seed it evaluates the final policy on every probe
-terrain by the paper's protocol (levels 0-1, v_x 0.5 / 0.75 / 1.0 m/s, w_z 0,
-``--eval-episodes`` each) through the teacher path and through the deployable student path.
+the mean curriculum level, the success and failure shares of the episodes that ended in
+the last interval and their mean walked distance over commanded distance (the env's
+``distance / commanded_distance``, capped at 2: 0 for a robot that stands, 1 for a perfect
+command follower; it moves long before the first successes). At the end of each seed it
+evaluates the final policy on every probe terrain by the paper's protocol (levels 0-1,
+v_x 0.5 / 0.75 / 1.0 m/s, w_z 0, ``--eval-episodes`` each) through the teacher path and
+through the deployable student path.
 
 It prints, per time point and terrain, the mean over seeds and the spread (min-max) of
-level, success and failure, then the evaluation (eta and success, mean and spread over
-seeds, teacher and student), and writes every figure to ``probe.json`` in ``--out``.
+level, success, failure and walked/commanded distance, then the evaluation (eta and
+success, mean and spread over seeds, teacher and student), and writes every figure to ``probe.json`` in ``--out``.
 One CPU-heavy job at a time: the figures are wall-clock bound.
 """
 
@@ -71,26 +74,33 @@ def probe_config(base: Path, terrains: list[str], settings: list[str], seed: int
 
 
 class OutcomeLog:
-    """Every finished episode of the trainer's envs: (wall s, task name, success, failure)."""
+    """Every finished episode of the trainer's envs: (wall s, task name, success, failure,
+    walked over commanded distance)."""
 
     def __init__(self, trainer: Trainer) -> None:
-        self.rows: list[tuple[float, str, bool, bool]] = []
+        self.rows: list[tuple[float, str, bool, bool, float]] = []
         self.t0 = time.perf_counter()
         inner = trainer.env.on_episode_end
 
         def record(outcomes) -> None:
             now = time.perf_counter() - self.t0
-            self.rows += [(now, TRAIN_TASKS[o.task], o.success, o.failure) for o in outcomes]
+            self.rows += [(now, TRAIN_TASKS[o.task], o.success, o.failure,
+                           min(o.distance / max(o.commanded_distance, 1e-6), 2.0))
+                          for o in outcomes]  # fmt: skip
             inner(outcomes)
 
         trainer.env.on_episode_end = record
 
-    def window(self, task: str, start: float, end: float) -> tuple[int, float, float]:
-        """(episodes, success share, failure share) of ``task`` ending in [start, end)."""
+    def window(self, task: str, start: float, end: float) -> dict[str, float]:
+        """Episodes of ``task`` ending in [start, end): their count, success and failure
+        shares and mean walked/commanded distance."""
         rows = [r for r in self.rows if r[1] == task and start <= r[0] < end]
         if not rows:
-            return 0, float("nan"), float("nan")
-        return len(rows), float(np.mean([r[2] for r in rows])), float(np.mean([r[3] for r in rows]))
+            return {"episodes": 0, "success": float("nan"), "failure": float("nan"),
+                    "walked": float("nan")}  # fmt: skip
+        return {"episodes": len(rows), "success": float(np.mean([r[2] for r in rows])),
+                "failure": float(np.mean([r[3] for r in rows])),
+                "walked": float(np.mean([r[4] for r in rows]))}  # fmt: skip
 
 
 def evaluate(cfg: RunConfig, trainer: Trainer, terrains: list[str], episodes: int, seed: int,
@@ -134,9 +144,7 @@ def train_and_evaluate(args: argparse.Namespace, cfg: RunConfig, seed: int, run_
             row = {"wall_s": round(now, 1), "iteration": trainer.iteration,
                    "env_steps": env_steps, "terrains": {}}  # fmt: skip
             for t in args.terrains:
-                n, succ, fail = log.window(t, last, now)
-                row["terrains"][t] = {"level": levels[t], "episodes": n, "success": succ,
-                                      "failure": fail}  # fmt: skip
+                row["terrains"][t] = {"level": levels[t], **log.window(t, last, now)}
             samples.append(row)
             last, next_at = now, next_at + args.interval
     trainer.save()
@@ -158,16 +166,14 @@ def spread(values: list[float]) -> str:
 def report(runs: list[dict], terrains: list[str]) -> str:
     lines = []
     points = min(len(r["samples"]) for r in runs)
-    head = "  ".join(f"{t + ' level / success / failure':<56}" for t in terrains)
-    lines.append(f"{'min':>5}  {head}")
-    for k in range(points):
-        cells = []
-        for t in terrains:
-            vals = [[r["samples"][k]["terrains"][t][f] for r in runs]
-                    for f in ("level", "success", "failure")]  # fmt: skip
-            cells.append(" / ".join(spread(v) for v in vals))
-        minute = np.mean([r["samples"][k]["wall_s"] for r in runs]) / 60
-        lines.append(f"{minute:5.1f}  " + "  ".join(f"{c:<56}" for c in cells))
+    fields = ("level", "success", "failure", "walked")
+    for t in terrains:
+        lines.append(f"{t}: mean over seeds (min-max)")
+        lines.append(f"{'min':>5}  " + "".join(f"{f:<20}" for f in fields))
+        for k in range(points):
+            vals = [[r["samples"][k]["terrains"][t][f] for r in runs] for f in fields]
+            minute = np.mean([r["samples"][k]["wall_s"] for r in runs]) / 60
+            lines.append(f"{minute:5.1f}  " + "".join(f"{spread(v):<20}" for v in vals))
     lines.append("")
     lines.append("evaluation, levels 0-1 (mean over seeds (min-max)):")
     for t in terrains:
