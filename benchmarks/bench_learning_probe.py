@@ -19,7 +19,8 @@ through the deployable student path.
 
 It prints, per time point and terrain, the mean over seeds and the spread (min-max) of
 level, success, failure and walked/commanded distance, then the evaluation (eta and
-success, mean and spread over seeds, teacher and student), and writes every figure to ``probe.json`` in ``--out``.
+success, mean and spread over seeds, teacher and student), and writes every figure to
+``probe.json`` in ``--out``.
 One CPU-heavy job at a time: the figures are wall-clock bound.
 """
 

@@ -68,7 +68,8 @@ def test_a_run_says_when_it_is_complete_and_goes_on_when_given_more(tmp_path: Pa
     assert {"loss/value_loss", "samples_per_second", "curriculum_level_mean/flat"} <= set(tags)
     assert [e.step for e in events.Scalars("loss/value_loss")] == [1, 2, 3]
 
-    again = launch(cfg, run_dir, "--evaluation-episodes", "0")  # complete: the learner resumes at 3 and stops at once
+    # complete: the learner resumes at 3 and stops at once
+    again = launch(cfg, run_dir, "--evaluation-episodes", "0")
     assert "is complete: the learner has done its 3 iterations" in again, again
     assert list_checkpoints(run_dir / "checkpoints")[-1].name == "model_000003.pt"
 
