@@ -10,9 +10,9 @@ and armature) and per joint (thigh, calf) it prints the time to 63 % and to 90 %
 step, the overshoot and the error left at the end, and the 90 % times as ratios to the
 first set's.
 
-The sets: the config's default terms (``env.robot.joint_*``), MuJoCo Menagerie's (damping
-1/2/2, friction loss 0.2, armature 0.01, written for its own stiff position servos),
-the terms of an IsaacLab/legged_gym implicit PD joint (none), and armature alone.
+The sets: MuJoCo Menagerie's (damping 1/2/2, friction loss 0.2, armature 0.01, written for
+its own stiff position servos), the terms of an IsaacLab/legged_gym implicit PD joint
+(none), and armature alone; the config's default (``env.robot.joint_*``) is marked.
 """
 
 from __future__ import annotations
@@ -27,14 +27,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common.config import RobotConfig  # noqa: E402
+from common.config import RobotConfig, SimConfig  # noqa: E402
 from sim import go1  # noqa: E402
 
-_DEFAULT = RobotConfig()
 # (damping per joint kind (abduction, hip, knee) N*m*s/rad, friction loss N*m, armature kg*m^2)
 SETS: dict[str, tuple[tuple[float, float, float], float, float]] = {
-    "the config's default": (_DEFAULT.joint_damping, _DEFAULT.joint_friction,
-                             _DEFAULT.joint_armature),
     "Menagerie": ((1.0, 2.0, 2.0), 0.2, 0.01),
     "none (implicit PD)": ((0.0, 0.0, 0.0), 0.0, 0.0),
     "armature 0.01 only": ((0.0, 0.0, 0.0), 0.0, 0.01),
@@ -65,13 +62,14 @@ def step_response(passive, joint: int, step: float, seconds: float) -> np.ndarra
             out[k] = d.qpos[7 + joint]
         return out
 
-    settle = run(200)  # 1 s at the default pose: the leg hangs at its gravity offset
+    settle = run(round(1.0 / m.opt.timestep))  # 1 s at the default pose: the leg settles
     start = settle[-1]
     target[joint] += step
     return run(round(seconds / m.opt.timestep)) - start
 
 
 def summary(x: np.ndarray, step: float, dt: float) -> dict[str, float]:
+    """Times (ms) to 63 % and 90 % of the step, overshoot and the share reached at the end."""
     def first(frac: float) -> float:
         hit = np.flatnonzero(x >= frac * step)
         return float((hit[0] + 1) * dt) if hit.size else float("nan")
@@ -86,17 +84,19 @@ def main() -> None:
     parser.add_argument("--step", type=float, default=0.25, help="target jump, rad")
     parser.add_argument("--seconds", type=float, default=0.4)
     args = parser.parse_args()
-    dt = 0.005
-    print(f"target step {args.step} rad, K_p {RobotConfig().kp}, K_d {RobotConfig().kd}, "
-          f"trunk held in the air")  # fmt: skip
+    rob, dt = RobotConfig(), SimConfig().dt
+    default = (rob.joint_damping, rob.joint_friction, rob.joint_armature)
+    print(f"target step {args.step} rad, K_p {rob.kp}, K_d {rob.kd}, trunk held in the air; "
+          f"* the config's default")  # fmt: skip
     print(f"{'passive terms':<28}{'joint':<7}{'t63 ms':>8}{'t90 ms':>8}{'overshoot %':>13}"
           f"{'reached %':>11}{'t90 / first':>13}")  # fmt: skip
     base: dict[str, float] = {}
     for name, passive in SETS.items():
+        mark = "*" if passive == default else " "
         for joint, j in JOINTS.items():
             s = summary(step_response(passive, j, args.step, args.seconds), args.step, dt)
             base.setdefault(joint, s["t90_ms"])
-            print(f"{name:<28}{joint:<7}{s['t63_ms']:8.0f}{s['t90_ms']:8.0f}"
+            print(f"{mark}{name:<27}{joint:<7}{s['t63_ms']:8.0f}{s['t90_ms']:8.0f}"
                   f"{s['overshoot_pct']:13.1f}{s['final_pct']:11.1f}"
                   f"{s['t90_ms'] / base[joint]:13.2f}")  # fmt: skip
 

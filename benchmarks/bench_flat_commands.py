@@ -6,8 +6,9 @@ success share a perfect command follower would reach (the bound).
 
 The training's curriculum rule on flat ground: a success needs more than half the tile
 (4 m) from the spawn point at the end of the episode, a failure less than half the
-commanded distance. Commands (v_x, v_y, w_z) are drawn uniformly from the config's ranges
-at reset and again every ``resample_interval_s``, with a random spawn heading.
+commanded distance. Commands (v_x, v_y and a world heading that w_z follows) are drawn
+uniformly from the config's ranges at reset and again every ``resample_interval_s``, with a
+random spawn heading.
 
 - The bound: a perfect follower integrates the same kind of commands exactly (Monte
   Carlo, 50,000 episodes); its distance is its commanded distance, so it never fails, and

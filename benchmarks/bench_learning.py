@@ -46,6 +46,7 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from evaluation.protocol import SEEN_TERRAINS  # noqa: E402
 from sim.env import END_CAUSES  # noqa: E402
 
 FIELDS = ["wall_s", "env_steps", "iteration", "terrain", "level_mean", "episodes",
@@ -197,8 +198,8 @@ def evaluate(checkpoint: Path, config: Path, out: Path, episodes: int, teacher: 
     """Runs the evaluation command (every training terrain, levels 0-3, the student path or
     the teacher's); returns its tables of eta and success (Markdown)."""
     cmd = [sys.executable, "-m", "evaluation", "--config", str(config), "--out", str(out),
-           "--checkpoint", f"final={checkpoint}@{config}", "--terrains", "F", "A", "D", "G",
-           "CU", "CD", "--levels", "0", "1", "2", "3", "--commands", "0.5", "0.75", "1.0",
+           "--checkpoint", f"final={checkpoint}@{config}", "--terrains", *SEEN_TERRAINS,
+           "--levels", "0", "1", "2", "3", "--commands", "0.5", "0.75", "1.0",
            "--episodes", str(episodes), "--course-seconds", "5",
            *(["--teacher"] if teacher else [])]  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)

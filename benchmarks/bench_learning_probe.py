@@ -69,9 +69,10 @@ def probe_config(base: Path, terrains: list[str], settings: list[str], seed: int
         if not sep:
             sys.exit(f"--set needs PATH=VALUE, got {item!r}")
         with_setting(data, path, yaml.safe_load(text))
-    with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as f:
-        yaml.safe_dump(data, f)
-    return load_config(f.name)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "probe.yaml"
+        path.write_text(yaml.safe_dump(data))
+        return load_config(path)
 
 
 class OutcomeLog:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import functools
 import typing
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import yaml
 from pydantic import (
@@ -79,9 +79,9 @@ class RobotConfig(_Model):
         0, ge=0, le=20, description="explicit delayed-PD model: action latency, physics steps"
     )
     # passive joint terms beside the PD law (MJCF joint damping, frictionloss, armature)
-    joint_damping: tuple[float, float, float] = Field(
-        (1.0, 2.0, 2.0), description="passive damping of abduction, hip, knee, N*m*s/rad"
-    )
+    joint_damping: tuple[
+        Annotated[float, Field(ge=0)], Annotated[float, Field(ge=0)], Annotated[float, Field(ge=0)]
+    ] = Field((1.0, 2.0, 2.0), description="passive damping of abduction, hip, knee, N*m*s/rad")
     joint_friction: float = Field(0.2, ge=0, description="dry friction loss per joint, N*m")
     joint_armature: float = Field(0.01, ge=0, description="reflected rotor inertia, kg*m^2")
 

@@ -37,6 +37,7 @@ def _protocol_terrains() -> dict[str, tuple[str, ...]]:
 # terrains sharing a label (SL*: slope up and down) are one protocol terrain; the paper's
 # columns in its order, any other label after them in registry order
 PROTOCOL_TERRAINS: dict[str, tuple[str, ...]] = _protocol_terrains()
+SEEN_TERRAINS: tuple[str, ...] = tuple(s.label for s in TERRAIN_SPECS if s.train)  # trained on
 COMMANDS_VX: tuple[float, ...] = (0.5, 0.75, 1.0)  # m/s
 LEVEL_BUCKETS: dict[str, tuple[int, ...]] = {"0-1": (0, 1), "2-3": (2, 3), "4-5": (4, 5)}
 

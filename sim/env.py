@@ -6,7 +6,8 @@ one ``mj_step`` advances N independent robots; NaN or runaway state in one robot
 env's episode as a failure and leaves the others untouched.
 
 Step order: actions -> PD at every physics step (decimation) -> state -> rewards and
-terminations -> episode outcomes -> reset of finished envs -> observations.
+terminations -> episode outcomes -> reset of finished envs -> command resampling and the
+velocity tasks' heading-following w_z -> observations.
 """
 
 from __future__ import annotations
@@ -235,6 +236,7 @@ class Go1VecEnv:
         self.torques, self.dof_acc, self._last_dof_vel = z12(), z12(), z12()
         self.commands = np.zeros((n, 3), np.float32)
         self.heading = np.zeros(n, np.float32)  # world heading the w_z command follows, rad
+        self._held = np.zeros(n, bool)  # this episode runs under fixed commands
         self.fixed_commands: np.ndarray | None = None  # [N, 3]: evaluation, see fix_commands
         self.episode_step = np.zeros(n, np.int64)
         self.spawn_xy = np.zeros((n, 2), np.float32)
@@ -359,6 +361,7 @@ class Go1VecEnv:
             wp[:, 1] = self.spawn_xy[i, 1]
             courses.append(wp)
         self.waypoints.reset(ids, courses)
+        self._held[ids] = self.fixed_commands is not None
         if self.fixed_commands is None:
             cmd, heading = sample_commands(self.task[ids], cfg.commands, rng)
             self.commands[ids], self.heading[ids] = cmd, heading
@@ -575,10 +578,9 @@ class Go1VecEnv:
         return out
 
     def _resample_commands(self) -> None:
-        if self.fixed_commands is not None:
-            return
         due = np.flatnonzero(
             (self.episode_step % self._resample_steps == 0) & (self.episode_step > 0)
+            & ~self._held
         )
         if due.size:
             self.commands[due], self.heading[due] = sample_commands(
@@ -587,10 +589,9 @@ class Go1VecEnv:
 
     def _follow_headings(self, yaw: np.ndarray) -> None:
         """Velocity tasks' yaw-rate commands from their heading error at yaw [N] (rad), for
-        the coming step; fixed (evaluation) commands and point-tracking tasks keep theirs."""
-        if self.fixed_commands is not None:
-            return
-        vel = ~is_point_task(self.task)
+        the coming step; episodes under fixed (evaluation) commands and point-tracking tasks
+        keep theirs."""
+        vel = ~is_point_task(self.task) & ~self._held
         self.commands[vel, 2] = heading_yaw_rate(self.heading[vel], yaw[vel], self.cfg.commands)
 
     def _push(self) -> None:

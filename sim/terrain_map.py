@@ -206,7 +206,7 @@ class TerrainMap:
     tile_size: float
     num_levels: int
     params: np.ndarray = field(repr=False)  # [num_terrains, num_levels] realised parameters
-    spawns: np.ndarray = field(repr=False)  # [num_terrains, num_levels, 3] platform centres
+    spawns: np.ndarray = field(repr=False)  # [num_terrains, num_levels, 3] spawn points
     goals: tuple[tuple[np.ndarray, ...], ...] = field(repr=False)  # [terrain][level] -> [K, 3]
     # [num_terrains, num_levels] lowest walkable surface, m; None: from each tile (the map)
     fall_reference: np.ndarray | None = field(default=None, repr=False)
@@ -228,7 +228,7 @@ class TerrainMap:
         return lv * self.tile_size, t * self.tile_size
 
     def spawn_point(self, terrain_id: int, level: int) -> np.ndarray:
-        """Start-platform centre and its surface height, world m [3]."""
+        """Spawn point on the start platform and its surface height, world m [3]."""
         t, lv = self._check(terrain_id, level)
         return self.spawns[t, lv].copy()
 
@@ -257,12 +257,13 @@ def _validate(cfg: TerrainConfig, seed: int) -> None:
 
 def _spawn_local(cfg: TerrainConfig, terrain: str) -> tuple[float, float]:
     """Tile-local spawn point, m: the platform centre for velocity tasks; for a course, the
-    middle of its start platform between the tile's rim and the platform's end."""
+    middle of its start platform (between the tile's rim, if it has one, and the platform's
+    end)."""
     cell = cfg.horizontal_scale
     n, p = to_cells(cfg.tile_size, cell), to_cells(cfg.platform_size, cell)
     a, b = platform_span(n, p)
     yc = 0.5 * (a + b) * cell
-    start = 0.5 * (to_cells(RIM, cell) + p) * cell
+    start = 0.5 * ((to_cells(RIM, cell) if SPEC[terrain].rim else 0) + p) * cell
     return (start, yc) if SPEC[terrain].point_tracking else (yc, yc)
 
 
@@ -328,8 +329,8 @@ def build_course_map(
     centreline, so an env runs the course whatever it is assigned. Each (terrain, level)
     appears at most once (a height field is named after it). Also returns the
     segments (x start, x end, terrain), world m. Each tile is raised or lowered so that it
-    starts, on the centreline, at the height where the tile before ends (off the centreline
-    a rough tile's edge still differs by its noise). Falling is judged against the lowest
+    starts at the height where the tile before ends (every tile's start and end edges are
+    level across its width). Falling is judged against the lowest
     walkable surface of the whole course (gap pits excluded)."""
     _validate(cfg, seed)
     unknown = [t for t, _ in tiles if t not in TERRAINS]

@@ -222,10 +222,10 @@ def slope_tile(cfg: TerrainConfig, n: int, angle_deg: float, up: bool) -> TileSp
     """Platform then a plane ramp along +x at ``angle_deg``, ending at the border height 0.
 
     up: platform sunk, ramp rising to 0. Down: platform raised, ramp falling to 0.
-    The ramp box must fill down to the platform's height without poking out of the tile
-    or into its rim, which bounds its run: slope_up keeps a short top landing where a steep
-    ramp would otherwise overhang the next tile (at 30 deg the ramp spans about 4.8 of the
-    6 m after the platform).
+    The ramp stops short of the far rim, and its box must fill down to the platform's height
+    without poking out of the tile or into its rim, which bounds its run: slope_up keeps a
+    short top landing where a steep ramp would otherwise overhang the next tile (at 30 deg
+    the ramp spans about 4.5 of the 5.7 m between the platform and the rim).
     """
     cell = cfg.horizontal_scale
     if angle_deg <= 0:
@@ -233,11 +233,12 @@ def slope_tile(cfg: TerrainConfig, n: int, angle_deg: float, up: bool) -> TileSp
     th = math.radians(angle_deg)
     s, tan = math.sin(th), math.tan(th)
     x0 = to_cells(cfg.platform_size, cell) * cell
-    room = n * cell - x0
+    rim = to_cells(RIM, cell) * cell
+    room = n * cell - rim - x0  # the ramp ends before the far rim
     if up:
         run = (room - SLAB_MARGIN * s) / (1 + s * s)
     else:
-        run = min(room - RIM, (x0 - RIM - SLAB_MARGIN * s) / (s * s))
+        run = min(room, (x0 - rim - SLAB_MARGIN * s) / (s * s))
     run_cells = max(math.floor(run / cell + 1e-9), 1)
     x1 = x0 + run_cells * cell
     rise = run_cells * cell * tan
@@ -283,8 +284,6 @@ def framed(spec: TileSpec, cell: float) -> TileSpec:
         ramp_y=None if spec.ramp is None else (rim * cell, side - rim * cell),
         hfield=spec.hfield,
     )
-
-
 
 
 def tile_cells(cfg: TerrainConfig) -> int:

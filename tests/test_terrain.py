@@ -307,7 +307,8 @@ def test_spawn_point_is_on_the_platform(tm: TerrainMap) -> None:
             ox, oy = tm.tile_origin(t, lv)
             lx, ly = sp[0] - ox, sp[1] - oy
             centred = name in ("flat", "ascend", "descend")
-            start = (RIM + CFG.platform_size) / 2  # between the rim and the platform's end
+            rim = RIM if TERRAIN_SPECS[t].rim else 0.0
+            start = (rim + CFG.platform_size) / 2  # between the rim and the platform's end
             assert lx == pytest.approx(tm.tile_size / 2 if centred else start)
             assert ly == pytest.approx(tm.tile_size / 2)
             r = np.linspace(-0.8, 0.8, 11)

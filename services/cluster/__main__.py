@@ -33,11 +33,11 @@ from common.keys import Keys
 from common.messages import CURRICULUM_SUMMARY, PROGRESS, CurriculumSummary, Progress
 from common.transport import open_client
 from common.wire import DecodeError, decode
+from evaluation.protocol import SEEN_TERRAINS
 from services.cluster.cores import thread_split
 from services.learner.checkpoint import list_checkpoints
 
 STOP_TIMEOUT_S = 20.0
-EVAL_TERRAINS = ("F", "A", "D", "G", "CU", "CD")  # the training terrains' protocol labels
 
 
 class Cluster:
@@ -54,6 +54,7 @@ class Cluster:
         self.summary: CurriculumSummary | None = None
         self.stop = threading.Event()
         self.completed = False  # the learner stopped by itself: the run's iterations are done
+        self.iterations_seen = 0  # learner iterations reported while this launcher watched
 
     def _spawn(self, name: str, module: str, *extra: str) -> None:
         self.logs.mkdir(parents=True, exist_ok=True)
@@ -131,6 +132,7 @@ class Cluster:
                 p, _ = decode(sample.payload.to_bytes(), PROGRESS, Progress, limit)
             except DecodeError:
                 return
+            self.iterations_seen += 1
             print(self._line(p), flush=True)
 
         def on_summary(sample) -> None:
@@ -205,22 +207,32 @@ class Cluster:
 
     def evaluate_last_checkpoint(self, episodes: int) -> None:
         """The protocol's tables and a GIF of the newest checkpoint, printed and in
-        ``<run-dir>/eval/``; says where they are."""
+        ``<run-dir>/eval/``; says where they are, or what failed."""
         checkpoints = list_checkpoints(self.run_dir / "checkpoints")
+        out = self.run_dir / "eval"
         if not checkpoints:
             print("no checkpoint to evaluate", flush=True)
             return
-        last, out = checkpoints[-1], self.run_dir / "eval"
+        if self.iterations_seen == 0:  # a complete run started again: evaluated already
+            print(f"the last checkpoint's evaluation is in {out}", flush=True)
+            return
+        last = checkpoints[-1]
         config = ["--config", str(self.args.config)] if self.args.config else []
         print(f"evaluating {last} (student path, levels 0-1, {episodes} episodes per "
               f"terrain, level and command)", flush=True)  # fmt: skip
         py = [sys.executable, "-m"]
-        subprocess.run([*py, "evaluation", *config, "--out", str(out), "--checkpoint",
-                        f"{self.cfg.name}={last}", "--terrains", *EVAL_TERRAINS, "--levels",
-                        "0", "1", "--episodes", str(episodes)], check=False)  # fmt: skip
-        subprocess.run([*py, "evaluation.video", *config, "--checkpoint", str(last),
-                        "--terrain", "flat", "--level", "0", "--out",
-                        str(out / "walk_flat.gif")], check=False)  # fmt: skip
+        steps = {
+            "evaluation": [*py, "evaluation", *config, "--out", str(out), "--checkpoint",
+                           f"{self.cfg.name}={last}", "--terrains", *SEEN_TERRAINS,
+                           "--levels", "0", "1", "--episodes", str(episodes)],
+            "GIF": [*py, "evaluation.video", *config, "--checkpoint", str(last), "--terrain",
+                    "flat", "--level", "0", "--out", str(out / "walk_flat.gif")],
+        }  # fmt: skip
+        for name, cmd in steps.items():
+            code = subprocess.run(cmd, check=False).returncode
+            if code != 0:
+                print(f"the {name} failed (exit code {code}): {' '.join(cmd)}", flush=True)
+                return
         print(f"evaluation tables and figures in {out}", flush=True)
 
 
