@@ -306,7 +306,8 @@ class Go1VecEnv:
     def fix_commands(self, commands: np.ndarray | None) -> None:
         """Evaluation: from each env's next reset on, hold commands [N, 3] (v_x m/s, v_y m/s,
         w_z rad/s) for the whole episode and spawn every robot facing along its course
-        (+x, as point-tracking tasks do); None returns to sampled commands."""
+        (+x, as point-tracking tasks do); None returns to sampled commands from each env's
+        next reset on."""
         if commands is not None:
             commands = np.asarray(commands, np.float32)
             if commands.shape != (self.num_envs, 3) or not np.isfinite(commands).all():

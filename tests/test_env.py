@@ -387,6 +387,8 @@ def test_domain_randomization_covers_every_parameter() -> None:
 
 
 def test_fixed_commands_hold_for_the_episode_and_robots_face_the_course() -> None:
+    """Fixed commands hold for whole episodes: set or cleared, they take effect at each
+    env's next reset, and neither resampling nor heading following touches them."""
     from sim.math_utils import quat_to_rot, yaw_of
 
     env = make_env(n=3, commands={"resample_interval_s": 0.1})  # 5 policy steps
@@ -399,7 +401,11 @@ def test_fixed_commands_hold_for_the_episode_and_robots_face_the_course() -> Non
         res = env.step(zeros(env))
     np.testing.assert_array_equal(env.commands, fixed)
     assert res.base_lin_vel.shape == (3, 3) and res.base_ang_vel.shape == (3, 3)
-    env.fix_commands(None)
+    env.fix_commands(None)  # from the next episode on: this one keeps its commands
+    for _ in range(6):
+        env.step(zeros(env))
+    np.testing.assert_array_equal(env.commands, fixed)
+    env.end_episodes(np.arange(3))
     for _ in range(6):
         env.step(zeros(env))
     assert not np.array_equal(env.commands, fixed)  # sampled again
