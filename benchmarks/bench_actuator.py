@@ -1,6 +1,6 @@
 """Step response of one leg joint under the paper's PD law, for each set of passive joint terms.
 
-    python benchmarks/bench_actuator.py [--step 0.25] [--seconds 0.4]
+    python benchmarks/bench_actuator.py [--step 0.25] [--seconds 0.4] [--rounds 4]
 
 One Go1, its trunk held still in the air (its free joint is put back every physics step),
 every joint under the env's PD law (K_p 28, K_d 0.65, the torque limits, dt 0.005 s) with
@@ -13,12 +13,18 @@ first set's.
 The sets: MuJoCo Menagerie's (damping 1/2/2, friction loss 0.2, armature 0.01, written for
 its own stiff position servos), the terms of an IsaacLab/legged_gym implicit PD joint
 (none), and armature alone; the config's default (``env.robot.joint_*``) is marked.
+
+Then the cost of each set in the env: ``Go1VecEnv`` steps (40 envs on every training
+terrain, the same random actions) under each set in turn, ``--rounds`` rounds of 100 policy
+steps each, taking turns; it prints the median env-steps/s per set and its ratio to the
+first (friction loss adds a constraint row per joint to MuJoCo's solver).
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 import mujoco
@@ -27,8 +33,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common.config import RobotConfig, SimConfig  # noqa: E402
+from common.config import TRAIN_TASKS, RobotConfig, SimConfig, make_config  # noqa: E402
 from sim import go1  # noqa: E402
+from sim.env import Go1VecEnv  # noqa: E402
 
 # (damping per joint kind (abduction, hip, knee) N*m*s/rad, friction loss N*m, armature kg*m^2)
 SETS: dict[str, tuple[tuple[float, float, float], float, float]] = {
@@ -79,10 +86,32 @@ def summary(x: np.ndarray, step: float, dt: float) -> dict[str, float]:
             "final_pct": 100 * x[-1] / step}  # fmt: skip
 
 
+def throughput(rounds: int, envs: int = 40, steps: int = 100) -> dict[str, list[float]]:
+    """Env-steps/s of each set, ``rounds`` rounds taking turns."""
+    made = {}
+    for name, (damping, friction, armature) in SETS.items():
+        robot = {"joint_damping": list(damping), "joint_friction": friction,
+                 "joint_armature": armature}  # fmt: skip
+        env = Go1VecEnv(make_config({"env": {"robot": robot}}).env, seed=0, num_envs=envs)
+        env.assign(np.arange(envs), np.arange(envs) % len(TRAIN_TASKS), 0, 0)
+        env.reset()
+        made[name] = env
+    actions = np.random.default_rng(0).normal(0, 0.5, (steps, envs, 12)).astype(np.float32)
+    rates: dict[str, list[float]] = {name: [] for name in made}
+    for _ in range(rounds):
+        for name, env in made.items():
+            t0 = time.perf_counter()
+            for a in actions:
+                env.step(a)
+            rates[name].append(steps * envs / (time.perf_counter() - t0))
+    return rates
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--step", type=float, default=0.25, help="target jump, rad")
     parser.add_argument("--seconds", type=float, default=0.4)
+    parser.add_argument("--rounds", type=int, default=4, help="throughput rounds (0: none)")
     args = parser.parse_args()
     rob, dt = RobotConfig(), SimConfig().dt
     default = (rob.joint_damping, rob.joint_friction, rob.joint_armature)
@@ -99,6 +128,15 @@ def main() -> None:
             print(f"{mark}{name:<27}{joint:<7}{s['t63_ms']:8.0f}{s['t90_ms']:8.0f}"
                   f"{s['overshoot_pct']:13.1f}{s['final_pct']:11.1f}"
                   f"{s['t90_ms'] / base[joint]:13.2f}")  # fmt: skip
+    if args.rounds:
+        rates = throughput(args.rounds)
+        first = float(np.median(next(iter(rates.values()))))
+        print(f"env throughput, 40 envs on the training terrains, {args.rounds} rounds of 100 "
+              "steps taking turns (median, min-max):")  # fmt: skip
+        for name, r in rates.items():
+            med = float(np.median(r))
+            print(f"  {name:<26}{med:8.0f} env-steps/s ({min(r):.0f}-{max(r):.0f})  "
+                  f"x{med / first:.2f}")  # fmt: skip
 
 
 if __name__ == "__main__":

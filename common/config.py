@@ -81,8 +81,8 @@ class RobotConfig(_Model):
     # passive joint terms beside the PD law (MJCF joint damping, frictionloss, armature)
     joint_damping: tuple[
         Annotated[float, Field(ge=0)], Annotated[float, Field(ge=0)], Annotated[float, Field(ge=0)]
-    ] = Field((1.0, 2.0, 2.0), description="passive damping of abduction, hip, knee, N*m*s/rad")
-    joint_friction: float = Field(0.2, ge=0, description="dry friction loss per joint, N*m")
+    ] = Field((0.0, 0.0, 0.0), description="passive damping of abduction, hip, knee, N*m*s/rad")
+    joint_friction: float = Field(0.0, ge=0, description="dry friction loss per joint, N*m")
     joint_armature: float = Field(0.01, ge=0, description="reflected rotor inertia, kg*m^2")
 
     @field_validator("default_pose")

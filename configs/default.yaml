@@ -17,8 +17,8 @@ env:
     default_pose: [-0.1, 0.8, -1.5, 0.1, 0.8, -1.5, -0.1, 1.0, -1.5, 0.1, 1.0, -1.5]
     spawn_height: 0.32
     latency_steps: 0
-    joint_damping: [1.0, 2.0, 2.0]
-    joint_friction: 0.2
+    joint_damping: [0.0, 0.0, 0.0]
+    joint_friction: 0.0
     joint_armature: 0.01
   terrain:
     tile_size: 8.0
