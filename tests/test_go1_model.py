@@ -4,6 +4,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from common.config import RobotConfig
 from sim import go1
 
 FLOOR = '<geom type="box" size="20 20 0.5" pos="0 0 -0.5"/>'
@@ -32,20 +33,39 @@ def test_body_masses(model: mujoco.MjModel, suffix: str, mass: float) -> None:
 
 
 def test_joint_limits_axes_and_motor_limits(model: mujoco.MjModel) -> None:
-    expect = {"hip": (-0.863, 0.863, 23.7, [1, 0, 0], 1.0),
-              "thigh": (-0.686, 4.501, 23.7, [0, 1, 0], 2.0),
-              "calf": (-2.818, -0.888, 35.55, [0, 1, 0], 2.0)}  # fmt: skip
+    expect = {"hip": (-0.863, 0.863, 23.7, [1, 0, 0]),
+              "thigh": (-0.686, 4.501, 23.7, [0, 1, 0]),
+              "calf": (-2.818, -0.888, 35.55, [0, 1, 0])}  # fmt: skip
     for leg in go1.LEGS:
-        for part, (lo, hi, tau, axis, damping) in expect.items():
+        for part, (lo, hi, tau, axis) in expect.items():
             j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"r0_{leg}_{part}_joint")
             np.testing.assert_allclose(model.jnt_range[j], [lo, hi])
             np.testing.assert_allclose(model.jnt_axis[j], axis)
-            dof = model.jnt_dofadr[j]
-            assert model.dof_damping[dof] == damping
-            assert model.dof_armature[dof] == pytest.approx(0.01)
-            assert model.dof_frictionloss[dof] == pytest.approx(0.2)
             a = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"r0_{leg}_{part}_joint")
             np.testing.assert_allclose(model.actuator_ctrlrange[a], [-tau, tau])
+
+
+@pytest.mark.parametrize(
+    ("damping", "friction", "armature"),
+    [((0.0, 0.0, 0.0), 0.0, 0.01),  # the default: the PD law alone, with the rotor inertia
+     ((1.0, 2.0, 2.0), 0.2, 0.01)],  # MuJoCo Menagerie's terms
+)  # fmt: skip
+def test_joints_carry_the_configs_passive_terms(damping, friction, armature) -> None:
+    robot = RobotConfig(joint_damping=damping, joint_friction=friction, joint_armature=armature)
+    default = RobotConfig()
+    if (damping, friction, armature) == (
+        default.joint_damping, default.joint_friction, default.joint_armature
+    ):
+        robot = None  # scene_xml's default is the config's
+    m = mujoco.MjModel.from_xml_string(go1.scene_xml(FLOOR, 2, robot=robot))
+    for r in range(2):
+        for leg in go1.LEGS:
+            for part, d in zip(("hip", "thigh", "calf"), damping, strict=True):
+                name = f"r{r}_{leg}_{part}_joint"
+                dof = m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)]
+                assert m.dof_damping[dof] == pytest.approx(d), name
+                assert m.dof_frictionloss[dof] == pytest.approx(friction), name
+                assert m.dof_armature[dof] == pytest.approx(armature), name
     np.testing.assert_allclose(go1.JOINT_LOWER[:3], [-0.863, -0.686, -2.818])
     np.testing.assert_allclose(go1.TORQUE_LIMIT[:3], [23.7, 23.7, 35.55])
 
