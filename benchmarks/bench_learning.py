@@ -142,7 +142,7 @@ def write_csv(rows: list[dict], path: Path) -> None:
         w.writerows(rows)
 
 
-SMOOTH = 5  # samples in the episode-length panel's running mean (2.5 min at 30 s)
+SMOOTH = 10  # samples in the episode-length panel's running mean (5 min at 30 s)
 
 
 def _running_mean(values: list[float], k: int) -> list[float]:

@@ -16,3 +16,4 @@ policy:
   critic_hidden: [128, 64, 32]
 trainer:
   torch_threads: 2
+  iterations: 4000  # about 40 min of the main job on a 2-core machine: flat walking (BENCHMARKS.md)
