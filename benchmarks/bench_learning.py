@@ -21,7 +21,9 @@ figure against wall time; the episode length as a running mean), stops the clust
 Ctrl-C's path (the learner writes a checkpoint), and runs the evaluation command on that
 checkpoint through the student path and through the teacher path: every training terrain,
 levels 0-3, v_x 0.5 / 0.75 / 1.0 m/s, ``--eval-episodes`` each, printing eta and success
-per terrain and level bucket (``eval_student/`` and ``eval_teacher/`` hold its tables).
+per terrain and level bucket (``eval_student/`` and ``eval_teacher/`` hold its tables;
+the success table pools levels 0-3), then again at levels 0-1 only, for the success rate
+the goals name (``eval01_student/``, ``eval01_teacher/``).
 Then time-to-walk: the checkpoints nearest to every 5 minutes of the run are evaluated
 together on flat ground (levels 0-1, the same commands, ``--eval-episodes`` each; the
 student path) and the first one whose eta is at most 0.20 is named (``time_to_walk/``).
@@ -194,12 +196,13 @@ def plot(runs: list[list[dict]], tasks: tuple[str, ...], path: Path, title: str)
     plt.close(fig)
 
 
-def evaluate(checkpoint: Path, config: Path, out: Path, episodes: int, teacher: bool) -> str:
-    """Runs the evaluation command (every training terrain, levels 0-3, the student path or
-    the teacher's); returns its tables of eta and success (Markdown)."""
+def evaluate(checkpoint: Path, config: Path, out: Path, episodes: int, teacher: bool,
+             levels: tuple[int, ...] = (0, 1, 2, 3)) -> str:  # fmt: skip
+    """Runs the evaluation command (every training terrain at ``levels``, the student path
+    or the teacher's); returns its tables of eta and success (Markdown)."""
     cmd = [sys.executable, "-m", "evaluation", "--config", str(config), "--out", str(out),
            "--checkpoint", f"final={checkpoint}@{config}", "--terrains", *SEEN_TERRAINS,
-           "--levels", "0", "1", "2", "3", "--commands", "0.5", "0.75", "1.0",
+           "--levels", *map(str, levels), "--commands", "0.5", "0.75", "1.0",
            "--episodes", str(episodes), "--course-seconds", "5",
            *(["--teacher"] if teacher else [])]  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
@@ -261,6 +264,9 @@ def post(out: Path, config: Path, episodes: int) -> None:
     for path in ("student", "teacher"):
         print(f"evaluating {checkpoints[-1].name} ({path} path)")
         print(evaluate(checkpoints[-1], config, out / f"eval_{path}", episodes, path == "teacher"))
+        print(f"levels 0-1 only ({path} path)")
+        print(evaluate(checkpoints[-1], config, out / f"eval01_{path}", episodes,
+                       path == "teacher", levels=(0, 1)))  # fmt: skip
     print(time_to_walk(read_csv(out / "learning.csv"), run_dir, config, out / "time_to_walk",
                        episodes))  # fmt: skip
 

@@ -2,7 +2,7 @@
 
     python benchmarks/bench_learning_probe.py --terrains flat ascend --minutes 8 --seeds 3
         [--config configs/compact_cpu.yaml] [--set env.robot.kd=0.8 ...] [--out DIR]
-        [--eval-episodes 2]
+        [--eval-episodes 2] [--eval-levels 0-1 2-3] [--init CHECKPOINT]
 
 Trains the in-process trainer (``services.learner.inprocess.Trainer``: the same env, update
 and curriculum rule as the cluster, without its timing) on ``--terrains`` only, for
@@ -15,7 +15,13 @@ the last interval and their mean walked distance over commanded distance (the en
 command follower; it moves long before the first successes). At the end of each seed it
 evaluates the final policy on every probe terrain by the paper's protocol (levels 0-1,
 v_x 0.5 / 0.75 / 1.0 m/s, w_z 0, ``--eval-episodes`` each) through the teacher path and
-through the deployable student path.
+through the deployable student path (``--eval-levels`` names the level buckets: 0-1, 2-3).
+
+``--init CHECKPOINT`` starts every seed from a trained checkpoint (weights, optimisers,
+POPArt, learning rate) instead of from scratch, with fresh levels
+(``trainer.max_initial_level``): a change that only shows once the policy walks, such as
+the student's distillation budget, is then ranked in minutes instead of an hour. The
+per-interval mean distillation loss is recorded beside the outcomes.
 
 It prints, per time point and terrain, the mean over seeds and the spread (min-max) of
 level, success, failure and walked/commanded distance, then the evaluation (eta and
@@ -29,6 +35,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import shutil
 import sys
 import tempfile
 import time
@@ -42,7 +49,7 @@ sys.path.insert(0, str(ROOT))
 
 from common.config import TERRAINS, TRAIN_TASKS, RunConfig, load_config  # noqa: E402
 from evaluation.episodes import EpisodeRunner  # noqa: E402
-from evaluation.protocol import eta_summary, protocol_grid  # noqa: E402
+from evaluation.protocol import LEVEL_BUCKETS, eta_summary, protocol_grid  # noqa: E402
 from services.learner.inprocess import Trainer  # noqa: E402
 from sim.terrains import TERRAIN_SPECS  # noqa: E402
 
@@ -105,20 +112,29 @@ class OutcomeLog:
                 "walked": float(np.mean([r[4] for r in rows]))}  # fmt: skip
 
 
-def evaluate(cfg: RunConfig, trainer: Trainer, terrains: list[str], episodes: int, seed: int,
-             student: bool) -> dict[str, dict[str, float]]:  # fmt: skip
-    """Protocol evaluation of the trainer's policy: terrain -> eta, eta std, success."""
-    specs = protocol_grid(episodes, tuple(LABEL[t] for t in terrains), (0, 1))
+Evaluation = dict[str, dict[str, dict[str, float]]]  # terrain -> level bucket -> figure
+
+
+def evaluate(cfg: RunConfig, trainer: Trainer, terrains: list[str], buckets: list[str],
+             episodes: int, seed: int, student: bool) -> Evaluation:  # fmt: skip
+    """Protocol evaluation of the trainer's policy: terrain -> level bucket -> eta, eta std,
+    success."""
+    levels = tuple(lv for b in buckets for lv in LEVEL_BUCKETS[b])
+    specs = protocol_grid(episodes, tuple(LABEL[t] for t in terrains), levels)
     runner = EpisodeRunner(cfg, trainer.policy, min(len(specs), 36), seed=1000 + seed,
                            student=student, terrain_seed=cfg.seed)  # fmt: skip
     trainer.policy.eval()
     records = runner.run(specs).records
     trainer.policy.train()
-    out = {}
+    etas = eta_summary(records)
+    out: Evaluation = {}
     for t in terrains:
-        rs = [r for r in records if r.terrain == LABEL[t]]
-        eta, std, _ = eta_summary(rs)[(LABEL[t], "0-1")]
-        out[t] = {"eta": eta, "eta_std": std, "success": float(np.mean([r.success for r in rs]))}
+        out[t] = {}
+        for b in buckets:
+            rs = [r for r in records if r.terrain == LABEL[t] and r.level in LEVEL_BUCKETS[b]]
+            eta, std, _ = etas[(LABEL[t], b)]
+            out[t][b] = {"eta": eta, "eta_std": std,
+                         "success": float(np.mean([r.success for r in rs]))}  # fmt: skip
     return out
 
 
@@ -132,29 +148,35 @@ def run_seed(args: argparse.Namespace, seed: int, out: Path) -> dict:
 
 def train_and_evaluate(args: argparse.Namespace, cfg: RunConfig, seed: int, run_dir: Path
                        ) -> dict:  # fmt: skip
-    trainer = Trainer(cfg, run_dir, resume=False)
+    if args.init is not None:  # the trainer resumes from its copy; no levels are copied
+        (run_dir / "checkpoints").mkdir(exist_ok=True)
+        shutil.copy(args.init, run_dir / "checkpoints" / args.init.name)
+    trainer = Trainer(cfg, run_dir, resume=args.init is not None)
     log = OutcomeLog(trainer)
+    start = trainer.iteration
     budget = args.minutes * 60.0
     samples, next_at, last = [], args.interval, 0.0
-    env_steps = 0
+    env_steps, distill = 0, []
     while (now := time.perf_counter() - log.t0) < budget:
-        trainer.train(1)
+        distill += [done.stats.distill_loss for done in trainer.train(1)]
         env_steps += cfg.env.num_envs * cfg.trainer.steps_per_env
         now = time.perf_counter() - log.t0
         if now >= next_at:
             levels = trainer.mean_levels()
             row = {"wall_s": round(now, 1), "iteration": trainer.iteration,
-                   "env_steps": env_steps, "terrains": {}}  # fmt: skip
+                   "env_steps": env_steps, "distill": float(np.mean(distill)),
+                   "terrains": {}}  # fmt: skip
+            distill = []
             for t in args.terrains:
                 row["terrains"][t] = {"level": levels[t], **log.window(t, last, now)}
             samples.append(row)
             last, next_at = now, next_at + args.interval
     trainer.save()
-    evals = {
-        path: evaluate(cfg, trainer, args.terrains, args.eval_episodes, seed, path == "student")
-        for path in ("teacher", "student")
-    }
-    return {"seed": seed, "iterations": trainer.iteration, "env_steps": env_steps,
+    evals = {}
+    for path in ("teacher", "student"):
+        evals[path] = evaluate(cfg, trainer, args.terrains, args.eval_levels,
+                               args.eval_episodes, seed, path == "student")  # fmt: skip
+    return {"seed": seed, "iterations": trainer.iteration - start, "env_steps": env_steps,
             "samples": samples, "evaluation": evals}  # fmt: skip
 
 
@@ -176,13 +198,19 @@ def report(runs: list[dict], terrains: list[str]) -> str:
             vals = [[r["samples"][k]["terrains"][t][f] for r in runs] for f in fields]
             minute = np.mean([r["samples"][k]["wall_s"] for r in runs]) / 60
             lines.append(f"{minute:5.1f}  " + "".join(f"{spread(v):<20}" for v in vals))
+    minutes = [np.mean([r["samples"][k]["wall_s"] for r in runs]) / 60 for k in range(points)]
+    losses = [spread([r["samples"][k]["distill"] for r in runs]) for k in range(points)]
+    lines.append("distillation loss: " + ", ".join(
+        f"{m:.0f} min {v.strip()}" for m, v in zip(minutes, losses, strict=True)))  # fmt: skip
     lines.append("")
-    lines.append("evaluation, levels 0-1 (mean over seeds (min-max)):")
-    for t in terrains:
-        for path in ("teacher", "student"):
-            eta = [r["evaluation"][path][t]["eta"] for r in runs]
-            succ = [r["evaluation"][path][t]["success"] for r in runs]
-            lines.append(f"  {t:<10} {path:<8} eta {spread(eta)}  success {spread(succ)}")
+    lines.append("evaluation (mean over seeds (min-max)):")
+    for b in runs[0]["evaluation"]["teacher"][terrains[0]]:
+        for t in terrains:
+            for path in ("teacher", "student"):
+                eta = [r["evaluation"][path][t][b]["eta"] for r in runs]
+                succ = [r["evaluation"][path][t][b]["success"] for r in runs]
+                lines.append(f"  levels {b}  {t:<10} {path:<8} eta {spread(eta)}  "
+                             f"success {spread(succ)}")  # fmt: skip
     its = [r["iterations"] for r in runs]
     lines.append(f"iterations per seed: {its}")
     return "\n".join(lines)
@@ -198,6 +226,8 @@ def main() -> None:
     parser.add_argument("--set", action="append", default=[], metavar="PATH=VALUE")
     parser.add_argument("--interval", type=float, default=60.0, help="s between samples")
     parser.add_argument("--eval-episodes", type=int, default=2)
+    parser.add_argument("--eval-levels", nargs="+", default=["0-1"], choices=LEVEL_BUCKETS)
+    parser.add_argument("--init", type=Path, help="checkpoint to start every seed from")
     parser.add_argument("--out", type=Path, default=Path("runs/probe"))
     args = parser.parse_args()
     assert set(args.terrains) <= set(TERRAINS)
@@ -208,7 +238,8 @@ def main() -> None:
         runs.append(run_seed(args, seed, args.out))
         (args.out / "probe.json").write_text(json.dumps(
             {"terrains": args.terrains, "settings": args.set, "minutes": args.minutes,
-             "config": str(args.config), "runs": runs}, indent=1))  # fmt: skip
+             "config": str(args.config), "init": str(args.init), "runs": runs},
+            indent=1))  # fmt: skip
     print(report(runs, args.terrains), flush=True)
 
 
