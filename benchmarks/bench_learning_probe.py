@@ -158,7 +158,7 @@ def train_and_evaluate(args: argparse.Namespace, cfg: RunConfig, seed: int, run_
     samples, next_at, last = [], args.interval, 0.0
     env_steps, distill = 0, []
     while (now := time.perf_counter() - log.t0) < budget:
-        distill += [done.stats.distill_loss for done in trainer.train(1)]
+        distill += [done.stats.distill_loss for done in trainer.train(1, save_at_end=False)]
         env_steps += cfg.env.num_envs * cfg.trainer.steps_per_env
         now = time.perf_counter() - log.t0
         if now >= next_at:

@@ -112,6 +112,10 @@ def test_trainer_checkpoints_keep_the_last_k_and_continue_the_count(tmp_path: Pa
     assert resumed.iteration == 5
     resumed.train(1)
     assert list_checkpoints(tmp_path / "checkpoints")[-1].name == "model_000006.pt"
+    resumed.train(1, save_at_end=False)  # iteration 7: neither the interval nor the end
+    assert list_checkpoints(tmp_path / "checkpoints")[-1].name == "model_000006.pt"
+    resumed.train(1, save_at_end=False)  # iteration 8: the interval's checkpoint still
+    assert list_checkpoints(tmp_path / "checkpoints")[-1].name == "model_000008.pt"
     assert not list((tmp_path / "checkpoints").glob("*.tmp"))
     assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
 

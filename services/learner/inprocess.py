@@ -127,8 +127,9 @@ class Trainer:
         return self.collector.collect()
 
     # ------------------------------------------------------------------ loop
-    def train(self, iterations: int) -> list[Iteration]:
-        """Run ``iterations`` more iterations; returns what each one did."""
+    def train(self, iterations: int, save_at_end: bool = True) -> list[Iteration]:
+        """Run ``iterations`` more iterations, checkpointing every ``save_interval`` and (with
+        ``save_at_end``) after the last; returns what each one did."""
         history = []
         end = self.iteration + iterations
         while self.iteration < end:
@@ -143,7 +144,8 @@ class Trainer:
             self.iteration += 1
             done = Iteration(info, stats, reward_per_task(batch))
             self.log(done, update_s, batch.num_steps * batch.num_envs)
-            if self.iteration % self.cfg.trainer.save_interval == 0 or self.iteration == end:
+            at_end = save_at_end and self.iteration == end
+            if self.iteration % self.cfg.trainer.save_interval == 0 or at_end:
                 self.save()
             history.append(done)
         self.writer.flush()
