@@ -238,7 +238,7 @@ def main() -> None:
         runs.append(run_seed(args, seed, args.out))
         (args.out / "probe.json").write_text(json.dumps(
             {"terrains": args.terrains, "settings": args.set, "minutes": args.minutes,
-             "config": str(args.config), "init": str(args.init), "runs": runs},
+             "config": str(args.config), "init": args.init and str(args.init), "runs": runs},
             indent=1))  # fmt: skip
     print(report(runs, args.terrains), flush=True)
 
