@@ -9,8 +9,9 @@ and curriculum rule as the cluster, without its timing) on ``--terrains`` only, 
 ``--minutes`` of wall time per seed, the seeds one after the other (seed k runs with
 ``seed = k``). ``--set PATH=VALUE`` changes one config field (YAML value), so that two arms
 of an A/B differ in that field only. Every ``--interval`` seconds it records, per terrain,
-the mean curriculum level, the success and failure shares of the episodes that ended in
-the last interval and their mean walked distance over commanded distance (the env's
+the mean curriculum level, the success, failure and leg-contact shares (a hip or thigh
+touched something) of the episodes that ended in the last interval and their mean walked
+distance over commanded distance (the env's
 ``distance / commanded_distance``, capped at 2: 0 for a robot that stands, 1 for a perfect
 command follower; it moves long before the first successes). At the end of each seed it
 evaluates the final policy on every probe terrain by the paper's protocol (levels 0-1,
@@ -24,7 +25,7 @@ the student's distillation budget, is then ranked in minutes instead of an hour.
 per-interval mean distillation loss is recorded beside the outcomes.
 
 It prints, per time point and terrain, the mean over seeds and the spread (min-max) of
-level, success, failure and walked/commanded distance, then the evaluation (eta and
+level, success, failure, leg contact and walked/commanded distance, then the evaluation (eta and
 success, mean and spread over seeds, teacher and student), and writes every figure to
 ``probe.json`` in ``--out``.
 One CPU-heavy job at a time: the figures are wall-clock bound.
@@ -84,16 +85,16 @@ def probe_config(base: Path, terrains: list[str], settings: list[str], seed: int
 
 class OutcomeLog:
     """Every finished episode of the trainer's envs: (wall s, task name, success, failure,
-    walked over commanded distance)."""
+    leg contact, walked over commanded distance)."""
 
     def __init__(self, trainer: Trainer) -> None:
-        self.rows: list[tuple[float, str, bool, bool, float]] = []
+        self.rows: list[tuple[float, str, bool, bool, bool, float]] = []
         self.t0 = time.perf_counter()
         inner = trainer.env.on_episode_end
 
         def record(outcomes) -> None:
             now = time.perf_counter() - self.t0
-            self.rows += [(now, TRAIN_TASKS[o.task], o.success, o.failure,
+            self.rows += [(now, TRAIN_TASKS[o.task], o.success, o.failure, o.leg_contact,
                            min(o.distance / max(o.commanded_distance, 1e-6), 2.0))
                           for o in outcomes]  # fmt: skip
             inner(outcomes)
@@ -101,15 +102,16 @@ class OutcomeLog:
         trainer.env.on_episode_end = record
 
     def window(self, task: str, start: float, end: float) -> dict[str, float]:
-        """Episodes of ``task`` ending in [start, end): their count, success and failure
-        shares and mean walked/commanded distance."""
+        """Episodes of ``task`` ending in [start, end): their count, success, failure and
+        leg-contact shares and mean walked/commanded distance."""
         rows = [r for r in self.rows if r[1] == task and start <= r[0] < end]
         if not rows:
             return {"episodes": 0, "success": float("nan"), "failure": float("nan"),
-                    "walked": float("nan")}  # fmt: skip
+                    "leg_contact": float("nan"), "walked": float("nan")}  # fmt: skip
         return {"episodes": len(rows), "success": float(np.mean([r[2] for r in rows])),
                 "failure": float(np.mean([r[3] for r in rows])),
-                "walked": float(np.mean([r[4] for r in rows]))}  # fmt: skip
+                "leg_contact": float(np.mean([r[4] for r in rows])),
+                "walked": float(np.mean([r[5] for r in rows]))}  # fmt: skip
 
 
 Evaluation = dict[str, dict[str, dict[str, float]]]  # terrain -> level bucket -> figure
@@ -190,7 +192,7 @@ def spread(values: list[float]) -> str:
 def report(runs: list[dict], terrains: list[str]) -> str:
     lines = []
     points = min(len(r["samples"]) for r in runs)
-    fields = ("level", "success", "failure", "walked")
+    fields = ("level", "success", "failure", "leg_contact", "walked")
     for t in terrains:
         lines.append(f"{t}: mean over seeds (min-max)")
         lines.append(f"{'min':>5}  " + "".join(f"{f:<20}" for f in fields))
