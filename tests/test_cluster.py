@@ -11,6 +11,7 @@ from __future__ import annotations
 import functools
 import math
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -330,9 +331,13 @@ def test_a_killed_actor_gives_its_slots_to_a_new_one(cluster, session) -> None:
         120,
         "a3 to lease a2's slots",
     )
-    # they kept their levels in the pool and came to a3 with them (a3's first outcomes
-    # come episodes later: 0.4 s episodes, 8-step chunks)
-    assert {s.slot: s.level for s in cluster.state(session).slots if s.slot in owned} == free
+    # they kept their levels in the pool and came to a3 with them: the levels a3 was handed,
+    # from its log (the state may already hold a3's first outcomes: 0.4 s episodes)
+    wait_until(lambda: "leased slots" in cluster.log("a3"), 30, "a3's lease in its log")
+    leased = re.search(r"leased slots \(slot:level\) ([\d: ]+)", cluster.log("a3"))
+    assert leased is not None
+    handed = dict(tuple(map(int, pair.split(":"))) for pair in leased.group(1).split())
+    assert handed == free
     lp = cluster.ports["learner"]
     wait_until(
         lambda: metric(lp, "learner_rollouts_received_total", actor="a3") > 0,

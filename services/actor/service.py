@@ -394,6 +394,11 @@ class ActorService(Service):
             for a in msg.slots
         ]
         self._assign(np.arange(self.env.num_envs), slots)
+        log.info(
+            "actor %s: leased slots (slot:level) %s",
+            self.actor,
+            " ".join(f"{a.slot}:{a.level}" for a in slots),
+        )
         with self._lock:
             self._need_slots = False
         self.metrics.curriculum_up.labels(*self.metrics.labels).set(1)

@@ -1,0 +1,163 @@
+"""The learner's update in a plain process against the same update inside a running learner
+service, on the same batches, taking turns.
+
+    python benchmarks/bench_learner_service.py [--config configs/default.yaml] [--threads 2]
+        [--rounds 4] [--updates 3]
+
+Both sides run ``CTSPPO.update`` at ``--config``'s sizes on the same random batches (the
+seed's initial weights, ``bench_learner``'s valid random batches, the learner's batch
+shape: ``cluster.learner_batch_env_steps`` over ``trainer.steps_per_env``), each in a fresh
+process with ``--threads`` torch threads:
+  (a) plain: a process that builds the update and nothing else (the in-process trainer's
+      update without its envs);
+  (b) service: a ``LearnerService`` started against a real router (mutual TLS, the
+      learner's own identity): its Zenoh session, subscribers, queryables, liveliness
+      token, Prometheus endpoint and TensorBoard writer are up, and its update is called
+      directly, so no chunk is decoded and no weights are published in between.
+Each process runs one untimed warm-up update, then ``--updates`` timed ones; the sides
+alternate (ab, ba, ...) for ``--rounds`` rounds. It prints each side's median update
+seconds and the per-round ratio (b) / (a). A ratio near 1 puts the cluster's slower
+update outside the learner process (its neighbours on the same cores); above 1, inside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+SIDES = ("plain", "service")
+
+
+def batches(algo, cfg, count: int) -> list:
+    """``count`` valid random batches of the learner's batch shape, from seed 0."""
+    import torch
+    from bench_learner import _make_batch
+
+    t = cfg.trainer.steps_per_env
+    n = max(cfg.cluster.learner_batch_env_steps // t, 1)
+    gen = torch.Generator().manual_seed(0)
+    return [_make_batch(algo, cfg, t, n, gen) for _ in range(count)]
+
+
+def timed_updates(algo, cfg, updates: int) -> list[float]:
+    """Seconds of each of ``updates`` updates after one warm-up, on fresh batches."""
+    work = batches(algo, cfg, updates + 1)
+    algo.update(work[0])
+    seconds = []
+    for b in work[1:]:
+        t0 = time.perf_counter()
+        algo.update(b)
+        seconds.append(time.perf_counter() - t0)
+    return seconds
+
+
+def child(args: argparse.Namespace) -> None:
+    """One side in this process; prints its update seconds as JSON."""
+    import torch
+
+    from common.config import load_config
+
+    cfg = load_config(args.config)
+    torch.set_num_threads(args.threads)
+    if args.side == "plain":
+        from services.learner.cts_ppo import CTSPPO
+
+        torch.manual_seed(cfg.seed)
+        seconds = timed_updates(CTSPPO(cfg, cfg.trainer.device), cfg, args.updates)
+    else:
+        from common.credentials import Credentials
+        from services.learner.service import LearnerService
+
+        creds = Credentials.load(Path(args.credentials), "learner")
+        with tempfile.TemporaryDirectory() as run_dir:
+            svc = LearnerService(cfg, Path(run_dir), args.router, metrics_port=args.port,
+                                 threads=args.threads, credentials=creds)  # fmt: skip
+            svc.start()
+            try:
+                seconds = timed_updates(svc.alg, cfg, args.updates)
+            finally:
+                svc.close()
+    print(json.dumps({"side": args.side, "seconds": seconds}))
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run_side(args: argparse.Namespace, side: str, router: str, creds: Path) -> list[float]:
+    cmd = [sys.executable, __file__, "--child", side, "--config", str(args.config),
+           "--threads", str(args.threads), "--updates", str(args.updates), "--router", router,
+           "--credentials", str(creds), "--port", str(free_port())]  # fmt: skip
+    env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env, cwd=ROOT)
+    return json.loads(out.stdout.strip().splitlines()[-1])["seconds"]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--config", type=Path, default=ROOT / "configs/default.yaml")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=4)
+    parser.add_argument("--updates", type=int, default=3, help="timed, per process")
+    parser.add_argument("--child", choices=SIDES, dest="side", help=argparse.SUPPRESS)
+    parser.add_argument("--router", help=argparse.SUPPRESS)
+    parser.add_argument("--credentials", help=argparse.SUPPRESS)
+    parser.add_argument("--port", type=int, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.side:
+        child(args)
+        return
+    from common.credentials import make_credentials
+
+    with tempfile.TemporaryDirectory() as tmp:
+        creds = make_credentials(Path(tmp) / "credentials")
+        router = f"tls/127.0.0.1:{free_port()}"
+        log = open(Path(tmp) / "router.log", "wb")
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "services.router", "--listen", router,
+             "--credentials", str(creds)],
+            stdout=log, stderr=subprocess.STDOUT, cwd=ROOT,
+        )  # fmt: skip
+        try:
+            time.sleep(2.0)
+            medians: dict[str, list[float]] = {s: [] for s in SIDES}
+            ratios = []
+            for r in range(args.rounds):
+                order = SIDES if r % 2 == 0 else SIDES[::-1]
+                got = {side: run_side(args, side, router, creds) for side in order}
+                for side in SIDES:
+                    medians[side].append(statistics.median(got[side]))
+                ratios.append(medians["service"][-1] / medians["plain"][-1])
+                print(f"round {r + 1} ({' then '.join(order)}): plain "
+                      f"{medians['plain'][-1]:.3f} s, service {medians['service'][-1]:.3f} s, "
+                      f"service / plain {ratios[-1]:.3f}", flush=True)  # fmt: skip
+        finally:
+            proc.terminate()
+            proc.wait(30)
+    print(f"config {args.config.name}, {args.threads} threads, {args.rounds} rounds x "
+          f"{args.updates} updates per side")  # fmt: skip
+    for side in SIDES:
+        v = medians[side]
+        print(f"  {side:<8} update s: median {statistics.median(v):.3f} "
+              f"(min {min(v):.3f}, max {max(v):.3f})")  # fmt: skip
+    print(f"  service / plain per round: {', '.join(f'{x:.3f}' for x in ratios)}; "
+          f"median {statistics.median(ratios):.3f}")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
