@@ -13,11 +13,16 @@ process with ``--threads`` torch threads:
   (b) service: a ``LearnerService`` started against a real router (mutual TLS, the
       learner's own identity): its Zenoh session, subscribers, queryables, liveliness
       token, Prometheus endpoint and TensorBoard writer are up, and its update is called
-      directly, so no chunk is decoded and no weights are published in between.
+      directly, so no chunk is decoded and no weights are published in between;
+  (c) chunks: as (b), but every batch first goes the way an actor's rollout does: encoded
+      as one rollout chunk (``RolloutHeader`` + arrays), then ``decode_chunk``,
+      ``chunk_batch`` and ``concat_envs`` as the service's ``next_batch`` does (untimed),
+      so the update sees the batch's memory layout after the wire.
 Each process runs one untimed warm-up update, then ``--updates`` timed ones; the sides
-alternate (ab, ba, ...) for ``--rounds`` rounds. It prints each side's median update
-seconds and the per-round ratio (b) / (a). A ratio near 1 puts the cluster's slower
-update outside the learner process (its neighbours on the same cores); above 1, inside it.
+rotate (abc, cba, ...) for ``--rounds`` rounds, 2 s apart. It prints each side's median
+update seconds and the per-round ratios (b) / (a) and (c) / (a). Ratios near 1 put the
+cluster's slower update outside the learner process (its neighbours on the same cores);
+above 1, inside it.
 """
 
 from __future__ import annotations
@@ -36,7 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-SIDES = ("plain", "service")
+SIDES = ("plain", "service", "chunks")
 
 
 def batches(algo, cfg, count: int) -> list:
@@ -50,9 +55,30 @@ def batches(algo, cfg, count: int) -> list:
     return [_make_batch(algo, cfg, t, n, gen) for _ in range(count)]
 
 
-def timed_updates(algo, cfg, updates: int) -> list[float]:
-    """Seconds of each of ``updates`` updates after one warm-up, on fresh batches."""
+def through_chunk(batch, cfg):
+    """``batch`` after the wire: one encoded rollout chunk, decoded and checked as the
+    learner service does."""
+    from common.messages import ROLLOUT, RolloutHeader
+    from common.rollout import concat_envs
+    from common.wire import encode
+    from services.learner.service import chunk_batch, decode_chunk
+
+    header = RolloutHeader(
+        actor="bench", session="0" * 16, chunk=0, policy_version=0,
+        num_steps=batch.num_steps, num_envs=batch.num_envs,
+        num_students=int(batch.student_ids.numel()), seconds=0.0,
+    )  # fmt: skip
+    arrays = {f: getattr(batch, f).numpy() for f in batch.__dataclass_fields__}
+    payload = encode(ROLLOUT, header, arrays)
+    return concat_envs([chunk_batch(decode_chunk(payload, cfg), cfg)])
+
+
+def timed_updates(algo, cfg, updates: int, wire: bool = False) -> list[float]:
+    """Seconds of each of ``updates`` updates after one warm-up, on fresh batches (each
+    through a rollout chunk first with ``wire``)."""
     work = batches(algo, cfg, updates + 1)
+    if wire:
+        work = [through_chunk(b, cfg) for b in work]
     algo.update(work[0])
     seconds = []
     for b in work[1:]:
@@ -85,7 +111,7 @@ def child(args: argparse.Namespace) -> None:
                                  threads=args.threads, credentials=creds)  # fmt: skip
             svc.start()
             try:
-                seconds = timed_updates(svc.alg, cfg, args.updates)
+                seconds = timed_updates(svc.alg, cfg, args.updates, args.side == "chunks")
             finally:
                 svc.close()
     print(json.dumps({"side": args.side, "seconds": seconds}))
@@ -136,16 +162,20 @@ def main() -> None:
         try:
             time.sleep(2.0)
             medians: dict[str, list[float]] = {s: [] for s in SIDES}
-            ratios = []
+            ratios: dict[str, list[float]] = {s: [] for s in SIDES[1:]}
             for r in range(args.rounds):
                 order = SIDES if r % 2 == 0 else SIDES[::-1]
-                got = {side: run_side(args, side, router, creds) for side in order}
+                got = {}
+                for side in order:
+                    time.sleep(2.0)  # the last process's exit out of the way
+                    got[side] = run_side(args, side, router, creds)
                 for side in SIDES:
                     medians[side].append(statistics.median(got[side]))
-                ratios.append(medians["service"][-1] / medians["plain"][-1])
-                print(f"round {r + 1} ({' then '.join(order)}): plain "
-                      f"{medians['plain'][-1]:.3f} s, service {medians['service'][-1]:.3f} s, "
-                      f"service / plain {ratios[-1]:.3f}", flush=True)  # fmt: skip
+                for side in SIDES[1:]:
+                    ratios[side].append(medians[side][-1] / medians["plain"][-1])
+                print(f"round {r + 1} ({', '.join(order)}): " + ", ".join(
+                    f"{s} {medians[s][-1]:.3f} s" for s in SIDES) + "; " + ", ".join(
+                    f"{s} / plain {ratios[s][-1]:.3f}" for s in SIDES[1:]), flush=True)  # fmt: skip
         finally:
             proc.terminate()
             proc.wait(30)
@@ -155,8 +185,10 @@ def main() -> None:
         v = medians[side]
         print(f"  {side:<8} update s: median {statistics.median(v):.3f} "
               f"(min {min(v):.3f}, max {max(v):.3f})")  # fmt: skip
-    print(f"  service / plain per round: {', '.join(f'{x:.3f}' for x in ratios)}; "
-          f"median {statistics.median(ratios):.3f}")  # fmt: skip
+    for side in SIDES[1:]:
+        v = ratios[side]
+        print(f"  {side} / plain per round: {', '.join(f'{x:.3f}' for x in v)}; "
+              f"median {statistics.median(v):.3f}")  # fmt: skip
 
 
 if __name__ == "__main__":
