@@ -18,6 +18,9 @@ Also from the actor's endpoint: the share of its wall time spent encoding and pu
 rollouts, message bytes per env-step, and the time from the learner publishing weights to
 the actor's first step with them (the last swap, sampled once per second), and from the
 learner's: its update seconds, beside the in-process trainer's time outside collection.
+And each process's CPU use, sampled every 0.1 s from ``/proc``: the cores each of them used
+while the learner was busy (at least three quarters of its threads' cores in a sample,
+that is, while it updated), so that what runs beside the update on the same cores shows.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import urllib.request
 from pathlib import Path
@@ -58,6 +62,50 @@ def scrape(port: int, name: str) -> float:
     return sum(
         s.value for f in text_string_to_metric_families(text) for s in f.samples if s.name == name
     )
+
+
+class CpuSampler:
+    """Cores used by each named process (user + system time of all its threads, from
+    ``/proc/<pid>/stat``) in every ``period_s`` sample, on a thread of its own."""
+
+    def __init__(self, pids: dict[str, int], period_s: float = 0.1) -> None:
+        self.pids, self.period_s = pids, period_s
+        self.samples: list[dict[str, float]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    @staticmethod
+    def _seconds(pid: int) -> float:
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            return float("nan")
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+    def _read(self) -> tuple[float, dict[str, float]]:
+        return time.perf_counter(), {n: self._seconds(p) for n, p in self.pids.items()}
+
+    def _run(self) -> None:
+        t0, prev = self._read()
+        while not self._stop.wait(self.period_s):
+            t1, now = self._read()
+            self.samples.append({n: (now[n] - prev[n]) / (t1 - t0) for n in self.pids})
+            t0, prev = t1, now
+
+    def start(self) -> CpuSampler:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def while_busy(self, name: str, cores: float) -> tuple[int, dict[str, float]]:
+        """(number of samples, mean cores of each process) over the samples in which
+        ``name`` used at least ``cores``."""
+        busy = [s for s in self.samples if s[name] >= cores]
+        return len(busy), {n: statistics.fmean(s[n] for s in busy) if busy else float("nan")
+                           for n in self.pids}  # fmt: skip
 
 
 def run_in_process(cfg, iterations: int) -> tuple[float, float]:
@@ -137,6 +185,9 @@ def run_cluster(
                     time.sleep(0.05)
 
             wait_iteration(2)
+            roles = ("router", "learner", "curriculum", "actor")
+            pids = {r: p.pid for r, p in zip(roles, procs, strict=True)}
+            sampler = CpuSampler({**pids, "benchmark": os.getpid()}).start()
             names = (
                 "learner_env_steps_total",
                 "actor_publish_seconds_total",
@@ -153,6 +204,7 @@ def run_cluster(
             wait_iteration(2 + iterations)
             wall = time.perf_counter() - t0
             end = {n: scrape(lp if n.startswith("learner") else ap, n) for n in names}
+            sampler.stop()
         finally:
             for p in reversed(procs):
                 p.terminate()
@@ -168,6 +220,7 @@ def run_cluster(
         "bytes_per_step": d["actor_rollout_bytes_total"] / max(d["actor_env_steps_total"], 1),
         "weights_delay": [x for x in delays if x == x],
         "update_s": statistics.median(x for x in updates if x == x),
+        "while_updating": sampler.while_busy("learner", 0.75 * threads[0]),
     }
 
 
@@ -220,6 +273,11 @@ def main() -> None:
             f"{name}: actor encoding + publishing {r['publish_share']:.1%} of its wall time; "
             f"{r['bytes_per_step']:,.0f} bytes per env-step; weights published -> in use: "
             f"{delay}"
+        )
+        count, cores_of = r["while_updating"]
+        print(
+            f"{name}: cores used while the learner updated ({count} samples of 0.1 s): "
+            + ", ".join(f"{n} {c:.2f}" for n, c in cores_of.items())
         )
 
 
