@@ -2,12 +2,14 @@
 service, on the same batches, taking turns.
 
     python benchmarks/bench_learner_service.py [--config configs/default.yaml] [--threads 2]
-        [--rounds 4] [--updates 3]
+        [--rounds 4] [--updates 3] [--data random|env]
 
-Both sides run ``CTSPPO.update`` at ``--config``'s sizes on the same random batches (the
-seed's initial weights, ``bench_learner``'s valid random batches, the learner's batch
-shape: ``cluster.learner_batch_env_steps`` over ``trainer.steps_per_env``), each in a fresh
-process with ``--threads`` torch threads:
+Every side runs ``CTSPPO.update`` at ``--config``'s sizes on the same batches (the seed's
+initial weights; the learner's batch shape: ``cluster.learner_batch_env_steps`` over
+``trainer.steps_per_env``), each in a fresh process with ``--threads`` torch threads. The
+batches are ``bench_learner``'s valid random ones (``--data random``) or rollouts of the
+simulator (``--data env``: the actor's collector on the config's envs, collected untimed
+before the updates, with the side's own policy):
   (a) plain: a process that builds the update and nothing else (the in-process trainer's
       update without its envs);
   (b) service: a ``LearnerService`` started against a real router (mutual TLS, the
@@ -44,13 +46,21 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 SIDES = ("plain", "service", "chunks")
 
 
-def batches(algo, cfg, count: int) -> list:
-    """``count`` valid random batches of the learner's batch shape, from seed 0."""
+def batches(algo, cfg, count: int, data: str) -> list:
+    """``count`` batches of the learner's batch shape: valid random ones from seed 0, or
+    with ``data == "env"`` rollouts of the simulator under ``algo``'s policy."""
     import torch
     from bench_learner import _make_batch
 
     t = cfg.trainer.steps_per_env
     n = max(cfg.cluster.learner_batch_env_steps // t, 1)
+    if data == "env":
+        from services.actor.collector import RolloutCollector
+        from sim.env import Go1VecEnv
+
+        env = Go1VecEnv(cfg.env, seed=cfg.seed, num_envs=n)
+        collector = RolloutCollector(env, algo.policy, t, cfg.trainer.device)
+        return [collector.collect()[0] for _ in range(count)]
     gen = torch.Generator().manual_seed(0)
     return [_make_batch(algo, cfg, t, n, gen) for _ in range(count)]
 
@@ -73,10 +83,10 @@ def through_chunk(batch, cfg):
     return concat_envs([chunk_batch(decode_chunk(payload, cfg), cfg)])
 
 
-def timed_updates(algo, cfg, updates: int, wire: bool = False) -> list[float]:
+def timed_updates(algo, cfg, updates: int, data: str, wire: bool = False) -> list[float]:
     """Seconds of each of ``updates`` updates after one warm-up, on fresh batches (each
     through a rollout chunk first with ``wire``)."""
-    work = batches(algo, cfg, updates + 1)
+    work = batches(algo, cfg, updates + 1, data)
     if wire:
         work = [through_chunk(b, cfg) for b in work]
     algo.update(work[0])
@@ -100,7 +110,7 @@ def child(args: argparse.Namespace) -> None:
         from services.learner.cts_ppo import CTSPPO
 
         torch.manual_seed(cfg.seed)
-        seconds = timed_updates(CTSPPO(cfg, cfg.trainer.device), cfg, args.updates)
+        seconds = timed_updates(CTSPPO(cfg, cfg.trainer.device), cfg, args.updates, args.data)
     else:
         from common.credentials import Credentials
         from services.learner.service import LearnerService
@@ -111,7 +121,8 @@ def child(args: argparse.Namespace) -> None:
                                  threads=args.threads, credentials=creds)  # fmt: skip
             svc.start()
             try:
-                seconds = timed_updates(svc.alg, cfg, args.updates, args.side == "chunks")
+                seconds = timed_updates(svc.alg, cfg, args.updates, args.data,
+                                        args.side == "chunks")  # fmt: skip
             finally:
                 svc.close()
     print(json.dumps({"side": args.side, "seconds": seconds}))
@@ -128,7 +139,8 @@ def free_port() -> int:
 def run_side(args: argparse.Namespace, side: str, router: str, creds: Path) -> list[float]:
     cmd = [sys.executable, __file__, "--child", side, "--config", str(args.config),
            "--threads", str(args.threads), "--updates", str(args.updates), "--router", router,
-           "--credentials", str(creds), "--port", str(free_port())]  # fmt: skip
+           "--credentials", str(creds), "--port", str(free_port()), "--data", args.data,
+           ]  # fmt: skip
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
     out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env, cwd=ROOT)
     return json.loads(out.stdout.strip().splitlines()[-1])["seconds"]
@@ -140,6 +152,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--rounds", type=int, default=4)
     parser.add_argument("--updates", type=int, default=3, help="timed, per process")
+    parser.add_argument("--data", choices=("random", "env"), default="random")
     parser.add_argument("--child", choices=SIDES, dest="side", help=argparse.SUPPRESS)
     parser.add_argument("--router", help=argparse.SUPPRESS)
     parser.add_argument("--credentials", help=argparse.SUPPRESS)
@@ -179,8 +192,8 @@ def main() -> None:
         finally:
             proc.terminate()
             proc.wait(30)
-    print(f"config {args.config.name}, {args.threads} threads, {args.rounds} rounds x "
-          f"{args.updates} updates per side")  # fmt: skip
+    print(f"config {args.config.name}, {args.data} batches, {args.threads} threads, "
+          f"{args.rounds} rounds x {args.updates} updates per side")  # fmt: skip
     for side in SIDES:
         v = medians[side]
         print(f"  {side:<8} update s: median {statistics.median(v):.3f} "
