@@ -22,9 +22,9 @@ before the updates, with the side's own policy):
       so the update sees the batch's memory layout after the wire.
 Each process runs one untimed warm-up update, then ``--updates`` timed ones; the sides
 rotate (abc, cba, ...) for ``--rounds`` rounds, 2 s apart. It prints each side's median
-update seconds and the per-round ratios (b) / (a) and (c) / (a). Ratios near 1 put the
-cluster's slower update outside the learner process (its neighbours on the same cores);
-above 1, inside it.
+update seconds and the per-round ratios (b) / (a) and (c) / (a). Ratios near 1 put a
+cluster's slower update outside what the learner process does around its update; above
+1, inside it.
 """
 
 from __future__ import annotations
@@ -142,7 +142,9 @@ def run_side(args: argparse.Namespace, side: str, router: str, creds: Path) -> l
            "--credentials", str(creds), "--port", str(free_port()), "--data", args.data,
            ]  # fmt: skip
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env, cwd=ROOT)
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
+    if out.returncode != 0:
+        sys.exit(f"the {side} side failed ({out.returncode}):\n{out.stderr[-4000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])["seconds"]
 
 

@@ -333,8 +333,9 @@ def test_a_killed_actor_gives_its_slots_to_a_new_one(cluster, session) -> None:
     )
     # they kept their levels in the pool and came to a3 with them: the levels a3 was handed,
     # from its log (the state may already hold a3's first outcomes: 0.4 s episodes)
-    wait_until(lambda: "leased slots" in cluster.log("a3"), 30, "a3's lease in its log")
-    leased = re.search(r"leased slots \(slot:level\) ([\d: ]+)", cluster.log("a3"))
+    lease = re.compile(r"leased slots \(slot:level\) ([\d: ]+)\n")
+    wait_until(lambda: lease.search(cluster.log("a3")) is not None, 30, "a3's lease in its log")
+    leased = lease.search(cluster.log("a3"))
     assert leased is not None
     handed = dict(tuple(map(int, pair.split(":"))) for pair in leased.group(1).split())
     assert handed == free
