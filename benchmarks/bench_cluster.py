@@ -1,6 +1,7 @@
-"""The local cluster (1 actor + learner over Zenoh) against the in-process trainer, one run.
+"""The local cluster (1 actor + learner over Zenoh) against the in-process trainer, taking turns.
 
     python benchmarks/bench_cluster.py [--config configs/compact_cpu.yaml] [--iterations 8]
+        [--rounds 3]
 
 All run the same config: the actor has the in-process trainer's envs, and the learner's
 batch is one actor chunk (``envs x steps_per_env`` env-steps), so all do the same work per
@@ -18,9 +19,12 @@ Also from the actor's endpoint: the share of its wall time spent encoding and pu
 rollouts, message bytes per env-step, and the time from the learner publishing weights to
 the actor's first step with them (the last swap, sampled once per second), and from the
 learner's: its update seconds, beside the in-process trainer's time outside collection.
-And each process's CPU use, sampled every 0.1 s from ``/proc``: the cores each of them used
-while the learner was busy (at least three quarters of its threads' cores in a sample,
-that is, while it updated), so that what runs beside the update on the same cores shows.
+The three sides take turns for ``--rounds`` rounds (abc, cba, ...), so that the machine's
+drift over minutes falls on all of them; it prints each round's ratios and the median and
+range over the rounds. And each process's CPU use, sampled every 0.1 s from ``/proc``:
+the cores each of them used while the learner was busy (at least three quarters of its
+threads' cores in a sample, that is, while it updated), so that what runs beside the
+update on the same cores shows.
 """
 
 from __future__ import annotations
@@ -224,59 +228,87 @@ def run_cluster(
     }
 
 
+def cluster_config(config: Path, lag: int, chunk: int, tmp: Path) -> Path:
+    """``config`` with one chunk a batch and ``max_policy_lag`` = ``lag``, written to tmp."""
+    data = yaml.safe_load(config.read_text()) or {}
+    cluster = data.setdefault("cluster", {})
+    cluster["learner_batch_env_steps"] = chunk  # one chunk a batch
+    cluster["max_policy_lag"] = lag
+    path = tmp / f"bench-lag{lag}.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, default=Path("configs/compact_cpu.yaml"))
     parser.add_argument("--iterations", type=int, default=8)
+    parser.add_argument("--rounds", type=int, default=3, help="of all three sides, in turn")
     args = parser.parse_args()
     from common.config import load_config
     from services.cluster.cores import thread_split
 
     cfg = load_config(args.config)
     chunk = cfg.env.num_envs * cfg.trainer.steps_per_env
-    in_process, in_process_update = run_in_process(cfg, args.iterations)
     cores = os.cpu_count() or 1
-    runs = {}
-    for name, lag in (("hand-off", 0), ("overlapped", 4)):
-        threads = thread_split(cores, 1, handoff=lag == 0)
-        data = yaml.safe_load(args.config.read_text()) or {}
-        cluster = data.setdefault("cluster", {})
-        cluster["learner_batch_env_steps"] = chunk  # one chunk a batch
-        cluster["max_policy_lag"] = lag
-        with tempfile.TemporaryDirectory() as tmp:
-            bench_cfg = Path(tmp) / "bench.yaml"
-            bench_cfg.write_text(yaml.safe_dump(data))
-            label = f"{name}, threads learner {threads[0]} actor {threads[1]}"
-            runs[label] = run_cluster(bench_cfg, args.iterations, threads)
+    modes = {"hand-off": 0, "overlapped": 4}
+    threads = {m: thread_split(cores, 1, handoff=lag == 0) for m, lag in modes.items()}
+    sides = ["in-process", *modes]
+    runs: dict[str, list[dict]] = {side: [] for side in sides}
+    with tempfile.TemporaryDirectory() as tmp:
+        configs = {m: cluster_config(args.config, lag, chunk, Path(tmp))
+                   for m, lag in modes.items()}  # fmt: skip
+        for r in range(args.rounds):
+            order = sides if r % 2 == 0 else sides[::-1]
+            for side in order:
+                if side == "in-process":
+                    rate, update_s = run_in_process(cfg, args.iterations)
+                    runs[side].append({"rate": rate, "update_s": update_s})
+                else:
+                    runs[side].append(run_cluster(configs[side], args.iterations, threads[side]))
+            ratios = ", ".join(
+                f"{m} {runs[m][-1]['rate'] / runs['in-process'][-1]['rate']:.2f}" for m in modes
+            )
+            rate = runs["in-process"][-1]["rate"]
+            print(f"round {r + 1} ({', '.join(order)}): in-process {rate:,.0f} env-steps/s; "
+                  f"{ratios}", flush=True)  # fmt: skip
     print(
         f"{args.config}: {cfg.env.num_envs} envs x {cfg.trainer.steps_per_env} steps per "
-        f"iteration, {args.iterations} timed iterations, {cores} cores"
+        f"iteration, {args.iterations} timed iterations, {args.rounds} rounds, {cores} cores"
     )
-    print(f"{'run':<52}{'env-steps/s':>12}{'vs in-process':>15}")
-    print(f"{'(a) in-process trainer':<52}{in_process:>12,.0f}{1.0:>15.2f}")
-    for letter, (name, r) in zip("bc", runs.items(), strict=True):
-        label = f"({letter}) cluster {name}"
-        print(f"{label:<52}{r['rate']:>12,.0f}{r['rate'] / in_process:>15.2f}")
+    base = [r["rate"] for r in runs["in-process"]]
+    print(f"{'run':<52}{'env-steps/s':>12}{'vs in-process, median (min-max)':>34}")
+    print(f"{'(a) in-process trainer':<52}{statistics.median(base):>12,.0f}")
+    for letter, m in zip("bc", modes, strict=True):
+        label = f"({letter}) cluster {m}, threads learner {threads[m][0]} actor {threads[m][1]}"
+        rates = [r["rate"] for r in runs[m]]
+        ratio = [x / b for x, b in zip(rates, base, strict=True)]
+        print(f"{label:<52}{statistics.median(rates):>12,.0f}"
+              f"{statistics.median(ratio):>20.2f} ({min(ratio):.2f}-{max(ratio):.2f})")  # fmt: skip
+    updates = {side: statistics.median(r["update_s"] for r in runs[side]) for side in sides}
     print(
-        f"update seconds: in-process {in_process_update:.2f} (iteration time outside collection); "
-        + "; ".join(f"{n.split(',')[0]} {r['update_s']:.2f}" for n, r in runs.items())
-        + " (learner_update_seconds, median of 1 s samples)"
+        "update seconds, median over rounds: "
+        + "; ".join(f"{side} {u:.2f}" for side, u in updates.items())
+        + " (in-process: iteration time outside collection; cluster: learner_update_seconds,"
+        " median of 1 s samples)"
     )
-    for name, r in runs.items():
-        delays = r["weights_delay"]
+    for m in modes:
+        last = runs[m][-1]
+        delays = [d for r in runs[m] for d in r["weights_delay"]]
         delay = (
             f"median {statistics.median(delays) * 1e3:.0f} ms, max {max(delays) * 1e3:.0f} ms"
             if delays
             else "not sampled"
         )
+        publish = statistics.median(r["publish_share"] for r in runs[m])
         print(
-            f"{name}: actor encoding + publishing {r['publish_share']:.1%} of its wall time; "
-            f"{r['bytes_per_step']:,.0f} bytes per env-step; weights published -> in use: "
-            f"{delay}"
+            f"{m}: actor encoding + publishing {publish:.1%} of its wall time; "
+            f"{last['bytes_per_step']:,.0f} bytes per env-step; weights "
+            f"published -> in use: {delay}"
         )
-        count, cores_of = r["while_updating"]
+        count, cores_of = last["while_updating"]
         print(
-            f"{name}: cores used while the learner updated ({count} samples of 0.1 s): "
+            f"{m}: cores used while the learner updated (last round, {count} samples of 0.1 s): "
             + ", ".join(f"{n} {c:.2f}" for n, c in cores_of.items())
         )
 
