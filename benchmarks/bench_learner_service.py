@@ -128,15 +128,9 @@ def child(args: argparse.Namespace) -> None:
     print(json.dumps({"side": args.side, "seconds": seconds}))
 
 
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def run_side(args: argparse.Namespace, side: str, router: str, creds: Path) -> list[float]:
+    from bench_cluster import free_port
+
     cmd = [sys.executable, __file__, "--child", side, "--config", str(args.config),
            "--threads", str(args.threads), "--updates", str(args.updates), "--router", router,
            "--credentials", str(creds), "--port", str(free_port()), "--data", args.data,
@@ -163,6 +157,8 @@ def main() -> None:
     if args.side:
         child(args)
         return
+    from bench_cluster import free_port
+
     from common.credentials import make_credentials
 
     with tempfile.TemporaryDirectory() as tmp:
