@@ -2,6 +2,7 @@
 
     python benchmarks/bench_learning.py [--minutes 60] [--config configs/compact_cpu.yaml]
         [--actors 2] [--out runs/bench-learning] [--interval 30] [--eval-episodes 3]
+        [--set cluster.chunks_ahead=2 ...] [--init CHECKPOINT]
 
 Runs the local cluster (``python -m services.cluster``: router, learner, curriculum service
 and ``--actors`` actors) on a fresh run folder, with the config's iteration budget lifted so
@@ -27,6 +28,11 @@ the goals name (``eval01_student/``, ``eval01_teacher/``).
 Then time-to-walk: the checkpoints nearest to every 5 minutes of the run are evaluated
 together on flat ground (levels 0-1, the same commands, ``--eval-episodes`` each; the
 student path) and the first one whose eta is at most 0.20 is named (``time_to_walk/``).
+``--eval-episodes 0`` skips them. ``--set PATH=VALUE`` changes one config field (YAML
+value) and ``--init CHECKPOINT`` starts the learner from a trained checkpoint with fresh
+levels, so that the arms of an A/B differ in one field and start where the policy walks.
+Each row also carries the learner's chunks used so far, their mean policy lag (versions)
+and the chunks dropped as stale.
 ``--post-only`` runs just these evaluations on an existing ``--out``; ``--plot-runs A B``
 draws several finished runs into one figure (mean and min-max band).
 """
@@ -36,6 +42,7 @@ from __future__ import annotations
 import argparse
 import csv
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -48,6 +55,8 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench_learning_probe import with_setting  # noqa: E402
+
 from evaluation.protocol import SEEN_TERRAINS  # noqa: E402
 from sim.env import END_CAUSES  # noqa: E402
 
@@ -55,7 +64,7 @@ FIELDS = ["wall_s", "env_steps", "iteration", "terrain", "level_mean", "episodes
           "successes", "failures", "success_rate", "failure_rate", "episode_length",
           "tracking_fraction",
           *(f"ends_{c}" for c in END_CAUSES), "leg_contact_episodes",
-          "leg_contact_successes"]  # fmt: skip
+          "leg_contact_successes", "chunks_used", "policy_lag_mean", "chunks_stale"]  # fmt: skip
 
 
 def scrape(port: int) -> list[tuple[str, dict[str, str], float]]:
@@ -107,6 +116,10 @@ class Recorder:
             for t in tasks
         }  # fmt: skip
         self.history.append((wall_s, counts))
+        lag_n = total(learner, "learner_policy_lag_versions_count")
+        lag_sum = total(learner, "learner_policy_lag_versions_sum")
+        stale = sum(v for n, labels, v in learner if n == "learner_messages_dropped_total"
+                    and labels.get("reason") == "stale")  # fmt: skip
         then = next((c for w, c in self.history if w >= wall_s - self.window_s), counts)
         rows = []
         for t in tasks:
@@ -128,6 +141,9 @@ class Recorder:
                 **{f"ends_{c}": int(sum(ends[c].get(t, []))) for c in END_CAUSES},
                 "leg_contact_episodes": int(sum(sum(v.get(t, [])) for v in legs.values())),
                 "leg_contact_successes": int(sum(legs["success"].get(t, []))),
+                "chunks_used": int(lag_n),
+                "policy_lag_mean": lag_sum / lag_n if lag_n else float("nan"),
+                "chunks_stale": int(stale),
             })  # fmt: skip
         self.rows += rows
         return rows
@@ -279,7 +295,10 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "runs" / "bench-learning")
     parser.add_argument("--interval", type=float, default=30.0, help="s between samples")
     parser.add_argument("--window", type=float, default=5.0, help="min, success-rate window")
-    parser.add_argument("--eval-episodes", type=int, default=3)
+    parser.add_argument("--eval-episodes", type=int, default=3, help="0: no evaluation")
+    parser.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
+                        help="one config field (YAML value), e.g. cluster.chunks_ahead=2")
+    parser.add_argument("--init", type=Path, help="checkpoint the learner starts from")
     parser.add_argument("--port", type=int, default=17447, help="router port")
     parser.add_argument("--metrics-base", type=int, default=19100)
     parser.add_argument("--post-only", action="store_true",
@@ -306,6 +325,14 @@ def main() -> None:
     data = yaml.safe_load(args.config.read_text()) or {}
     data.setdefault("trainer", {})["iterations"] = 10**8  # the wall-clock budget ends it
     data["trainer"]["keep_checkpoints"] = 10**6  # all of them, for time-to-walk
+    for item in args.set:
+        path, sep, text = item.partition("=")
+        if not sep:
+            sys.exit(f"--set needs PATH=VALUE, got {item!r}")
+        with_setting(data, path, yaml.safe_load(text))
+    if args.init is not None:  # the learner resumes from its copy; levels start fresh
+        (run_dir / "checkpoints").mkdir(parents=True)
+        shutil.copy(args.init, run_dir / "checkpoints" / args.init.name)
     config = out / "config.yaml"
     config.write_text(yaml.safe_dump(data))
     cmd = [sys.executable, "-m", "services.cluster", "--config", str(config), "--actors",
@@ -334,7 +361,8 @@ def main() -> None:
         cluster.wait(120)
     title = f"{args.config.name}, {args.actors} actors, {args.minutes:g} min"
     plot([rec.rows], TRAIN_TASKS, out / "learning.png", title)
-    post(out, config, args.eval_episodes)
+    if args.eval_episodes > 0:
+        post(out, config, args.eval_episodes)
 
 
 if __name__ == "__main__":

@@ -445,6 +445,12 @@ class ClusterConfig(_Model):
         ge=0,
         description="older chunks (in versions) are dropped; 0: actors wait during updates",
     )
+    chunks_ahead: int = Field(
+        1,
+        ge=1,
+        description="chunks an actor may have in flight beyond its share of a batch while "
+        "the learner updates (services/actor/pacing.py); with max_policy_lag 0 it is 0",
+    )
     learner_queue_bytes: int = Field(
         1 << 30, ge=1 << 20, description="rollout bytes that may wait for the learner"
     )

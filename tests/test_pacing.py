@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
-from services.actor.pacing import ChunkWindow
+from common.config import ClusterConfig
+from services.actor.pacing import ChunkWindow, pacing_ahead
 
 
 class Sim:
@@ -38,14 +41,21 @@ class Sim:
 
 
 @pytest.mark.parametrize("share", [1, 2, 3])
-def test_chunks_are_used_one_version_old_and_the_queue_stays_short(share: int) -> None:
-    sim = Sim(ahead=1, share=share)
+@pytest.mark.parametrize("ahead", [1, 2, 4])
+def test_a_window_bounds_the_lag_and_the_queue(ahead: int, share: int) -> None:
+    sim = Sim(ahead=ahead, share=share)
     lags = []
     for _ in range(30):  # a learner slower than the actor: the actor always fills its window
         sim.send_while_allowed()
         lags += sim.update()
-        assert len(sim.queue) <= 1
-    assert max(lags[share:]) <= 1  # after the first batch: one version old at most
+        assert len(sim.queue) <= ahead
+    # after the first batches the oldest waiting chunk is ceil(ahead / share) versions old
+    assert max(lags[5 * share :]) == math.ceil(ahead / share)
+
+
+def test_hand_off_needs_no_chunks_ahead() -> None:
+    assert pacing_ahead(ClusterConfig(max_policy_lag=0, chunks_ahead=4)) == 0
+    assert pacing_ahead(ClusterConfig(max_policy_lag=4, chunks_ahead=2)) == 2
 
 
 def test_a_surplus_is_used_up_instead_of_kept() -> None:

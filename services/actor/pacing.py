@@ -6,9 +6,11 @@ batch or dropped it. Each weights message carries the actor's share of a batch
 learner is done with its chunks (``chunks_done``: its last chunk received less those
 still queued). The actor sends while fewer than its share plus
 ``ahead`` chunks are in flight, and otherwise waits for the next weights. With ``ahead`` = 1
-(``cluster.max_policy_lag`` > 0) the actors collect the next batch while the learner
-updates on this one, so a chunk waits about one update and is used one version old; with
-``ahead`` = 0 they hand off: a share, then wait for the update.
+(``cluster.chunks_ahead``, the default, when ``cluster.max_policy_lag`` > 0) the actors
+collect the next batch while the learner updates on this one, so a chunk waits about one
+update and is used one version old; with ``ahead`` = 0 (``max_policy_lag`` 0) they hand
+off: a share, then wait for the update. A larger ``ahead`` lets a fast actor run further
+ahead, at the cost of a larger lag.
 
 The window closes the loop on what the learner actually took. A limit per version ("a
 share + 1 chunks on every version") is open: a fast actor sends two shares per version, and
@@ -17,6 +19,14 @@ for good, so every chunk waits for as many updates as the surplus holds batches.
 """
 
 from __future__ import annotations
+
+from common.config import ClusterConfig
+
+
+def pacing_ahead(cluster: ClusterConfig) -> int:
+    """Chunks beyond its share an actor may have in flight: ``chunks_ahead``, or 0 for the
+    hand-off (``max_policy_lag`` 0), where any chunk sent during an update goes stale."""
+    return cluster.chunks_ahead if cluster.max_policy_lag > 0 else 0
 
 
 class ChunkWindow:

@@ -63,7 +63,7 @@ from common.transport import RELIABLE, query, query_reply, wait_for
 from common.wire import DecodeError, decode, encode
 from services.actor.assignments import fixed_assignments
 from services.actor.collector import RolloutCollector, RolloutInfo
-from services.actor.pacing import ChunkWindow
+from services.actor.pacing import ChunkWindow, pacing_ahead
 from sim.curriculum_step import advance_levels, hand_over
 from sim.env import END_CAUSES, EpisodeOutcome, Go1VecEnv
 
@@ -194,7 +194,7 @@ class ActorService(Service):
         self.cfg = self._fetch_config()
         cfg = self.cfg
         self.drops.interval = cfg.cluster.drop_log_s
-        self.window = ChunkWindow(ahead=1 if cfg.cluster.max_policy_lag > 0 else 0)
+        self.window = ChunkWindow(pacing_ahead(cfg.cluster))
         self.policy = CTSPolicy(cfg.policy, cfg.env).eval()
         self._shapes = {n: (t.dtype, tuple(t.shape)) for n, t in self.policy.state_dict().items()}
         self.declare(
