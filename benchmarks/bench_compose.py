@@ -1,16 +1,23 @@
 """Throughput in containers against processes: the compose cluster against the same cluster
-as processes (``python -m services.cluster``), same config, same number of actors, one
-after the other on this machine.
+as processes (``python -m services.cluster``), same config, same number of actors, the
+sides taking turns on this machine.
 
-    python benchmarks/bench_compose.py [--minutes 5] [--warmup 2] [--actors 2] [--debian]
+    python benchmarks/bench_compose.py [--minutes 4] [--warmup 1.5] [--actors 2] [--rounds 3]
+        [--debian] [--unplanned]
 
-Both sides: env-steps/s into the learner's updates (``learner_env_steps_total``, read
+Sides: (p) the processes; (c) compose with the launcher's core plan
+(``services/cluster/cores.py``: an override with the learner's and the actors' torch threads
+and, in the overlapped mode, disjoint cores, ``cpuset``); with ``--unplanned`` also (u)
+compose as ``compose.yaml`` alone runs it (each service's default threads, no cores). They
+run in rounds, in turn (pcu, ucp, ...), so that the machine's drift does not enter the
+ratios. Each side: env-steps/s into the learner's updates (``learner_env_steps_total``, read
 from the learner's own endpoint; in compose from inside its container) between the end of
 the warm-up and ``--minutes`` later. Both run on mutual TLS; compose without Prometheus and
 Grafana, which the processes side does not run either. ``--debian`` builds on the Debian
 base image (``compose.debian.yaml``; ``deploy/images/build-debian-base`` first), for
 machines without an image registry. Needs Docker with Compose v2 and ``deploy/wheelhouse``
-(``deploy/images/build-wheelhouse``). The ratio is compose / processes.
+(``deploy/images/build-wheelhouse``). It prints each round and the ratios to the processes
+of the same round: median and range.
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ import argparse
 import os
 import secrets
 import signal
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -29,6 +37,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_cluster import free_port, scrape
+
+from common.config import load_config
+from services.cluster.cores import CorePlan, compose_override, core_plan
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE_DIR = ROOT / "deploy" / "compose"
@@ -68,7 +79,9 @@ def run_processes(config: str, actors: int, warmup_s: float, window_s: float) ->
             p.wait(120)
 
 
-def run_compose(config: str, actors: int, warmup_s: float, window_s: float, debian: bool) -> float:
+def run_compose(config: str, actors: int, warmup_s: float, window_s: float, debian: bool,
+                plan: CorePlan | None) -> float:  # fmt: skip
+    """Env-steps/s of the compose cluster, with ``plan``'s override (None: without one)."""
     with tempfile.TemporaryDirectory() as tmp:
         from common.credentials import make_credentials
 
@@ -78,7 +91,11 @@ def run_compose(config: str, actors: int, warmup_s: float, window_s: float, debi
             CTS_ROUTER_PORT=str(free_port()),
             GRAFANA_ADMIN_PASSWORD=secrets.token_hex(16),
         )  # fmt: skip
-        files = ["-f", "compose.yaml"] + (["-f", "compose.debian.yaml"] if debian else [])
+        files = compose_files(debian)
+        if plan is not None:
+            override = Path(tmp) / "cores.yaml"
+            override.write_text(compose_override(plan))
+            files += ["-f", str(override)]
 
         def compose(*args: str) -> None:
             subprocess.run(["docker", "compose", *files, *args], cwd=COMPOSE_DIR, env=env,
@@ -102,7 +119,6 @@ def run_compose(config: str, actors: int, warmup_s: float, window_s: float, debi
                 if line.startswith(STEPS + "{")
             )
 
-        compose("build")
         try:
             compose("up", "-d", "--scale", f"actor={actors}", "router", "learner", "curriculum",
                     "actor")  # fmt: skip
@@ -111,22 +127,51 @@ def run_compose(config: str, actors: int, warmup_s: float, window_s: float, debi
             compose("down", "-v")
 
 
+def compose_files(debian: bool) -> list[str]:
+    return ["-f", "compose.yaml"] + (["-f", "compose.debian.yaml"] if debian else [])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default="configs/compact_cpu.yaml")
     ap.add_argument("--actors", type=int, default=2)
-    ap.add_argument("--minutes", type=float, default=5.0, help="measured window per side")
-    ap.add_argument("--warmup", type=float, default=2.0, help="minutes of training first")
+    ap.add_argument("--minutes", type=float, default=4.0, help="measured window per side")
+    ap.add_argument("--warmup", type=float, default=1.5, help="minutes of training first")
+    ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--debian", action="store_true", help="the Debian images")
+    ap.add_argument("--unplanned", action="store_true", help="also compose without the plan")
     args = ap.parse_args()
     warmup, window = args.warmup * 60, args.minutes * 60
-    print(f"config {args.config}, {args.actors} actors, {os.cpu_count()} cores; "
-          f"{args.warmup:g} min warm-up, {args.minutes:g} min measured per side")  # fmt: skip
-    procs = run_processes(args.config, args.actors, warmup, window)
-    print(f"processes (services.cluster): {procs:8,.0f} env-steps/s", flush=True)
-    comp = run_compose(args.config, args.actors, warmup, window, args.debian)
-    print(f"compose ({'Debian' if args.debian else 'default'} images): {comp:8,.0f} env-steps/s")
-    print(f"compose / processes: x{comp / procs:.2f}")
+    cfg = load_config(args.config)
+    plan = core_plan(os.cpu_count() or 1, args.actors, cfg.cluster.max_policy_lag == 0)
+    sides = {
+        "processes": lambda: run_processes(args.config, args.actors, warmup, window),
+        "compose, core plan": lambda: run_compose(args.config, args.actors, warmup, window,
+                                                  args.debian, plan),
+    }  # fmt: skip
+    if args.unplanned:
+        sides["compose, no plan"] = lambda: run_compose(
+            args.config, args.actors, warmup, window, args.debian, None
+        )
+    print(f"config {args.config}, {args.actors} actors, {os.cpu_count()} cores, load average "
+          f"{os.getloadavg()[0]:.2f}; {args.warmup:g} min warm-up, {args.minutes:g} min "
+          f"measured per side, {args.rounds} rounds; core plan {plan}")  # fmt: skip
+    subprocess.run(["docker", "compose", *compose_files(args.debian), "build"], cwd=COMPOSE_DIR,
+                   env=dict(os.environ, GRAFANA_ADMIN_PASSWORD="unused"), check=True,
+                   capture_output=True)  # fmt: skip
+    rates: dict[str, list[float]] = {name: [] for name in sides}
+    for r in range(args.rounds):
+        order = list(sides) if r % 2 == 0 else list(reversed(sides))
+        for name in order:
+            rates[name].append(sides[name]())
+        print(f"round {r + 1} ({', '.join(order)}): " + "; ".join(
+            f"{n} {rates[n][-1]:,.0f}" for n in sides) + " env-steps/s", flush=True)  # fmt: skip
+    procs = rates["processes"]
+    for name in sides:
+        ratios = [x / p for x, p in zip(rates[name], procs, strict=True)]
+        print(f"{name:20s} {statistics.median(rates[name]):8,.0f} env-steps/s (median)   "
+              f"/ processes: {statistics.median(ratios):.2f} "
+              f"({min(ratios):.2f}-{max(ratios):.2f})")  # fmt: skip
 
 
 if __name__ == "__main__":

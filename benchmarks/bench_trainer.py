@@ -1,15 +1,18 @@
 """In-process trainer throughput against the env alone, on this CPU, in one run.
 
     python benchmarks/bench_trainer.py [--config configs/compact_cpu.yaml] [--iterations 4]
-                                       [--threads 2]
+                                       [--threads 2] [--rounds 3]
 
 Two measurements of the same config, each in its own process with ``--threads`` torch
-threads on the first ``--threads`` cores:
+threads on the first ``--threads`` cores, taking turns over ``--rounds`` (ab, ba, ab, ...)
+so that the machine's drift does not enter the ratio:
   (a) env alone: ``Go1VecEnv.step`` with the trainer's assignments and random actions, the
       bound the trainer cannot beat;
   (b) trainer:   ``Trainer.train`` (rollout with policy inference, then the full update),
       after one warm-up iteration; env-steps/s over the timed iterations, and how its time
       splits between collecting and updating.
+It prints each round, then the median of each side and the median and range of the
+per-round ratios.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import contextlib
 import io
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -91,6 +95,7 @@ def main() -> None:
     parser.add_argument("--config", type=Path, default=Path("configs/compact_cpu.yaml"))
     parser.add_argument("--iterations", type=int, default=4)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=3, help="of both sides, in turn")
     parser.add_argument("--mode", choices=["env", "trainer"], help=argparse.SUPPRESS)
     args = parser.parse_args()
     from common.config import load_config
@@ -103,22 +108,37 @@ def main() -> None:
         print(json.dumps(out))
         return
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads))
-    res = {}
-    for mode in ("env", "trainer"):
+
+    def run(mode: str) -> dict:
         cmd = [sys.executable, __file__, "--mode", mode, "--config", str(args.config),
                "--iterations", str(args.iterations), "--threads", str(args.threads)]  # fmt: skip
         out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
-        res[mode] = json.loads(out.strip().splitlines()[-1])
-    e, t = res["env"], res["trainer"]
+        return json.loads(out.strip().splitlines()[-1])
+
     n, steps = cfg.env.num_envs, cfg.trainer.steps_per_env
     print(f"{args.config}: {n} envs x {steps} steps per iteration, {args.iterations} timed "
-          f"iterations, {args.threads} threads")  # fmt: skip
-    print(f"{'run':<30}{'env-steps/s':>12}{'vs env alone':>14}")
-    print(f"{'(a) env alone, random actions':<30}{e['rate']:>12,.0f}{1.0:>14.2f}")
-    print(f"{'(b) in-process trainer':<30}{t['rate']:>12,.0f}{t['rate'] / e['rate']:>14.2f}")
-    print(f"trainer time: collect {t['collect'] / t['wall']:.0%} (env + policy inference), "
-          f"update {t['update'] / t['wall']:.0%}, {t['wall'] / args.iterations:.2f} s per "
-          f"iteration")  # fmt: skip
+          f"iterations, {args.threads} threads, {args.rounds} rounds, load average "
+          f"{os.getloadavg()[0]:.2f}")  # fmt: skip
+    res: dict[str, list[dict]] = {"env": [], "trainer": []}
+    for r in range(args.rounds):
+        order = ("env", "trainer") if r % 2 == 0 else ("trainer", "env")
+        for mode in order:
+            res[mode].append(run(mode))
+        e, t = res["env"][-1]["rate"], res["trainer"][-1]["rate"]
+        print(f"round {r + 1} ({', '.join(order)}): env alone {e:,.0f}, trainer {t:,.0f} "
+              f"env-steps/s ({t / e:.2f})", flush=True)  # fmt: skip
+    ratios = [t["rate"] / e["rate"] for e, t in zip(res["env"], res["trainer"], strict=True)]
+    e_med = statistics.median(x["rate"] for x in res["env"])
+    t_med = statistics.median(x["rate"] for x in res["trainer"])
+    print(f"{'run':<30}{'env-steps/s':>12}   vs env alone, median (min-max)")
+    print(f"{'(a) env alone, random actions':<30}{e_med:>12,.0f}")
+    print(f"{'(b) in-process trainer':<30}{t_med:>12,.0f}   {statistics.median(ratios):.2f} "
+          f"({min(ratios):.2f}-{max(ratios):.2f})")  # fmt: skip
+    collect = statistics.median(t["collect"] / t["wall"] for t in res["trainer"])
+    update = statistics.median(t["update"] / t["wall"] for t in res["trainer"])
+    per_it = statistics.median(t["wall"] for t in res["trainer"]) / args.iterations
+    print(f"trainer time (medians): collect {collect:.0%} (env + policy inference), update "
+          f"{update:.0%}, {per_it:.2f} s per iteration")
 
 
 if __name__ == "__main__":

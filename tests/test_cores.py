@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import pytest
+import yaml
 
-from services.cluster.cores import thread_split
+from services.cluster.cores import core_plan, cpuset, main, thread_split
 
 
 @pytest.mark.parametrize("cores", [1, 2, 8, 16])
@@ -25,3 +26,32 @@ def test_handoff_gives_the_learner_every_core_and_splits_them_among_actors(cores
     assert actor >= 1
     if cores >= actors:  # the actors share every core, none oversubscribed
         assert actors * actor <= cores < actors * (actor + 1)
+
+
+@pytest.mark.parametrize("cores", [2, 3, 8, 16])
+@pytest.mark.parametrize("actors", [1, 2, 5])
+def test_overlapped_plan_pins_the_learner_and_the_actors_to_disjoint_cores(cores, actors) -> None:
+    plan = core_plan(cores, actors, handoff=False)
+    assert (plan.learner_threads, plan.actor_threads) == thread_split(cores, actors, False)
+    assert set(plan.learner_cpus).isdisjoint(plan.actor_cpus)
+    assert sorted(plan.learner_cpus + plan.actor_cpus) == list(range(cores))
+    assert len(plan.learner_cpus) == plan.learner_threads  # one thread per pinned core
+
+
+def test_handoff_and_one_core_pin_nothing() -> None:
+    assert core_plan(8, 2, handoff=True).learner_cpus is None
+    assert core_plan(1, 2, handoff=False).actor_cpus is None
+
+
+def test_cpuset_text_is_dockers() -> None:
+    assert cpuset((0,)) == "0"
+    assert cpuset((3, 1, 2)) == "1-3"
+    assert cpuset((0, 2, 3, 5)) == "0,2-3,5"
+
+
+def test_the_compose_override_carries_the_plan(capsys) -> None:
+    main(["--actors", "2", "--cores", "4"])  # the default config: overlapped
+    override = yaml.safe_load(capsys.readouterr().out)
+    learner, actor = override["services"]["learner"], override["services"]["actor"]
+    assert learner == {"environment": {"CTS_THREADS": "2"}, "cpuset": "0-1"}
+    assert actor == {"environment": {"CTS_THREADS": "1"}, "cpuset": "2-3"}

@@ -9,6 +9,7 @@ refused by the router (access control) or by the services (sender checks), and c
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -382,7 +383,9 @@ def test_an_actor_whose_id_is_in_use_stops(secure: Secure, intruder: zenoh.Sessi
 
 
 # ---------------------------------------------------------------------- the actor's side
-def test_an_actor_takes_weights_only_from_a_live_learner_and_never_older(tmp_path) -> None:
+def test_an_actor_takes_weights_only_from_a_live_learner_and_never_older(
+    caplog, monkeypatch
+) -> None:
     from batches import small_config
 
     from common.models.cts_policy import CTSPolicy
@@ -398,7 +401,7 @@ def test_an_actor_takes_weights_only_from_a_live_learner_and_never_older(tmp_pat
     learner = CTSPolicy(cfg.policy, cfg.env)
 
     def offer(session: str, version: int) -> int:
-        actor._take_weights(weights_message(learner, session, version))
+        actor._take_weights(weights_message(learner, session, version), "published")
         actor._swap_weights()
         return actor.version
 
@@ -413,3 +416,10 @@ def test_an_actor_takes_weights_only_from_a_live_learner_and_never_older(tmp_pat
     assert offer(S1, 9) == 2
     drops = actor.drops.counts()
     assert drops[("weights", "unknown_learner")] == 2 and drops[("weights", "old_version")] == 1
+    # weights that waited long before use are logged with the way they came
+    actor._take_weights(weights_message(learner, S2, 4), "queried")
+    real_time = time.time
+    with caplog.at_level(logging.INFO, logger="actor"), monkeypatch.context() as m:
+        m.setattr(time, "time", lambda: real_time() + 3.0)
+        actor._swap_weights()
+    assert "weights v4 in use 3.0" in caplog.text and "(queried)" in caplog.text

@@ -70,6 +70,7 @@ from sim.env import END_CAUSES, EpisodeOutcome, Go1VecEnv
 log = logging.getLogger("actor")
 MAX_CONFIG_BYTES = 1 << 20
 MAX_WAIT_S = 10.0  # longest wait for new weights before collecting on the current ones
+SLOW_WEIGHTS_S = 1.0  # weights older than this when swapped in are logged, with their route
 SLOT_TRIES = 3  # a lease refused as ``no_token`` (the token not seen yet) is asked again
 # a lease refused as ``id_in_use`` is asked again for this long before the actor stops: the
 # token of a process of the same id that died without closing its link lasts Zenoh's lease
@@ -174,7 +175,8 @@ class ActorService(Service):
         self.metrics_port = metrics_port
         self.start_timeout_s = start_timeout_s
         self._lock = threading.Lock()
-        self._pending_weights: tuple[int, dict[str, torch.Tensor], WeightsHeader] | None = None
+        # (version, state, header, how they came: published or queried), until swapped in
+        self._pending_weights: tuple[int, dict[str, torch.Tensor], WeightsHeader, str] | None = None
         self._outbox: list[Outcome] = []  # outcomes of this chunk, sent after it
         self._curricula: set[str] = set()  # live curriculum service sessions
         self._learners: set[str] = set()  # live learner sessions
@@ -244,7 +246,7 @@ class ActorService(Service):
                 raise ConnectionError("stopped while waiting for the learner's weights")
             got = wait_for(self.session, k.weights_latest, None, max(0.1, end - time.monotonic()))
             if got is not None:
-                self._take_weights(got)
+                self._take_weights(got, "queried")
                 self._swap_weights()
             if self.version < 0 and time.monotonic() >= end:
                 raise RuntimeError(
@@ -264,9 +266,9 @@ class ActorService(Service):
     # ------------------------------------------------------------------ callbacks (zenoh threads)
     # No torch ops here, numpy only (see ``decode_weights``).
     def _on_weights(self, sample: zenoh.Sample) -> None:
-        self._take_weights(sample.payload.to_bytes())
+        self._take_weights(sample.payload.to_bytes(), "published")
 
-    def _take_weights(self, payload: bytes) -> None:
+    def _take_weights(self, payload: bytes, route: str) -> None:
         try:
             limit = self.cfg.cluster.max_message_bytes
             header, state = decode_weights(payload, self._shapes, limit)
@@ -278,7 +280,7 @@ class ActorService(Service):
             if reason is None:
                 self._learner_session = header.learner_session
                 self._accepted_version = header.version
-                self._pending_weights = (header.version, state, header)
+                self._pending_weights = (header.version, state, header, route)
                 self._new_weights.set()
         if reason is not None:
             detail = f"v{header.version} of learner session {header.learner_session}"
@@ -336,12 +338,15 @@ class ActorService(Service):
             self._new_weights.clear()
         if pending is None:
             return
-        version, state, header = pending
+        version, state, header, route = pending
         published_at = header.published_at
         self.policy.load_state_dict(state)
         if published_at > 0:
             delay = time.time() - published_at
             self.metrics.weights_delay.labels(*self.metrics.labels).set(delay)
+            if delay > SLOW_WEIGHTS_S:
+                log.info("weights v%d in use %.2f s after the learner made them (%s)",
+                         version, delay, route)  # fmt: skip
         self.version = version
         self.window.on_weights(header.chunks_per_actor, header.chunks_done.get(self.actor))
         self.metrics.version.labels(*self.metrics.labels).set(version)
@@ -503,7 +508,7 @@ class ActorService(Service):
         if need:
             self._request_slots(timeout_s=2.0)
         if need_weights and (got := query(self.session, self.keys.weights_latest, None, 2.0)):
-            self._take_weights(got)
+            self._take_weights(got, "queried")
         self._export_levels()
 
     def _publish(

@@ -3,7 +3,7 @@
 Starts a Zenoh router, the learner, the curriculum service and N actors as separate
 processes on this machine, all on mutual TLS with the run's credentials
 (``<run-dir>/credentials``, made on the first start; ``--insecure``: plain TCP). Their logs
-go to ``<run-dir>/logs/``; ``cores.thread_split`` shares the cores among them. It prints
+go to ``<run-dir>/logs/``; ``cores.core_plan`` shares the cores among them. It prints
 one line per learner iteration (iteration, samples/s, mean reward, actors, curriculum level
 per terrain) and stops everything on Ctrl-C: actors first, then the learner (which writes
 a checkpoint), the curriculum service (which saves its state) and the router. Run it again
@@ -34,7 +34,7 @@ from common.messages import CURRICULUM_SUMMARY, PROGRESS, CurriculumSummary, Pro
 from common.transport import open_client
 from common.wire import DecodeError, decode
 from evaluation.protocol import SEEN_TERRAINS
-from services.cluster.cores import thread_split
+from services.cluster.cores import core_plan
 from services.learner.checkpoint import list_checkpoints
 
 STOP_TIMEOUT_S = 20.0
@@ -83,9 +83,8 @@ class Cluster:
         self._spawn("router", "services.router", "--listen", self.router, *security)
         time.sleep(0.5)
         common = [*config, "--run-dir", str(self.run_dir), "--router", self.router, *security]
-        learner_threads, threads = thread_split(
-            os.cpu_count() or 1, a.actors, self.cfg.cluster.max_policy_lag == 0
-        )
+        plan = core_plan(os.cpu_count() or 1, a.actors, self.cfg.cluster.max_policy_lag == 0)
+        learner_threads, threads = plan.learner_threads, plan.actor_threads
         iterations = ["--iterations", str(a.iterations)] if a.iterations else []
         self._spawn(
             "learner",
