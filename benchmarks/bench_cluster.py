@@ -169,16 +169,13 @@ def run_cluster(
                 *security,
             ],
         ]
+        logs = Path(tmp) / "logs"
+        logs.mkdir()
         try:
-            for cmd in cmds:
-                procs.append(
-                    subprocess.Popen(
-                        [sys.executable, "-m", *cmd],
-                        env=env,
-                        stdout=subprocess.DEVNULL,
-                        stderr=subprocess.DEVNULL,
-                    )
-                )
+            for module, *args in cmds:
+                with (logs / f"{module}.log").open("wb") as log:
+                    argv = [sys.executable, "-m", module, *args]
+                    procs.append(subprocess.Popen(argv, env=env, stdout=log, stderr=log))
                 time.sleep(0.3)
             lp, ap = ports["learner"], ports["actor"]
 
@@ -217,6 +214,9 @@ def run_cluster(
                     p.wait(30)
                 except subprocess.TimeoutExpired:
                     p.kill()
+        # the actor logs weights it used more than a second after the learner made them
+        actor_log = (logs / "services.actor.log").read_text(errors="replace")
+        late = [line for line in actor_log.splitlines() if "after the learner made them" in line]
     d = {n: end[n] - start[n] for n in names}
     return {
         "rate": d["learner_env_steps_total"] / wall,
@@ -225,6 +225,7 @@ def run_cluster(
         "weights_delay": [x for x in delays if x == x],
         "update_s": statistics.median(x for x in updates if x == x),
         "while_updating": sampler.while_busy("learner", 0.75 * threads[0]),
+        "late_weights": late,
     }
 
 
@@ -306,6 +307,9 @@ def main() -> None:
             f"{last['bytes_per_step']:,.0f} bytes per env-step; weights "
             f"published -> in use: {delay}"
         )
+        late = [line for r in runs[m] for line in r["late_weights"]]
+        print(f"{m}: weights in use more than 1 s after they were made: {len(late)}"
+              + "".join(f"\n  {line}" for line in late))  # fmt: skip
         count, cores_of = last["while_updating"]
         print(
             f"{m}: cores used while the learner updated (last round, {count} samples of 0.1 s): "
