@@ -24,7 +24,12 @@ drift over minutes falls on all of them; it prints each round's ratios and the m
 range over the rounds. And each process's CPU use, sampled every 0.1 s from ``/proc``:
 the cores each of them used while the learner was busy (at least three quarters of its
 threads' cores in a sample, that is, while it updated), so that what runs beside the
-update on the same cores shows.
+update on the same cores shows. The overlapped bound: with the learner and the actor each
+on cores of their own, an iteration takes at least the slower of the learner's update and
+the actor's collection (its last chunk's env-steps/s, sampled), so the in-process iteration
+over that bounds (c)'s ratio. The services' logs are kept for each run; the weights the
+actor used more than a second after the learner made them (its log says so, with their
+route) are printed.
 """
 
 from __future__ import annotations
@@ -132,6 +137,10 @@ def run_cluster(
 ) -> dict:
     """One cluster run; ``secure``: mutual TLS and access control (the default), else
     ``--insecure`` plain TCP."""
+    from common.config import load_config
+
+    cfg = load_config(config)
+    chunk_steps = cfg.env.num_envs * cfg.trainer.steps_per_env
     from common.credentials import make_credentials
 
     router = f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_port()}"
@@ -157,7 +166,7 @@ def run_cluster(
             [
                 "services.actor",
                 "--run",
-                yaml.safe_load(config.read_text())["name"],
+                cfg.name,
                 "--id",
                 "bench",
                 "--router",
@@ -197,10 +206,11 @@ def run_cluster(
             )
             t0 = time.perf_counter()
             start = {n: scrape(lp if n.startswith("learner") else ap, n) for n in names}
-            delays, updates = [], []
+            delays, updates, collect_rates = [], [], []
             while scrape(lp, "learner_iteration") < 2 + iterations:
                 delays.append(scrape(ap, "actor_weights_delay_seconds"))
                 updates.append(scrape(lp, "learner_update_seconds"))
+                collect_rates.append(scrape(ap, "actor_env_steps_per_second"))
                 time.sleep(1.0)
             wait_iteration(2 + iterations)
             wall = time.perf_counter() - t0
@@ -224,6 +234,8 @@ def run_cluster(
         "bytes_per_step": d["actor_rollout_bytes_total"] / max(d["actor_env_steps_total"], 1),
         "weights_delay": [x for x in delays if x == x],
         "update_s": statistics.median(x for x in updates if x == x),
+        # the actor's seconds per chunk (its last chunk's env-steps/s, sampled)
+        "collect_s": chunk_steps / statistics.median(x for x in collect_rates if x > 0),
         "while_updating": sampler.while_busy("learner", 0.75 * threads[0]),
         "late_weights": late,
     }
@@ -286,6 +298,13 @@ def main() -> None:
         ratio = [x / b for x, b in zip(rates, base, strict=True)]
         print(f"{label:<52}{statistics.median(rates):>12,.0f}"
               f"{statistics.median(ratio):>20.2f} ({min(ratio):.2f}-{max(ratio):.2f})")  # fmt: skip
+    # overlapped, the learner and the actor each on a core of its own: an iteration takes
+    # the slower of the two, so the in-process iteration over that bounds the ratio
+    bound = [(chunk / b) / max(r["update_s"], r["collect_s"])
+             for r, b in zip(runs["overlapped"], base, strict=True)]  # fmt: skip
+    print(f"overlapped bound: in-process iteration s / max(learner update s, actor collect s) "
+          f"= {statistics.median(bound):.2f} ({min(bound):.2f}-{max(bound):.2f}); actor "
+          f"collect s {statistics.median(r['collect_s'] for r in runs['overlapped']):.2f}")
     updates = {side: statistics.median(r["update_s"] for r in runs[side]) for side in sides}
     print(
         "update seconds, median over rounds: "
