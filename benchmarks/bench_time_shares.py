@@ -2,9 +2,11 @@
 
     python benchmarks/bench_time_shares.py [--config configs/compact_cpu.yaml] [--actors 2]
         [--warmup 60] [--seconds 120] [--rate 50] [--out runs/time-shares]
+        [--set cluster.max_policy_lag=0 ...]
 
 Runs the README's main job (``python -m services.cluster``: router, learner, curriculum
-service and ``--actors`` actors) on a fresh run folder and, after ``--warmup`` seconds,
+service and ``--actors`` actors; ``--set PATH=VALUE`` changes one config field) on a fresh
+run folder and, after ``--warmup`` seconds,
 samples every Python thread of every process with py-spy (the dev extra) at ``--rate`` Hz
 for ``--seconds``, without pausing them (``--nonblocking``). Each sample's stack goes into
 one bucket (``BUCKETS``, by the functions on it):
@@ -50,6 +52,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench_cluster import free_port, scrape  # noqa: E402
+from bench_learning_probe import with_setting  # noqa: E402
 
 # (module, function as py-spy names it, bucket, final): the deepest match on a stack wins,
 # except that a final match ends the search (nothing under the update is anything else)
@@ -191,6 +194,7 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=120.0, help="s of each window")
     parser.add_argument("--rate", type=int, default=50, help="py-spy samples per second")
     parser.add_argument("--out", type=Path, default=ROOT / "runs" / "time-shares")
+    parser.add_argument("--set", action="append", default=[], metavar="PATH=VALUE")
     args = parser.parse_args()
     out = args.out.resolve()
     if (out / "run").exists():
@@ -198,6 +202,11 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     data = yaml.safe_load(args.config.read_text()) or {}
     data.setdefault("trainer", {})["iterations"] = 10**8
+    for item in args.set:
+        path, sep, text = item.partition("=")
+        if not sep:
+            sys.exit(f"--set needs PATH=VALUE, got {item!r}")
+        with_setting(data, path, yaml.safe_load(text))
     config = out / "config.yaml"
     config.write_text(yaml.safe_dump(data))
     base = free_port()
@@ -247,12 +256,14 @@ def main() -> None:
                       "native": (all_s - main_s - python_s) / wall},
         }  # fmt: skip
     off = sum(rate_off) / 2
-    result = {"config": str(args.config), "actors": args.actors, "load_before": load,
+    result = {"config": str(args.config), "set": args.set, "actors": args.actors,
+              "load_before": load,
               "env_steps_per_s": {"without": rate_off, "with": rate_on,
                                   "with / without": rate_on / off},
               "seconds": wall, "rate": args.rate, "shares": shares}  # fmt: skip
     (out / "shares.json").write_text(json.dumps(result, indent=1))
-    print(f"{args.config.name}, {args.actors} actors, load average before {load:.2f}; "
+    print(f"{args.config.name} {' '.join(args.set)}, {args.actors} actors, load average "
+          f"before {load:.2f}; "
           f"env-steps/s without py-spy {rate_off[0]:.0f} and {rate_off[1]:.0f}, with it "
           f"{rate_on:.0f} ({rate_on / off:.2f})")
     print(table(shares, wall))
