@@ -32,6 +32,7 @@ import pytest
 
 from common.config import TRAIN_TASKS, load_config
 from common.credentials import make_credentials
+from services.cluster.cores import compose_override, core_plan, cpuset
 
 pytestmark = pytest.mark.compose
 
@@ -42,6 +43,8 @@ CONFIG = "configs/compact_cpu.yaml"
 SERVICES = ["router", "learner", "curriculum", "actor", "prometheus"]  # Grafana: not offline
 ACTORS = 2
 BASE_IMAGE = "cts-moe-base:bookworm"
+# the launcher's core plan on this machine (the compact preset works at once: overlapped)
+PLAN = core_plan(os.cpu_count() or 1, ACTORS, handoff=False)
 CHROMIUM_FLAGS = [
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
     "--disable-background-networking", "--disable-component-update", "--disable-sync",
@@ -58,14 +61,18 @@ def _free_port() -> int:
 class Cluster:
     """One compose project of the test: compose commands, Prometheus queries, logs."""
 
-    def __init__(self, env: dict[str, str], prometheus_port: int, artifacts: Path) -> None:
+    def __init__(
+        self, env: dict[str, str], prometheus_port: int, artifacts: Path, cores: Path
+    ) -> None:
         self.env = env
+        self.cores = cores  # the core plan's override (services/cluster/cores.py)
         self.prometheus = f"http://127.0.0.1:{prometheus_port}"
         self.artifacts = artifacts
         self.cfg = load_config(ROOT / CONFIG)
 
     def compose(self, *args: str, timeout: float = 600) -> str:
-        cmd = ["docker", "compose", "-f", "compose.yaml", "-f", "compose.debian.yaml", *args]
+        cmd = ["docker", "compose", "-f", "compose.yaml", "-f", "compose.debian.yaml", "-f",
+               str(self.cores), *args]  # fmt: skip
         p = subprocess.run(cmd, cwd=COMPOSE_DIR, env=self.env, capture_output=True, text=True,
                            timeout=timeout)  # fmt: skip
         assert p.returncode == 0, f"{' '.join(cmd)} failed:\n{p.stdout}\n{p.stderr}"
@@ -173,7 +180,9 @@ def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cluster]:
     }
     artifacts = Path(os.environ.get("CTS_COMPOSE_ARTIFACTS", tmp / "artifacts"))
     artifacts.mkdir(parents=True, exist_ok=True)
-    c = Cluster(env, prometheus_port, artifacts)
+    cores = tmp / "cores.yaml"
+    cores.write_text(compose_override(PLAN))
+    c = Cluster(env, prometheus_port, artifacts, cores)
     _build_images()
     c.compose("build", timeout=1800)
     try:
@@ -201,6 +210,19 @@ def test_compose_up_trains_on_two_actors(cluster: Cluster) -> None:
         lambda: cluster.value("count(rate(learner_actor_env_steps_total[1m]) > 0)") == ACTORS,
         120,
     )
+
+
+def test_the_core_plan_reaches_the_containers(cluster: Cluster) -> None:
+    """Step 2: the learner and every actor run with the plan's torch threads and cores."""
+    for service, index, threads, cpus in [
+        ("learner", 1, PLAN.learner_threads, PLAN.learner_cpus),
+        *(("actor", i, PLAN.actor_threads, PLAN.actor_cpus) for i in range(1, ACTORS + 1)),
+    ]:
+        container = cluster.container(service, index)
+        env = cluster.inspect(container, "json .Config.Env")
+        assert f"CTS_THREADS={threads}" in json.loads(env), (service, index, env)
+        pinned = cluster.inspect(container, ".HostConfig.CpusetCpus")
+        assert pinned == ("" if cpus is None else cpuset(cpus)), (service, index, pinned)
 
 
 def test_prometheus_answers_the_curriculum_level_of_all_six_terrains(cluster: Cluster) -> None:
