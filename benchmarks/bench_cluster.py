@@ -27,9 +27,9 @@ threads' cores in a sample, that is, while it updated), so that what runs beside
 update on the same cores shows. The overlapped bound: with the learner and the actor each
 on cores of their own, an iteration takes at least the slower of the learner's update and
 the actor's collection (its last chunk's env-steps/s, sampled), so the in-process iteration
-over that bounds (c)'s ratio. The services' logs are kept for each run; the weights the
-actor used more than a second after the learner made them (its log says so, with their
-route) are printed.
+over that bounds (c)'s ratio. The services log to files in each run's temporary folder: a
+run that fails prints their tails, and the actor's notes of weights it used more than
+``SLOW_WEIGHTS_S`` after the learner made them (with their route) are printed.
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import math
 import os
 import socket
 import statistics
@@ -51,6 +52,8 @@ from pathlib import Path
 import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from services.actor.service import SLOW_WEIGHTS_S
 
 
 def free_port() -> int:
@@ -191,7 +194,11 @@ def run_cluster(
             def wait_iteration(n: int) -> None:
                 while not scrape(lp, "learner_iteration") >= n:
                     if any(p.poll() is not None for p in procs):
-                        raise RuntimeError("a cluster process exited")
+                        tails = "".join(
+                            f"\n--- {f.name}\n" + "\n".join(f.read_text().splitlines()[-15:])
+                            for f in sorted(logs.glob("*.log"))
+                        )
+                        raise RuntimeError(f"a cluster process exited; the logs' tails:{tails}")
                     time.sleep(0.05)
 
             wait_iteration(2)
@@ -235,7 +242,9 @@ def run_cluster(
         "weights_delay": [x for x in delays if x == x],
         "update_s": statistics.median(x for x in updates if x == x),
         # the actor's seconds per chunk (its last chunk's env-steps/s, sampled)
-        "collect_s": chunk_steps / statistics.median(x for x in collect_rates if x > 0),
+        "collect_s": chunk_steps / statistics.median(
+            [x for x in collect_rates if x > 0] or [math.nan]
+        ),
         "while_updating": sampler.while_busy("learner", 0.75 * threads[0]),
         "late_weights": late,
     }
@@ -327,7 +336,8 @@ def main() -> None:
             f"published -> in use: {delay}"
         )
         late = [line for r in runs[m] for line in r["late_weights"]]
-        print(f"{m}: weights in use more than 1 s after they were made: {len(late)}"
+        print(f"{m}: weights in use more than {SLOW_WEIGHTS_S:g} s after they were made: "
+              f"{len(late)}"
               + "".join(f"\n  {line}" for line in late))  # fmt: skip
         count, cores_of = last["while_updating"]
         print(

@@ -5,14 +5,16 @@ sides taking turns on this machine.
     python benchmarks/bench_compose.py [--minutes 4] [--warmup 1.5] [--actors 2] [--rounds 3]
         [--debian] [--unplanned]
 
-Sides: (p) the processes; (c) compose with the launcher's core plan
-(``services/cluster/cores.py``: an override with the learner's and the actors' torch threads
-and, in the overlapped mode, disjoint cores, ``cpuset``); with ``--unplanned`` also (u)
-compose as ``compose.yaml`` alone runs it (each service's default threads, no cores). They
-run in rounds, in turn (pcu, ucp, ...), so that the machine's drift does not enter the
-ratios. Each side: env-steps/s into the learner's updates (``learner_env_steps_total``, read
-from the learner's own endpoint; in compose from inside its container) between the end of
-the warm-up and ``--minutes`` later. Both run on mutual TLS; compose without Prometheus and
+Sides: (p) the processes, whose launcher sets each one's torch threads by the core plan
+(``services/cluster/cores.py``); (t) compose with the plan's threads (an override setting
+``CTS_THREADS`` of the learner and the actors); (c) compose with the plan's threads and,
+in the overlapped mode, its disjoint cores (``cpuset``: the override that
+``python -m services.cluster.cores`` prints); with ``--unplanned`` also (u) compose as
+``compose.yaml`` alone runs it (each service's default threads, no cores). They run in
+rounds, in turn (ptc, ctp, ...), so that the machine's drift does not enter the ratios.
+Each side: env-steps/s into the learner's updates (``learner_env_steps_total``, read from
+the learner's own endpoint; in compose from inside its container) between the end of the
+warm-up and ``--minutes`` later. All run on mutual TLS; compose without Prometheus and
 Grafana, which the processes side does not run either. ``--debian`` builds on the Debian
 base image (``compose.debian.yaml``; ``deploy/images/build-debian-base`` first), for
 machines without an image registry. Needs Docker with Compose v2 and ``deploy/wheelhouse``
@@ -23,6 +25,7 @@ of the same round: median and range.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import secrets
 import signal
@@ -143,11 +146,14 @@ def main() -> None:
     args = ap.parse_args()
     warmup, window = args.warmup * 60, args.minutes * 60
     cfg = load_config(args.config)
-    plan = core_plan(os.cpu_count() or 1, args.actors, cfg.cluster.max_policy_lag == 0)
+    plan = core_plan(sorted(os.sched_getaffinity(0)), args.actors, cfg.cluster.max_policy_lag == 0)
+    threads_only = dataclasses.replace(plan, learner_cpus=None, actor_cpus=None)
     sides = {
         "processes": lambda: run_processes(args.config, args.actors, warmup, window),
-        "compose, core plan": lambda: run_compose(args.config, args.actors, warmup, window,
-                                                  args.debian, plan),
+        "compose, plan's threads": lambda: run_compose(args.config, args.actors, warmup, window,
+                                                       args.debian, threads_only),
+        "compose, threads and cores": lambda: run_compose(args.config, args.actors, warmup,
+                                                          window, args.debian, plan),
     }  # fmt: skip
     if args.unplanned:
         sides["compose, no plan"] = lambda: run_compose(
@@ -156,9 +162,11 @@ def main() -> None:
     print(f"config {args.config}, {args.actors} actors, {os.cpu_count()} cores, load average "
           f"{os.getloadavg()[0]:.2f}; {args.warmup:g} min warm-up, {args.minutes:g} min "
           f"measured per side, {args.rounds} rounds; core plan {plan}")  # fmt: skip
-    subprocess.run(["docker", "compose", *compose_files(args.debian), "build"], cwd=COMPOSE_DIR,
-                   env=dict(os.environ, GRAFANA_ADMIN_PASSWORD="unused"), check=True,
-                   capture_output=True)  # fmt: skip
+    build = subprocess.run(["docker", "compose", *compose_files(args.debian), "build"],
+                           cwd=COMPOSE_DIR, env=dict(os.environ, GRAFANA_ADMIN_PASSWORD="unused"),
+                           capture_output=True, text=True)  # fmt: skip
+    if build.returncode != 0:
+        sys.exit(f"docker compose build failed:\n{build.stdout[-3000:]}\n{build.stderr[-3000:]}")
     rates: dict[str, list[float]] = {name: [] for name in sides}
     for r in range(args.rounds):
         order = list(sides) if r % 2 == 0 else list(reversed(sides))

@@ -55,9 +55,10 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench_learning_probe import with_setting  # noqa: E402
+from cli_settings import apply_settings  # noqa: E402
 
 from evaluation.protocol import SEEN_TERRAINS  # noqa: E402
+from services.learner.checkpoint import PATTERN  # noqa: E402
 from sim.env import END_CAUSES  # noqa: E402
 
 FIELDS = ["wall_s", "env_steps", "iteration", "terrain", "level_mean", "episodes",
@@ -319,17 +320,15 @@ def main() -> None:
         post(out, out / "config.yaml", args.eval_episodes)
         return
     run_dir = out / "run"
+    if args.init is not None and not (args.init.is_file() and PATTERN.match(args.init.name)):
+        sys.exit(f"--init {args.init}: not a checkpoint file named model_<iteration>.pt")
     if run_dir.exists():
         sys.exit(f"{run_dir} exists: a learning run starts fresh; pick another --out")
     out.mkdir(parents=True, exist_ok=True)
     data = yaml.safe_load(args.config.read_text()) or {}
     data.setdefault("trainer", {})["iterations"] = 10**8  # the wall-clock budget ends it
     data["trainer"]["keep_checkpoints"] = 10**6  # all of them, for time-to-walk
-    for item in args.set:
-        path, sep, text = item.partition("=")
-        if not sep:
-            sys.exit(f"--set needs PATH=VALUE, got {item!r}")
-        with_setting(data, path, yaml.safe_load(text))
+    apply_settings(data, args.set)
     if args.init is not None:  # the learner resumes from its copy; levels start fresh
         (run_dir / "checkpoints").mkdir(parents=True)
         shutil.copy(args.init, run_dir / "checkpoints" / args.init.name)

@@ -48,6 +48,8 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from cli_settings import apply_settings, with_setting  # noqa: E402
+
 from common.config import TERRAINS, TRAIN_TASKS, RunConfig, load_config  # noqa: E402
 from evaluation.episodes import EpisodeRunner  # noqa: E402
 from evaluation.protocol import LEVEL_BUCKETS, eta_summary, protocol_grid  # noqa: E402
@@ -57,26 +59,12 @@ from sim.terrains import TERRAIN_SPECS  # noqa: E402
 LABEL = {s.name: s.label for s in TERRAIN_SPECS}
 
 
-def with_setting(data: dict, path: str, value: object) -> dict:
-    """``data`` with the dotted ``path`` set to ``value`` (nested dicts made as needed)."""
-    node = data
-    keys = path.split(".")
-    for k in keys[:-1]:
-        node = node.setdefault(k, {})
-    node[keys[-1]] = value
-    return data
-
-
 def probe_config(base: Path, terrains: list[str], settings: list[str], seed: int) -> RunConfig:
     """The base config file restricted to ``terrains``, with each ``PATH=VALUE`` applied."""
     data = yaml.safe_load(base.read_text()) or {}
     with_setting(data, "trainer.tasks", list(terrains))
     with_setting(data, "seed", seed)
-    for item in settings:
-        path, sep, text = item.partition("=")
-        if not sep:
-            sys.exit(f"--set needs PATH=VALUE, got {item!r}")
-        with_setting(data, path, yaml.safe_load(text))
+    apply_settings(data, settings)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "probe.yaml"
         path.write_text(yaml.safe_dump(data))

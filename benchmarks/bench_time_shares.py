@@ -16,13 +16,14 @@ one bucket (``BUCKETS``, by the functions on it):
 - observation and reward: the rest of ``Go1VecEnv.step`` (observations, rewards,
   terminations, resets, commands);
 - rollout assembly: the collector's own tensor work (stacking the chunk);
-- taking in weights (an actor decoding and loading a new version);
-- encoding and publishing: a chunk's, the outcomes' or the weights' message, and its
-  ``put``;
+- taking in weights: an actor loading a new version (and decoding it, when it asked for
+  it; published weights are decoded on Zenoh's threads);
+- encoding and publishing: a chunk's or the outcomes' message and its ``put``, and the
+  learner's weights message (its ``put`` counts as the learner's "other");
 - waiting for weights or slots (actors); waiting for a batch (learner);
 - batch assembly (the learner's checks and concatenation of the chunks); the update;
   reporting (the learner's metrics and TensorBoard); checkpoints; idle (blocked anywhere
-  else); other.
+  else); other (the service loops' own lines).
 Each thread's CPU time comes from ``/proc`` before and after, so the table also says how many
 cores each process used, on its main thread, on its other Python threads and on its native
 threads (Zenoh's runtime, torch's intra-op team), which py-spy does not see.
@@ -39,7 +40,9 @@ import argparse
 import json
 import os
 import re
+import shutil
 import signal
+import statistics
 import subprocess
 import sys
 import time
@@ -52,7 +55,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench_cluster import free_port, scrape  # noqa: E402
-from bench_learning_probe import with_setting  # noqa: E402
+from cli_settings import apply_settings  # noqa: E402
 
 # (module, function as py-spy names it, bucket, final): the deepest match on a stack wins,
 # except that a final match ends the search (nothing under the update is anything else)
@@ -61,9 +64,10 @@ BUCKETS: list[tuple[str, str, str, bool]] = [
     ("services.learner.cts_ppo", "CTSPPO.update", "update", True),
     ("services.learner.checkpoint", "save_checkpoint", "checkpoint", True),
     ("services.learner.service", "LearnerService._record", "reporting", True),
-    ("services.actor.service", "ActorService._wait_for_weights", WAITING, True),
-    ("services.actor.service", "ActorService._first_weights", WAITING, True),
-    ("services.actor.service", "ActorService._request_slots", WAITING, True),
+    ("services.actor.service", "ActorService._wait_for_weights", WAITING, False),
+    ("services.actor.service", "ActorService._first_weights", WAITING, False),
+    ("services.actor.service", "ActorService._request_slots", WAITING, False),
+    ("services.actor.service", "ActorService._take_weights", "taking in weights", True),
     ("services.actor.service", "ActorService._swap_weights", "taking in weights", True),
     ("services.actor.service", "ActorService._report", "encoding and publishing", True),
     ("services.actor.service", "ActorService._publish", "encoding and publishing", False),
@@ -90,6 +94,7 @@ ORDER = ["physics", "depth rendering", "policy forward", "observation and reward
          "waiting for a batch", "idle", "other"]  # fmt: skip
 LINE = re.compile(r"^(?P<stack>.*) (?P<count>\d+)$")
 FRAME = re.compile(r"^(?P<func>.+?) \((?P<where>[^()]*)\)$")
+THREAD = re.compile(r"^thread \((\d+)\)(?:: .*)?$")  # its native id, as /proc names it
 
 
 def bucket(frames: list[str]) -> str:
@@ -109,23 +114,22 @@ def bucket(frames: list[str]) -> str:
     return "waiting for a batch" if label == "batch assembly" and blocked else label
 
 
-def parse_raw(text: str) -> dict[tuple[int, str, int, str], Counter]:
-    """py-spy raw output (``--subprocesses --threads``) as {(pid, command, tid, thread name):
-    samples per bucket}; the process frames are the innermost ``process`` entries."""
-    out: dict[tuple[int, str, int, str], Counter] = {}
+def parse_raw(text: str) -> dict[tuple[int, int], Counter]:
+    """py-spy raw output (``--subprocesses --threads``) as {(pid, thread id): samples per
+    bucket}; a line's process is its innermost ``process`` entry. Threads py-spy knows no
+    name of (Zenoh's threads while they run a Python callback) count like the others."""
+    out: dict[tuple[int, int], Counter] = {}
     for line in text.splitlines():
         if not (m := LINE.match(line)):
             continue
         parts = m["stack"].split(";")
         procs = [i for i, p in enumerate(parts) if p.startswith("process ")]
-        head = parts[procs[-1]] if procs else "process 0:?"
-        pid_text, _, cmd = head[len("process ") :].partition(":")
+        pid = int(parts[procs[-1]][len("process ") :].partition(":")[0]) if procs else 0
         rest = parts[procs[-1] + 1 :] if procs else parts
-        thread = re.match(r"thread \((\d+)\): (.*)$", rest[0]) if rest else None
+        thread = THREAD.match(rest[0]) if rest else None
         if thread is None:
             continue
-        key = (int(pid_text), cmd.strip('"'), int(thread[1]), thread[2])
-        out.setdefault(key, Counter())[bucket(rest[1:])] += int(m["count"])
+        out.setdefault((pid, int(thread[1])), Counter())[bucket(rest[1:])] += int(m["count"])
     return out
 
 
@@ -186,6 +190,65 @@ def table(shares: dict, seconds: float) -> str:
     return "\n".join(rows) + f"\n(main thread's wall time, %, over {seconds:g} s)"
 
 
+def py_spy() -> str:
+    """The py-spy of this environment (the dev extra), else the one on PATH."""
+    beside = Path(sys.executable).with_name("py-spy")
+    found = str(beside) if beside.exists() else shutil.which("py-spy")
+    if found is None:
+        sys.exit("py-spy is not installed: it is in the dev extra (./scripts/install)")
+    return found
+
+
+def sample(cluster: subprocess.Popen, base: int, args: argparse.Namespace, out: Path) -> dict:
+    """Env-steps/s without, with and again without py-spy, each over ``--seconds``; py-spy's
+    stacks into ``out/stacks.txt``; every thread's CPU seconds over py-spy's window."""
+    pids = service_pids(cluster.pid)
+    rates = {"without": [env_steps_per_s(base, args.seconds)]}
+    with (out / "py-spy.log").open("wb") as log:
+        spy = subprocess.Popen(
+            [py_spy(), "record", "--pid", str(cluster.pid), "--subprocesses", "--threads",
+             "--idle", "--nonblocking", "--rate", str(args.rate),
+             "--duration", str(int(args.seconds)), "--format", "raw",
+             "--output", str(out / "stacks.txt")],
+            stdout=log, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+    try:
+        t0 = time.perf_counter()
+        cpu_start = {name: thread_seconds(pid) for name, pid in pids.items()}
+        rates["with"] = env_steps_per_s(base, args.seconds)
+        if spy.wait(60) != 0:
+            sys.exit(f"py-spy failed; see {out / 'py-spy.log'}")
+        wall = time.perf_counter() - t0
+        cpu_end = {name: thread_seconds(pid) for name, pid in pids.items()}
+    finally:
+        if spy.poll() is None:
+            spy.kill()
+    rates["without"].append(env_steps_per_s(base, args.seconds))
+    return {"pids": pids, "rates": rates, "wall": wall, "cpu_start": cpu_start,
+            "cpu_end": cpu_end}  # fmt: skip
+
+
+def shares_of(samples: dict[tuple[int, int], Counter], run: dict) -> dict:
+    """Per process: its main thread's samples per bucket, and the cores (CPU seconds over
+    wall seconds) of its main thread, its other Python threads and its native threads."""
+    shares = {}
+    wall = run["wall"]
+    for name, pid in run["pids"].items():
+        python_threads = {tid: c for (p, tid), c in samples.items() if p == pid}
+        start, end = run["cpu_start"][name], run["cpu_end"][name]
+        spent = {t: end[t] - start.get(t, 0.0) for t in end}
+        main_s = spent.get(pid, 0.0)
+        python_s = sum(s for t, s in spent.items() if t in python_threads and t != pid)
+        all_s = sum(spent.values())
+        shares[name] = {
+            "pid": pid,
+            "buckets": dict(python_threads.get(pid, Counter())),
+            "cores": {"all": all_s / wall, "main": main_s / wall, "python": python_s / wall,
+                      "native": (all_s - main_s - python_s) / wall},
+        }  # fmt: skip
+    return shares
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, default=ROOT / "configs" / "compact_cpu.yaml")
@@ -196,17 +259,15 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "runs" / "time-shares")
     parser.add_argument("--set", action="append", default=[], metavar="PATH=VALUE")
     args = parser.parse_args()
+    if sys.version_info < (3, 11):  # py-spy names functions Class.method from 3.11 on
+        sys.exit("bench_time_shares needs Python 3.11 or newer (the lock's Python)")
     out = args.out.resolve()
     if (out / "run").exists():
         sys.exit(f"{out / 'run'} exists: pick another --out")
     out.mkdir(parents=True, exist_ok=True)
     data = yaml.safe_load(args.config.read_text()) or {}
     data.setdefault("trainer", {})["iterations"] = 10**8
-    for item in args.set:
-        path, sep, text = item.partition("=")
-        if not sep:
-            sys.exit(f"--set needs PATH=VALUE, got {item!r}")
-        with_setting(data, path, yaml.safe_load(text))
+    apply_settings(data, args.set)
     config = out / "config.yaml"
     config.write_text(yaml.safe_dump(data))
     base = free_port()
@@ -220,53 +281,24 @@ def main() -> None:
         time.sleep(args.warmup)
         if cluster.poll() is not None:
             sys.exit(f"the cluster exited; see {out / 'cluster.log'}")
-        pids = service_pids(cluster.pid)
-        rate_off = [env_steps_per_s(base, args.seconds)]
-        spy = subprocess.Popen(
-            [str(Path(sys.executable).with_name("py-spy")), "record", "--pid", str(cluster.pid),
-             "--subprocesses", "--threads", "--idle", "--nonblocking", "--rate", str(args.rate),
-             "--duration", str(int(args.seconds)), "--format", "raw",
-             "--output", str(out / "stacks.txt")],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-        )  # fmt: skip
-        t0 = time.perf_counter()
-        after_sampling = {name: thread_seconds(pid) for name, pid in pids.items()}
-        rate_on = env_steps_per_s(base, args.seconds)
-        if spy.wait(60) != 0:
-            sys.exit(f"py-spy failed: {spy.stderr.read().decode()[-2000:]}")
-        wall = time.perf_counter() - t0
-        after = {name: thread_seconds(pid) for name, pid in pids.items()}
-        rate_off.append(env_steps_per_s(base, args.seconds))
+        run = sample(cluster, base, args, out)
     finally:
         cluster.send_signal(signal.SIGINT)
         cluster.wait(120)
     samples = parse_raw((out / "stacks.txt").read_text())
-    shares = {}
-    for name, pid in pids.items():
-        python_threads = {tid: c for (p, _, tid, _), c in samples.items() if p == pid}
-        spent = {t: after[name].get(t, 0.0) - after_sampling[name].get(t, 0.0)
-                 for t in after[name]}  # fmt: skip
-        main_s = spent.get(pid, 0.0)
-        python_s = sum(s for t, s in spent.items() if t in python_threads and t != pid)
-        all_s = sum(spent.values())
-        shares[name] = {
-            "pid": pid,
-            "buckets": dict(python_threads.get(pid, Counter())),
-            "cores": {"all": all_s / wall, "main": main_s / wall, "python": python_s / wall,
-                      "native": (all_s - main_s - python_s) / wall},
-        }  # fmt: skip
-    off = sum(rate_off) / 2
+    if not any((pid, pid) in samples for pid in run["pids"].values()):
+        sys.exit(f"no main-thread samples parsed from {out / 'stacks.txt'}")
+    shares = shares_of(samples, run)
+    rates = run["rates"]
+    ratio = rates["with"] / statistics.fmean(rates["without"])
     result = {"config": str(args.config), "set": args.set, "actors": args.actors,
-              "load_before": load,
-              "env_steps_per_s": {"without": rate_off, "with": rate_on,
-                                  "with / without": rate_on / off},
-              "seconds": wall, "rate": args.rate, "shares": shares}  # fmt: skip
+              "load_before": load, "env_steps_per_s": {**rates, "with / without": ratio},
+              "seconds": run["wall"], "rate": args.rate, "shares": shares}  # fmt: skip
     (out / "shares.json").write_text(json.dumps(result, indent=1))
     print(f"{args.config.name} {' '.join(args.set)}, {args.actors} actors, load average "
-          f"before {load:.2f}; "
-          f"env-steps/s without py-spy {rate_off[0]:.0f} and {rate_off[1]:.0f}, with it "
-          f"{rate_on:.0f} ({rate_on / off:.2f})")
-    print(table(shares, wall))
+          f"before {load:.2f}; env-steps/s without py-spy {rates['without'][0]:.0f} and "
+          f"{rates['without'][1]:.0f}, with it {rates['with']:.0f} ({ratio:.2f})")
+    print(table(shares, run["wall"]))
 
 
 if __name__ == "__main__":

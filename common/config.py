@@ -489,6 +489,17 @@ class ClusterConfig(_Model):
     metrics_port_curriculum: int = Field(9101, ge=0, le=65535)
     metrics_port_actor: int = Field(9102, ge=0, le=65535, description="first actor's port")
 
+    @model_validator(mode="after")
+    def _window_fits_lag(self) -> ClusterConfig:
+        # an actor whose share is one chunk has its chunks used chunks_ahead versions old
+        if 0 < self.max_policy_lag < self.chunks_ahead:
+            raise ValueError(
+                f"chunks_ahead {self.chunks_ahead} exceeds max_policy_lag "
+                f"{self.max_policy_lag}: an actor with a share of one chunk would send chunks "
+                "that arrive stale"
+            )
+        return self
+
 
 class RunConfig(_Model):
     name: str = Field("cts-moe", pattern=r"^[A-Za-z0-9_\-]+$")

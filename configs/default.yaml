@@ -181,7 +181,7 @@ cluster:
   max_message_bytes: 67108864  # also the learner's and curriculum's Zenoh limit
   learner_batch_env_steps: 1536
   max_policy_lag: 4
-  chunks_ahead: 1  # per actor, beyond its share of a batch (README: the pacing window)
+  chunks_ahead: 1  # per actor, beyond its share of a batch (services/actor/pacing.py)
   learner_queue_bytes: 1073741824  # rollout bytes that may wait for the learner
   max_slots: 8192  # the curriculum's slot pool never grows beyond this
   # bounds of a rollout chunk's values where the env bounds nothing itself

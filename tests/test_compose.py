@@ -43,8 +43,10 @@ CONFIG = "configs/compact_cpu.yaml"
 SERVICES = ["router", "learner", "curriculum", "actor", "prometheus"]  # Grafana: not offline
 ACTORS = 2
 BASE_IMAGE = "cts-moe-base:bookworm"
-# the launcher's core plan on this machine (the compact preset works at once: overlapped)
-PLAN = core_plan(os.cpu_count() or 1, ACTORS, handoff=False)
+# the launcher's core plan on this machine for the test's config
+PLAN = core_plan(
+    sorted(os.sched_getaffinity(0)), ACTORS, load_config(ROOT / CONFIG).cluster.max_policy_lag == 0
+)
 CHROMIUM_FLAGS = [
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
     "--disable-background-networking", "--disable-component-update", "--disable-sync",

@@ -31,16 +31,17 @@ def test_handoff_gives_the_learner_every_core_and_splits_them_among_actors(cores
 @pytest.mark.parametrize("cores", [2, 3, 8, 16])
 @pytest.mark.parametrize("actors", [1, 2, 5])
 def test_overlapped_plan_pins_the_learner_and_the_actors_to_disjoint_cores(cores, actors) -> None:
-    plan = core_plan(cores, actors, handoff=False)
+    cpus = [2 * c + 1 for c in range(cores)]  # the CPUs this process may use: any numbers
+    plan = core_plan(cpus, actors, handoff=False)
     assert (plan.learner_threads, plan.actor_threads) == thread_split(cores, actors, False)
     assert set(plan.learner_cpus).isdisjoint(plan.actor_cpus)
-    assert sorted(plan.learner_cpus + plan.actor_cpus) == list(range(cores))
+    assert sorted(plan.learner_cpus + plan.actor_cpus) == cpus
     assert len(plan.learner_cpus) == plan.learner_threads  # one thread per pinned core
 
 
 def test_handoff_and_one_core_pin_nothing() -> None:
-    assert core_plan(8, 2, handoff=True).learner_cpus is None
-    assert core_plan(1, 2, handoff=False).actor_cpus is None
+    assert core_plan(range(8), 2, handoff=True).learner_cpus is None
+    assert core_plan([3], 2, handoff=False).actor_cpus is None
 
 
 def test_cpuset_text_is_dockers() -> None:

@@ -103,3 +103,9 @@ def test_no_share_means_no_limit() -> None:
 def test_negative_ahead_is_refused() -> None:
     with pytest.raises(ValueError, match="ahead"):
         ChunkWindow(ahead=-1)
+
+
+def test_a_window_beyond_the_allowed_lag_is_refused() -> None:
+    with pytest.raises(ValueError, match="chunks_ahead 5 exceeds max_policy_lag 4"):
+        ClusterConfig(max_policy_lag=4, chunks_ahead=5)
+    assert ClusterConfig(max_policy_lag=0, chunks_ahead=5).chunks_ahead == 5  # hand-off: unused

@@ -383,22 +383,27 @@ def test_an_actor_whose_id_is_in_use_stops(secure: Secure, intruder: zenoh.Sessi
 
 
 # ---------------------------------------------------------------------- the actor's side
-def test_an_actor_takes_weights_only_from_a_live_learner_and_never_older(
-    caplog, monkeypatch
-) -> None:
+def _bare_actor():
+    """An actor service that is not started, with a policy and a window: enough to take and
+    swap in weights. Returns it and a learner policy of the same config."""
     from batches import small_config
 
     from common.models.cts_policy import CTSPolicy
     from services.actor.pacing import ChunkWindow
     from services.actor.service import ActorService
-    from services.learner.service import weights_message
 
     cfg = small_config()
     actor = ActorService("a1", cfg.name, "tcp/127.0.0.1:1")
     actor.cfg, actor.window = cfg, ChunkWindow(ahead=1)
     actor.policy = CTSPolicy(cfg.policy, cfg.env).eval()
     actor._shapes = {n: (t.dtype, tuple(t.shape)) for n, t in actor.policy.state_dict().items()}
-    learner = CTSPolicy(cfg.policy, cfg.env)
+    return actor, CTSPolicy(cfg.policy, cfg.env)
+
+
+def test_an_actor_takes_weights_only_from_a_live_learner_and_never_older() -> None:
+    from services.learner.service import weights_message
+
+    actor, learner = _bare_actor()
 
     def offer(session: str, version: int) -> int:
         actor._take_weights(weights_message(learner, session, version), "published")
@@ -416,10 +421,32 @@ def test_an_actor_takes_weights_only_from_a_live_learner_and_never_older(
     assert offer(S1, 9) == 2
     drops = actor.drops.counts()
     assert drops[("weights", "unknown_learner")] == 2 and drops[("weights", "old_version")] == 1
-    # weights that waited long before use are logged with the way they came
-    actor._take_weights(weights_message(learner, S2, 4), "queried")
+
+
+def test_weights_used_late_are_logged_with_their_route_at_most_once_a_while(
+    caplog, monkeypatch
+) -> None:
+    from services.learner.service import weights_message
+
+    actor, learner = _bare_actor()
+    actor._learners.add(S1)
     real_time = time.time
-    with caplog.at_level(logging.INFO, logger="actor"), monkeypatch.context() as m:
-        m.setattr(time, "time", lambda: real_time() + 3.0)
-        actor._swap_weights()
-    assert "weights v4 in use 3.0" in caplog.text and "(queried)" in caplog.text
+
+    def swap(version: int, late_s: float, route: str = "published") -> None:
+        actor._take_weights(weights_message(learner, S1, version), route)
+        with monkeypatch.context() as m:
+            m.setattr(time, "time", lambda: real_time() + late_s)
+            actor._swap_weights()
+
+    with caplog.at_level(logging.INFO, logger="actor"):
+        swap(1, 0.0)
+        assert "in use" not in caplog.text  # a prompt swap says nothing
+        swap(2, 3.0, "queried")
+        assert "weights v2 in use 3.0" in caplog.text and "(queried)" in caplog.text
+        caplog.clear()
+        swap(3, 3.0)  # within drop_log_s of the last note: counted, not logged
+        assert "in use" not in caplog.text
+        actor._late_logged_at -= actor.drops.interval  # the interval has passed
+        swap(4, 2.0)
+        assert "weights v4 in use 2.0" in caplog.text and "2 late swaps" in caplog.text
+

@@ -14,7 +14,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from bench_time_shares import BUCKETS, ORDER, bucket, parse_raw, role  # noqa: E402
+from bench_time_shares import BUCKETS, ORDER, bucket, parse_raw, py_spy, role  # noqa: E402
 
 
 @pytest.mark.parametrize(("module", "name"), sorted({(m, n) for m, n, _, _ in BUCKETS}))
@@ -43,6 +43,30 @@ def test_the_deepest_bucket_wins_and_a_final_one_ends_the_search() -> None:
     assert bucket(frames("ActorService.serve", "RolloutCollector.collect")) == "rollout assembly"
     # the update runs the policy's modules too, and stays the update
     assert bucket(frames("LearnerService.step", "CTSPPO.update", "CTSPolicy.act")) == "update"
+
+
+def test_an_actor_waiting_for_weights_that_arrive_takes_them_in() -> None:
+    wait = ("ActorService.serve", "ActorService.run_one_chunk", "ActorService._wait_for_weights")
+    assert bucket(frames(*wait, "Event.wait", "Condition.wait")) == "waiting for weights or slots"
+    assert bucket(frames(*wait, "ActorService._swap_weights", "Module.load_state_dict")) == (
+        "taking in weights"
+    )
+
+
+def test_raw_lines_parse_per_process_and_thread_named_or_not() -> None:
+    text = "\n".join([
+        'process 10:"python -m services.cluster";process 11:"python -m services.learner";'
+        "thread (11): MainThread;LearnerService.serve (s.py:1);CTSPPO.update (c.py:2) 7",
+        'process 10:"python -m services.cluster";process 11:"python -m services.learner";'
+        "thread (11): MainThread;LearnerService.serve (s.py:1);CTSPPO.update (c.py:3) 2",
+        'process 10:"python -m services.cluster";process 11:"python -m services.learner";'
+        "thread (15);LearnerService._on_rollout (s.py:9) 4",
+        "not a sample line",
+    ])  # fmt: skip
+    samples = parse_raw(text)
+    assert samples[(11, 11)] == {"update": 9}
+    assert samples[(11, 15)] == {"other": 4}  # a Zenoh thread running a Python callback
+    assert set(samples) == {(11, 11), (11, 15)}
 
 
 def test_blocked_stacks_are_waiting_or_idle() -> None:
@@ -85,7 +109,7 @@ def test_real_samples_of_a_stepping_env_are_mostly_physics(tmp_path: Path) -> No
         assert proc.stdout.readline().strip() == "ready"
         out = tmp_path / "stacks.txt"
         spy = subprocess.run(
-            [str(Path(sys.executable).with_name("py-spy")), "record", "--pid", str(proc.pid),
+            [py_spy(), "record", "--pid", str(proc.pid),
              "--subprocesses", "--threads", "--idle", "--nonblocking", "--rate", "50",
              "--duration", "2", "--format", "raw", "--output", str(out)],
             capture_output=True, text=True, timeout=60,
@@ -95,7 +119,7 @@ def test_real_samples_of_a_stepping_env_are_mostly_physics(tmp_path: Path) -> No
         proc.kill()
         proc.wait()
     samples = parse_raw(out.read_text())
-    main = next(c for (pid, _, tid, _), c in samples.items() if tid == pid == proc.pid)
+    main = samples[(proc.pid, proc.pid)]
     total = sum(main.values())
     assert total >= 50  # 2 s at 50 Hz, less what a busy machine misses
     assert main["physics"] + main["observation and reward"] >= 0.8 * total

@@ -29,6 +29,7 @@ curriculum service for env slots; nothing about an actor is configured anywhere 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 import zlib
@@ -177,6 +178,8 @@ class ActorService(Service):
         self._lock = threading.Lock()
         # (version, state, header, how they came: published or queried), until swapped in
         self._pending_weights: tuple[int, dict[str, torch.Tensor], WeightsHeader, str] | None = None
+        self._late_weights = 0  # swaps of weights older than SLOW_WEIGHTS_S since the last note
+        self._late_logged_at = -math.inf
         self._outbox: list[Outcome] = []  # outcomes of this chunk, sent after it
         self._curricula: set[str] = set()  # live curriculum service sessions
         self._learners: set[str] = set()  # live learner sessions
@@ -345,12 +348,24 @@ class ActorService(Service):
             delay = time.time() - published_at
             self.metrics.weights_delay.labels(*self.metrics.labels).set(delay)
             if delay > SLOW_WEIGHTS_S:
-                log.info("weights v%d in use %.2f s after the learner made them (%s)",
-                         version, delay, route)  # fmt: skip
+                self._note_late_weights(version, delay, route)
         self.version = version
         self.window.on_weights(header.chunks_per_actor, header.chunks_done.get(self.actor))
         self.metrics.version.labels(*self.metrics.labels).set(version)
         self.metrics.swaps.labels(*self.metrics.labels).inc()
+
+    def _note_late_weights(self, version: int, delay: float, route: str) -> None:
+        """Log weights used ``delay`` s after the learner made them, at most once per
+        ``cluster.drop_log_s`` (a remote actor's skewed clock would make every swap late)."""
+        self._late_weights += 1
+        now = time.monotonic()
+        if now - self._late_logged_at < self.drops.interval:
+            return
+        log.info(
+            "weights v%d in use %.2f s after the learner made them (%s); %d late swaps since "
+            "the last note", version, delay, route, self._late_weights,
+        )  # fmt: skip
+        self._late_logged_at, self._late_weights = now, 0
 
     # ------------------------------------------------------------------ curriculum
     def _request_slots(self, timeout_s: float) -> None:

@@ -83,7 +83,8 @@ class Cluster:
         self._spawn("router", "services.router", "--listen", self.router, *security)
         time.sleep(0.5)
         common = [*config, "--run-dir", str(self.run_dir), "--router", self.router, *security]
-        plan = core_plan(os.cpu_count() or 1, a.actors, self.cfg.cluster.max_policy_lag == 0)
+        cpus = sorted(os.sched_getaffinity(0))
+        plan = core_plan(cpus, a.actors, self.cfg.cluster.max_policy_lag == 0)
         learner_threads, threads = plan.learner_threads, plan.actor_threads
         iterations = ["--iterations", str(a.iterations)] if a.iterations else []
         self._spawn(

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 
@@ -38,14 +39,16 @@ class CorePlan:
     actor_cpus: tuple[int, ...] | None
 
 
-def core_plan(cores: int, actors: int, handoff: bool) -> CorePlan:
-    """``thread_split``'s threads, and in the overlapped mode disjoint cores: the learner's
-    first, the actors sharing the rest. The hand-off pins nothing: each side in turn uses
-    every core. One core pins nothing either."""
-    learner, actor = thread_split(cores, actors, handoff)
-    if handoff or cores < 2:
+def core_plan(cpus: Sequence[int], actors: int, handoff: bool) -> CorePlan:
+    """``thread_split``'s threads for the CPUs this machine lets us use (``cpus``, e.g.
+    ``sorted(os.sched_getaffinity(0))``), and in the overlapped mode disjoint cores: the
+    learner's first, the actors sharing the rest. The hand-off pins nothing: each side in
+    turn uses every core. One core pins nothing either."""
+    cpus = tuple(sorted(cpus))
+    learner, actor = thread_split(len(cpus), actors, handoff)
+    if handoff or len(cpus) < 2:
         return CorePlan(learner, actor, None, None)
-    return CorePlan(learner, actor, tuple(range(learner)), tuple(range(learner, cores)))
+    return CorePlan(learner, actor, cpus[:learner], cpus[learner:])
 
 
 def cpuset(cpus: tuple[int, ...]) -> str:
@@ -78,20 +81,24 @@ def main(argv: list[str] | None = None) -> None:
                                      "override (learner and actor threads and cores)")  # fmt: skip
     parser.add_argument("--actors", type=int, default=2, help="actors on this machine")
     parser.add_argument("--config", help="the run's config (its cluster.max_policy_lag)")
-    parser.add_argument("--cores", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--cores", type=int, help="another machine's core count (default: "
+                        "the CPUs this process may use here)")  # fmt: skip
     args = parser.parse_args(argv)
-    if args.actors < 1 or args.cores < 1:
+    if args.actors < 1 or (args.cores is not None and args.cores < 1):
         parser.error("--actors and --cores must be at least 1")
+    cpus = range(args.cores) if args.cores else sorted(os.sched_getaffinity(0))
     from common.config import load_config, make_config
 
     cfg = load_config(args.config) if args.config else make_config()
     handoff = cfg.cluster.max_policy_lag == 0
-    plan = core_plan(args.cores, args.actors, handoff)
-    made_by = f"python -m services.cluster.cores --actors {args.actors} --cores {args.cores}"
+    plan = core_plan(cpus, args.actors, handoff)
+    made_by = f"python -m services.cluster.cores --actors {args.actors}"
+    if args.cores:
+        made_by += f" --cores {args.cores}"
     if args.config:
         made_by += f" --config {args.config}"
     mode = "hand-off" if handoff else "overlapped"
-    header = (f"The local cluster's core plan (services/cluster/cores.py): {args.cores} cores, "
+    header = (f"The local cluster's core plan (services/cluster/cores.py): {len(cpus)} cores, "
               f"{args.actors} actors, {mode}.\nMade by: {made_by}")  # fmt: skip
     print(compose_override(plan, header), end="")
 
