@@ -12,8 +12,9 @@
     actor as processes, overlapped, one chunk a batch): env-steps/s into the learner's
     updates over ``--iterations`` iterations, and the actor's weights delay (learner
     publishing -> first use).
-Each round runs TLS then plain TCP back to back, so slow drift of the machine falls on
-both sides; ratios are TLS / TCP.
+Each round runs TLS and plain TCP back to back, taking turns (TLS first in odd rounds,
+TCP first in even ones), so slow drift of the machine falls on both sides; ratios are
+TLS / TCP.
 """
 
 from __future__ import annotations
@@ -147,7 +148,7 @@ def main() -> None:
         bench_cfg = Path(tmp) / "bench.yaml"
         bench_cfg.write_text(yaml.safe_dump(data))
         for r in range(args.rounds):
-            for secure in (True, False):
+            for secure in (True, False) if r % 2 == 0 else (False, True):
                 res = results[secure]
                 for name, m in transport(secure, messages, creds_dir).items():
                     res.setdefault(name, []).append(m)
