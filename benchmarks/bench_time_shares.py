@@ -6,10 +6,10 @@
 
 Runs the README's main job (``python -m services.cluster``: router, learner, curriculum
 service and ``--actors`` actors; ``--set PATH=VALUE`` changes one config field) on a fresh
-run folder and, after ``--warmup`` seconds,
-samples every Python thread of every process with py-spy (the dev extra) at ``--rate`` Hz
-for ``--seconds``, without pausing them (``--nonblocking``). Each sample's stack goes into
-one bucket (``BUCKETS``, by the functions on it):
+run folder and, after ``--warmup`` seconds, samples every Python thread of every process
+with py-spy (the dev extra; Python 3.11 or newer, for its ``Class.method`` names) at
+``--rate`` Hz for ``--seconds``, without pausing them (``--nonblocking``). Each sample of a
+main thread goes into one bucket (``BUCKETS``, by the functions on its stack):
 - physics: MuJoCo's ``mj_step`` and the actuator model of every substep (``_simulate``);
 - depth rendering (``_update_depth``);
 - policy forward: the actor's ``act`` and the action distribution;
@@ -24,9 +24,11 @@ one bucket (``BUCKETS``, by the functions on it):
 - batch assembly (the learner's checks and concatenation of the chunks); the update;
   reporting (the learner's metrics and TensorBoard); checkpoints; idle (blocked anywhere
   else); other (the service loops' own lines).
-Each thread's CPU time comes from ``/proc`` before and after, so the table also says how many
-cores each process used, on its main thread, on its other Python threads and on its native
-threads (Zenoh's runtime, torch's intra-op team), which py-spy does not see.
+Each thread's CPU time comes from ``/proc`` before and after, so the table also says how
+many cores each process used: on its main thread, on its other Python threads (those
+py-spy saw, Zenoh's threads among them while they ran a Python callback) and on its native
+threads (the rest of Zenoh's runtime, torch's intra-op team), whose stacks py-spy does not
+see.
 
 The learner's env-steps/s is measured in three windows of ``--seconds`` each, taking turns:
 without py-spy, with it, without it; the ratio is py-spy's cost. It prints the table and
