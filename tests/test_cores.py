@@ -56,3 +56,24 @@ def test_the_compose_override_carries_the_plan(capsys) -> None:
     learner, actor = override["services"]["learner"], override["services"]["actor"]
     assert learner == {"environment": {"CTS_THREADS": "2"}, "cpuset": "0-1"}
     assert actor == {"environment": {"CTS_THREADS": "1"}, "cpuset": "2-3"}
+
+
+def test_the_launcher_pins_a_service_to_its_cores(tmp_path) -> None:
+    import argparse
+    import os
+
+    from services.cluster.__main__ import Cluster
+
+    args = argparse.Namespace(config=None, run_dir=tmp_path, credentials=None, insecure=True,
+                              port=1, actors=1)  # fmt: skip
+    cluster = Cluster(args)
+    cpu = max(os.sched_getaffinity(0))
+    cluster._spawn("sleeper", "timeit", "-n", "1", "import time; time.sleep(30)", cpus=(cpu,))
+    cluster._spawn("free", "timeit", "-n", "1", "import time; time.sleep(30)")
+    try:
+        assert os.sched_getaffinity(cluster.procs["sleeper"].pid) == {cpu}
+        assert os.sched_getaffinity(cluster.procs["free"].pid) == os.sched_getaffinity(0)
+    finally:
+        for p in cluster.procs.values():
+            p.kill()
+            p.wait()

@@ -3,7 +3,8 @@
 Starts a Zenoh router, the learner, the curriculum service and N actors as separate
 processes on this machine, all on mutual TLS with the run's credentials
 (``<run-dir>/credentials``, made on the first start; ``--insecure``: plain TCP). Their logs
-go to ``<run-dir>/logs/``; ``cores.core_plan`` shares the cores among them. It prints
+go to ``<run-dir>/logs/``; ``cores.core_plan`` shares the cores among them: torch threads
+per process and, when the learner and the actors work at once, disjoint cores. It prints
 one line per learner iteration (iteration, samples/s, mean reward, actors, curriculum level
 per terrain) and stops everything on Ctrl-C: actors first, then the learner (which writes
 a checkpoint), the curriculum service (which saves its state) and the router. Run it again
@@ -56,7 +57,11 @@ class Cluster:
         self.completed = False  # the learner stopped by itself: the run's iterations are done
         self.iterations_seen = 0  # learner iterations reported while this launcher watched
 
-    def _spawn(self, name: str, module: str, *extra: str) -> None:
+    def _spawn(
+        self, name: str, module: str, *extra: str, cpus: tuple[int, ...] | None = None
+    ) -> None:
+        """Start ``python -m module extra...``, on ``cpus`` only when given (its threads,
+        all made after this, inherit the affinity)."""
         self.logs.mkdir(parents=True, exist_ok=True)
         cmd = [sys.executable, "-m", module, *extra]
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -66,6 +71,8 @@ class Cluster:
             self.procs[name] = subprocess.Popen(
                 cmd, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
             )
+        if cpus is not None:
+            os.sched_setaffinity(self.procs[name].pid, cpus)
 
     def security(self) -> list[str]:
         """The services' security flags; makes the run's credentials on first use."""
@@ -96,6 +103,7 @@ class Cluster:
             str(base),
             "--threads",
             str(learner_threads),
+            cpus=plan.learner_cpus,
         )
         self._spawn("curriculum", "services.curriculum", *common, "--metrics-port", str(base + 1))
         for i in range(a.actors):
@@ -113,6 +121,7 @@ class Cluster:
                 "--metrics-port",
                 str(base + 2 + i),
                 *security,
+                cpus=plan.actor_cpus,
             )
         print(
             f"cluster {self.cfg.name}: router {self.router}, learner, curriculum, "
