@@ -12,7 +12,8 @@ iteration.
       updates, and each uses every core in its turn;
   (c) cluster, overlapped (``max_policy_lag: 4``): the same, but the actor collects its
       next chunk while the learner updates, each on its own half of the cores.
-Torch threads per process are the local cluster's (``services/cluster/cores.py``).
+Torch threads per process, and in the overlapped mode the disjoint cores they are pinned
+to, are the local cluster's (``services/cluster/cores.py``).
 Cluster rates are env-steps/s delivered into the learner's updates over ``--iterations``
 iterations after two warm-up iterations, read from the services' Prometheus endpoints.
 Also from the actor's endpoint: the share of its wall time spent encoding and publishing
@@ -54,6 +55,7 @@ import yaml
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.actor.service import SLOW_WEIGHTS_S
+from services.cluster.cores import CorePlan, core_plan
 
 
 def free_port() -> int:
@@ -136,10 +138,13 @@ def run_in_process(cfg, iterations: int) -> tuple[float, float]:
 
 
 def run_cluster(
-    config: Path, iterations: int, threads: tuple[int, int], secure: bool = True
+    config: Path, iterations: int, plan: CorePlan, secure: bool = True
 ) -> dict:
-    """One cluster run; ``secure``: mutual TLS and access control (the default), else
-    ``--insecure`` plain TCP."""
+    """One cluster run with ``plan``'s threads and cores, as the launcher runs it;
+    ``secure``: mutual TLS and access control (the default), else ``--insecure`` plain
+    TCP."""
+    threads = (plan.learner_threads, plan.actor_threads)
+    cpus = {"services.learner": plan.learner_cpus, "services.actor": plan.actor_cpus}
     from common.config import load_config
 
     cfg = load_config(config)
@@ -188,6 +193,8 @@ def run_cluster(
                 with (logs / f"{module}.log").open("wb") as log:
                     argv = [sys.executable, "-m", module, *args]
                     procs.append(subprocess.Popen(argv, env=env, stdout=log, stderr=log))
+                if cpus.get(module) is not None:
+                    os.sched_setaffinity(procs[-1].pid, cpus[module])
                 time.sleep(0.3)
             lp, ap = ports["learner"], ports["actor"]
 
@@ -268,13 +275,13 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3, help="of all three sides, in turn")
     args = parser.parse_args()
     from common.config import load_config
-    from services.cluster.cores import thread_split
 
     cfg = load_config(args.config)
     chunk = cfg.env.num_envs * cfg.trainer.steps_per_env
-    cores = os.cpu_count() or 1
     modes = {"hand-off": 0, "overlapped": 4}
-    threads = {m: thread_split(cores, 1, handoff=lag == 0) for m, lag in modes.items()}
+    cpus = sorted(os.sched_getaffinity(0))
+    cores = len(cpus)
+    plans = {m: core_plan(cpus, 1, handoff=lag == 0) for m, lag in modes.items()}
     sides = ["in-process", *modes]
     runs: dict[str, list[dict]] = {side: [] for side in sides}
     with tempfile.TemporaryDirectory() as tmp:
@@ -287,7 +294,7 @@ def main() -> None:
                     rate, update_s = run_in_process(cfg, args.iterations)
                     runs[side].append({"rate": rate, "update_s": update_s})
                 else:
-                    runs[side].append(run_cluster(configs[side], args.iterations, threads[side]))
+                    runs[side].append(run_cluster(configs[side], args.iterations, plans[side]))
             ratios = ", ".join(
                 f"{m} {runs[m][-1]['rate'] / runs['in-process'][-1]['rate']:.2f}" for m in modes
             )
@@ -302,7 +309,8 @@ def main() -> None:
     print(f"{'run':<52}{'env-steps/s':>12}{'vs in-process, median (min-max)':>34}")
     print(f"{'(a) in-process trainer':<52}{statistics.median(base):>12,.0f}")
     for letter, m in zip("bc", modes, strict=True):
-        label = f"({letter}) cluster {m}, threads learner {threads[m][0]} actor {threads[m][1]}"
+        label = (f"({letter}) cluster {m}, threads learner {plans[m].learner_threads} actor "
+                 f"{plans[m].actor_threads}")  # fmt: skip
         rates = [r["rate"] for r in runs[m]]
         ratio = [x / b for x, b in zip(rates, base, strict=True)]
         print(f"{label:<52}{statistics.median(rates):>12,.0f}"

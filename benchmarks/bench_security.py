@@ -134,14 +134,14 @@ def main() -> None:
     args = parser.parse_args()
     from common.config import load_config
     from common.credentials import make_credentials
-    from services.cluster.cores import thread_split
+    from services.cluster.cores import core_plan
 
     cfg = load_config(args.config)
     messages = sample_messages(cfg)
     chunk = cfg.env.num_envs * cfg.trainer.steps_per_env
     data = yaml.safe_load(args.config.read_text()) or {}
     data.setdefault("cluster", {}).update(learner_batch_env_steps=chunk, max_policy_lag=4)
-    threads = thread_split(os.cpu_count() or 1, 1, handoff=False)
+    plan = core_plan(sorted(os.sched_getaffinity(0)), 1, handoff=False)
     results: dict[bool, dict[str, list]] = {True: {}, False: {}}
     with tempfile.TemporaryDirectory() as tmp:
         creds_dir = make_credentials(Path(tmp) / "credentials")
@@ -152,7 +152,7 @@ def main() -> None:
                 res = results[secure]
                 for name, m in transport(secure, messages, creds_dir).items():
                     res.setdefault(name, []).append(m)
-                c = run_cluster(bench_cfg, args.iterations, threads, secure=secure)
+                c = run_cluster(bench_cfg, args.iterations, plan, secure=secure)
                 res.setdefault("cluster", []).append(c)
                 print(f"round {r + 1} {'TLS' if secure else 'TCP'}: {c['rate']:,.0f} env-steps/s",
                       flush=True)  # fmt: skip
