@@ -29,8 +29,8 @@ update on the same cores shows. The overlapped bound: with the learner and the a
 on cores of their own, an iteration takes at least the slower of the learner's update and
 the actor's collection (its last chunk's env-steps/s, sampled), so the in-process iteration
 over that bounds (c)'s ratio. The services log to files in each run's temporary folder: a
-run that fails prints their tails, and the actor's notes of weights it used more than
-``SLOW_WEIGHTS_S`` after the learner made them (with their route) are printed.
+run that fails prints their tails, and the actor's notes of published weights it used
+more than ``SLOW_WEIGHTS_S`` after the learner published them are printed.
 """
 
 from __future__ import annotations
@@ -240,7 +240,7 @@ def run_cluster(
                     p.kill()
         # the actor logs weights it used more than a second after the learner made them
         actor_log = (logs / "services.actor.log").read_text(errors="replace")
-        late = [line for line in actor_log.splitlines() if "after the learner made them" in line]
+        late = [line for line in actor_log.splitlines() if "after the learner published" in line]
     d = {n: end[n] - start[n] for n in names}
     return {
         "rate": d["learner_env_steps_total"] / wall,
@@ -344,7 +344,7 @@ def main() -> None:
             f"published -> in use: {delay}"
         )
         late = [line for r in runs[m] for line in r["late_weights"]]
-        print(f"{m}: weights in use more than {SLOW_WEIGHTS_S:g} s after they were made: "
+        print(f"{m}: weights in use more than {SLOW_WEIGHTS_S:g} s after publishing: "
               f"{len(late)}"
               + "".join(f"\n  {line}" for line in late))  # fmt: skip
         count, cores_of = last["while_updating"]

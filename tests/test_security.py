@@ -423,7 +423,7 @@ def test_an_actor_takes_weights_only_from_a_live_learner_and_never_older() -> No
     assert drops[("weights", "unknown_learner")] == 2 and drops[("weights", "old_version")] == 1
 
 
-def test_weights_used_late_are_logged_with_their_route_at_most_once_a_while(
+def test_published_weights_used_late_are_logged_at_most_once_a_while(
     caplog, monkeypatch
 ) -> None:
     from services.learner.service import weights_message
@@ -438,15 +438,18 @@ def test_weights_used_late_are_logged_with_their_route_at_most_once_a_while(
             m.setattr(time, "time", lambda: real_time() + late_s)
             actor._swap_weights()
 
+    gauge = actor.metrics.weights_delay.labels(*actor.metrics.labels)
     with caplog.at_level(logging.INFO, logger="actor"):
         swap(1, 0.0)
         assert "in use" not in caplog.text  # a prompt swap says nothing
-        swap(2, 3.0, "queried")
-        assert "weights v2 in use 3.0" in caplog.text and "(queried)" in caplog.text
+        swap(2, 5.0, "queried")  # the learner's latest, however long ago it was made
+        assert "in use" not in caplog.text and gauge._value.get() < 1.0
+        swap(3, 3.0)
+        assert "weights v3 in use 3.0" in caplog.text and gauge._value.get() >= 3.0
         caplog.clear()
-        swap(3, 3.0)  # within drop_log_s of the last note: counted, not logged
+        swap(4, 3.0)  # within drop_log_s of the last note: counted, not logged
         assert "in use" not in caplog.text
         actor._late_logged_at -= actor.drops.interval  # the interval has passed
-        swap(4, 2.0)
-        assert "weights v4 in use 2.0" in caplog.text and "2 late swaps" in caplog.text
+        swap(5, 2.0)
+        assert "weights v5 in use 2.0" in caplog.text and "2 late swaps" in caplog.text
 

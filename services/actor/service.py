@@ -71,7 +71,7 @@ from sim.env import END_CAUSES, EpisodeOutcome, Go1VecEnv
 log = logging.getLogger("actor")
 MAX_CONFIG_BYTES = 1 << 20
 MAX_WAIT_S = 10.0  # longest wait for new weights before collecting on the current ones
-SLOW_WEIGHTS_S = 1.0  # weights older than this when swapped in are logged, with their route
+SLOW_WEIGHTS_S = 1.0  # published weights older than this when swapped in are logged
 SLOT_TRIES = 3  # a lease refused as ``no_token`` (the token not seen yet) is asked again
 # a lease refused as ``id_in_use`` is asked again for this long before the actor stops: the
 # token of a process of the same id that died without closing its link lasts Zenoh's lease
@@ -344,17 +344,19 @@ class ActorService(Service):
         version, state, header, route = pending
         published_at = header.published_at
         self.policy.load_state_dict(state)
-        if published_at > 0:
+        # only published weights have a delay: queried ones are the learner's latest, made
+        # when it last published (up to REPUBLISH_S ago while it waits for a batch)
+        if published_at > 0 and route == "published":
             delay = time.time() - published_at
             self.metrics.weights_delay.labels(*self.metrics.labels).set(delay)
             if delay > SLOW_WEIGHTS_S:
-                self._note_late_weights(version, delay, route)
+                self._note_late_weights(version, delay)
         self.version = version
         self.window.on_weights(header.chunks_per_actor, header.chunks_done.get(self.actor))
         self.metrics.version.labels(*self.metrics.labels).set(version)
         self.metrics.swaps.labels(*self.metrics.labels).inc()
 
-    def _note_late_weights(self, version: int, delay: float, route: str) -> None:
+    def _note_late_weights(self, version: int, delay: float) -> None:
         """Log weights used ``delay`` s after the learner made them, at most once per
         ``cluster.drop_log_s`` (a remote actor's skewed clock would make every swap late)."""
         self._late_weights += 1
@@ -362,8 +364,8 @@ class ActorService(Service):
         if now - self._late_logged_at < self.drops.interval:
             return
         log.info(
-            "weights v%d in use %.2f s after the learner made them (%s); %d late swaps since "
-            "the last note", version, delay, route, self._late_weights,
+            "weights v%d in use %.2f s after the learner published them; %d late swaps "
+            "since the last note", version, delay, self._late_weights,
         )  # fmt: skip
         self._late_logged_at, self._late_weights = now, 0
 
