@@ -357,7 +357,7 @@ class ActorService(Service):
         self.metrics.swaps.labels(*self.metrics.labels).inc()
 
     def _note_late_weights(self, version: int, delay: float) -> None:
-        """Log weights used ``delay`` s after the learner made them, at most once per
+        """Log weights used ``delay`` s after the learner published them, at most once per
         ``cluster.drop_log_s`` (a remote actor's skewed clock would make every swap late)."""
         self._late_weights += 1
         now = time.monotonic()

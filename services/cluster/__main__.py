@@ -72,7 +72,10 @@ class Cluster:
                 cmd, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
             )
         if cpus is not None:
-            os.sched_setaffinity(self.procs[name].pid, cpus)
+            try:
+                os.sched_setaffinity(self.procs[name].pid, cpus)
+            except ProcessLookupError:  # it exited at once: ``watch`` reports it
+                pass
 
     def security(self) -> list[str]:
         """The services' security flags; makes the run's credentials on first use."""

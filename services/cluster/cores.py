@@ -1,7 +1,8 @@
 """How the local cluster shares one machine's cores among its torch processes.
 
-The same plan serves the launcher (``python -m services.cluster``: torch threads per
-process) and compose, as an override file with each service's threads and cores:
+The same plan serves the launcher (``python -m services.cluster``: torch threads and CPU
+affinity per process) and compose, as an override file with each service's threads and
+cores:
 
     python -m services.cluster.cores --actors 4 [--config configs/compact_cpu.yaml] \
         [--cores 16] > deploy/compose/cores.yaml
