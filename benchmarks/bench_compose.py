@@ -5,9 +5,10 @@ sides taking turns on this machine.
     python benchmarks/bench_compose.py [--minutes 4] [--warmup 1.5] [--actors 2] [--rounds 3]
         [--debian] [--unplanned]
 
-Sides: (p) the processes, whose launcher sets each one's torch threads by the core plan
-(``services/cluster/cores.py``); (t) compose with the plan's threads (an override setting
-``CTS_THREADS`` of the learner and the actors); (c) compose with the plan's threads and,
+Sides: (p) the processes, whose launcher sets each one's torch threads and, in the
+overlapped mode, its cores by the core plan (``services/cluster/cores.py``); (t) compose
+with the plan's threads (an override setting ``CTS_THREADS`` of the learner and the
+actors); (c) compose with the plan's threads and,
 in the overlapped mode, its disjoint cores (``cpuset``: the override that
 ``python -m services.cluster.cores`` prints); with ``--unplanned`` also (u) compose as
 ``compose.yaml`` alone runs it (each service's default threads, no cores). They run in
