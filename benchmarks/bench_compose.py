@@ -3,16 +3,16 @@ as processes (``python -m services.cluster``), same config, same number of actor
 sides taking turns on this machine.
 
     python benchmarks/bench_compose.py [--minutes 4] [--warmup 1.5] [--actors 2] [--rounds 3]
-        [--debian] [--unplanned]
+        [--debian] [--threads-only] [--unplanned]
 
 Sides: (p) the processes, whose launcher sets each one's torch threads and, in the
-overlapped mode, its cores by the core plan (``services/cluster/cores.py``); (t) compose
-with the plan's threads (an override setting ``CTS_THREADS`` of the learner and the
-actors); (c) compose with the plan's threads and,
-in the overlapped mode, its disjoint cores (``cpuset``: the override that
-``python -m services.cluster.cores`` prints); with ``--unplanned`` also (u) compose as
-``compose.yaml`` alone runs it (each service's default threads, no cores). They run in
-rounds, in turn (ptc, ctp, ...), so that the machine's drift does not enter the ratios.
+overlapped mode, its cores by the core plan (``services/cluster/cores.py``); (c) compose
+with the plan's threads and, in the overlapped mode, its disjoint cores (``cpuset``: the
+override that ``python -m services.cluster.cores`` prints); with ``--threads-only`` also
+(t) compose with the plan's threads alone (``CTS_THREADS`` of the learner and the actors,
+no cores); with ``--unplanned`` also (u) compose as ``compose.yaml`` alone runs it (each
+service's default threads, no cores). They run in rounds, in turn (pc, cp, ...), so that
+the machine's drift does not enter the ratios.
 Each side: env-steps/s into the learner's updates (``learner_env_steps_total``, read from
 the learner's own endpoint; in compose from inside its container) between the end of the
 warm-up and ``--minutes`` later. All run on mutual TLS; compose without Prometheus and
@@ -143,6 +143,8 @@ def main() -> None:
     ap.add_argument("--warmup", type=float, default=1.5, help="minutes of training first")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--debian", action="store_true", help="the Debian images")
+    ap.add_argument("--threads-only", action="store_true",
+                    help="also compose with the plan's threads but not its cores")
     ap.add_argument("--unplanned", action="store_true", help="also compose without the plan")
     args = ap.parse_args()
     warmup, window = args.warmup * 60, args.minutes * 60
@@ -151,11 +153,13 @@ def main() -> None:
     threads_only = dataclasses.replace(plan, learner_cpus=None, actor_cpus=None)
     sides = {
         "processes": lambda: run_processes(args.config, args.actors, warmup, window),
-        "compose, plan's threads": lambda: run_compose(args.config, args.actors, warmup, window,
-                                                       args.debian, threads_only),
         "compose, threads and cores": lambda: run_compose(args.config, args.actors, warmup,
                                                           window, args.debian, plan),
     }  # fmt: skip
+    if args.threads_only:
+        sides["compose, plan's threads"] = lambda: run_compose(
+            args.config, args.actors, warmup, window, args.debian, threads_only
+        )
     if args.unplanned:
         sides["compose, no plan"] = lambda: run_compose(
             args.config, args.actors, warmup, window, args.debian, None
