@@ -143,8 +143,11 @@ def main() -> None:
     ap.add_argument("--warmup", type=float, default=1.5, help="minutes of training first")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--debian", action="store_true", help="the Debian images")
-    ap.add_argument("--threads-only", action="store_true",
-                    help="also compose with the plan's threads but not its cores")
+    ap.add_argument(
+        "--threads-only",
+        action="store_true",
+        help="also compose with the plan's threads but not its cores",
+    )
     ap.add_argument("--unplanned", action="store_true", help="also compose without the plan")
     args = ap.parse_args()
     warmup, window = args.warmup * 60, args.minutes * 60
