@@ -317,6 +317,8 @@ def main() -> None:
         plot(runs, TRAIN_TASKS, out / "learning.png", f"{args.config.name}, {args.actors} actors")
         return
     if args.post_only:
+        if args.eval_episodes < 1:
+            sys.exit(f"--post-only evaluates: --eval-episodes {args.eval_episodes} must be >= 1")
         post(out, out / "config.yaml", args.eval_episodes)
         return
     run_dir = out / "run"
