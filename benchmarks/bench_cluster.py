@@ -28,7 +28,9 @@ threads' cores in a sample, that is, while it updated), so that what runs beside
 update on the same cores shows. The overlapped bound: with the learner and the actor each
 on cores of their own, an iteration takes at least the slower of the learner's update and
 the actor's collection (its last chunk's env-steps/s, sampled), so the in-process iteration
-over that bounds (c)'s ratio. The services log to files in each run's temporary folder: a
+over that bounds (c)'s ratio. The hand-off's iteration, split into the actor's collection,
+the learner's update and the rest (the hand-off chain), beside the in-process one's
+collection and update. The services log to files in each run's temporary folder: a
 run that fails prints their tails, and the actor's notes of published weights it used
 more than ``SLOW_WEIGHTS_S`` after the learner published them are printed.
 """
@@ -122,8 +124,9 @@ class CpuSampler:
                            for n in self.pids}  # fmt: skip
 
 
-def run_in_process(cfg, iterations: int) -> tuple[float, float]:
-    """Env-steps/s, and the mean seconds per iteration outside collection (the update)."""
+def run_in_process(cfg, iterations: int) -> tuple[float, float, float]:
+    """Env-steps/s, and the mean seconds per iteration in collection and outside it (the
+    update)."""
     from services.learner.inprocess import Trainer
 
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):
@@ -134,7 +137,7 @@ def run_in_process(cfg, iterations: int) -> tuple[float, float]:
         wall = time.perf_counter() - t0
     collect = sum(it.info.seconds for it in history)
     rate = iterations * cfg.env.num_envs * cfg.trainer.steps_per_env / wall
-    return rate, (wall - collect) / iterations
+    return rate, collect / iterations, (wall - collect) / iterations
 
 
 def run_cluster(
@@ -291,8 +294,8 @@ def main() -> None:
             order = sides if r % 2 == 0 else sides[::-1]
             for side in order:
                 if side == "in-process":
-                    rate, update_s = run_in_process(cfg, args.iterations)
-                    runs[side].append({"rate": rate, "update_s": update_s})
+                    rate, collect_s, update_s = run_in_process(cfg, args.iterations)
+                    runs[side].append({"rate": rate, "collect_s": collect_s, "update_s": update_s})
                 else:
                     runs[side].append(run_cluster(configs[side], args.iterations, plans[side]))
             ratios = ", ".join(
@@ -322,6 +325,15 @@ def main() -> None:
     print(f"overlapped bound: in-process iteration s / max(learner update s, actor collect s) "
           f"= {statistics.median(bound):.2f} ({min(bound):.2f}-{max(bound):.2f}); actor "
           f"collect s {statistics.median(r['collect_s'] for r in runs['overlapped']):.2f}")
+    # hand-off: one serial chain per iteration, the actor's collection, then the learner's
+    # update, and what is left of the iteration is the hand-off (chunk and weights on the
+    # wire, decoding, checks, batch assembly, swapping the weights in)
+    for side in ("in-process", "hand-off"):
+        it = statistics.median(chunk / r["rate"] for r in runs[side])
+        col = statistics.median(r["collect_s"] for r in runs[side])
+        upd = statistics.median(r["update_s"] for r in runs[side])
+        print(f"{side} iteration s, median over rounds: {it:.2f} = collect {col:.2f} + update "
+              f"{upd:.2f} + rest {it - col - upd:.2f}")  # fmt: skip
     updates = {side: statistics.median(r["update_s"] for r in runs[side]) for side in sides}
     print(
         "update seconds, median over rounds: "
