@@ -177,6 +177,35 @@ def make_credentials(
     return folder
 
 
+def router_hosts(folder: str | Path) -> list[str]:
+    """The names and addresses the router's certificate in ``folder`` is valid for."""
+    cert = x509.load_pem_x509_certificate((Path(folder) / f"{ROUTER}.pem").read_bytes())
+    san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    return [str(v) for v in (*san.get_values_for_type(x509.DNSName),
+                             *san.get_values_for_type(x509.IPAddress))]  # fmt: skip
+
+
+def add_router_hosts(folder: str | Path, hosts: list[str], days: int = VALID_DAYS) -> bool:
+    """Make the router's certificate in ``folder`` valid for ``hosts`` too, issuing a new
+    one from the folder's CA (``ca.key``) when it is not yet; every other identity stays.
+    Returns whether it issued one."""
+    folder = Path(folder)
+    have = router_hosts(folder)
+    if all(h in have for h in hosts):
+        return False
+    if not (folder / "ca.key").is_file():
+        raise CredentialsError(
+            f"the router's certificate in {folder} is not valid for {', '.join(hosts)}, and "
+            "there is no ca.key to issue one that is"
+        )
+    ca_key = serialization.load_pem_private_key((folder / "ca.key").read_bytes(), None)
+    ca = x509.load_pem_x509_certificate((folder / "ca.pem").read_bytes())
+    key, cert = _issue(ca_key, ca, ROUTER, list(dict.fromkeys([*have, *hosts])), days)
+    _write_key(key, folder / f"{ROUTER}.key")
+    _write_cert(cert, folder / f"{ROUTER}.pem")
+    return True
+
+
 def has_credentials(folder: str | Path) -> bool:
     """Whether ``folder`` holds a complete set (the CA, the router and every role)."""
     folder = Path(folder)

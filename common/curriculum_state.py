@@ -259,6 +259,11 @@ class CurriculumState:
             counts[s.task][s.level] += 1
         return counts
 
+    def level_counts_text(self) -> str:
+        """Slots per level by terrain, one line: ``flat 3/1/0/0/0/0, stairs_up ...``."""
+        return ", ".join(f"{TRAIN_TASKS[t]} {'/'.join(map(str, c))}"
+                         for t, c in self.level_counts().items())  # fmt: skip
+
     def summary(self) -> CurriculumSummary:
         counts = self.level_counts()
         mean, rate, episodes = {}, {}, {}

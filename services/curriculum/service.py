@@ -162,6 +162,10 @@ class CurriculumService(Service):
             self.cfg.name, self.router, self.state_path, self.restored, actors,
             self.lease_grace_s, self.metrics_port or "off",
         )  # fmt: skip
+        if self.restored:
+            with self._lock:
+                levels = self.state.level_counts_text()
+            log.info("restored slots per level (0/1/...): %s", levels)
         s = self.open_session()
         k = self.keys
         self.ensure_alone(k.curricula_alive, "a curriculum service")

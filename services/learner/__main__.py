@@ -7,6 +7,8 @@ import argparse
 import sys
 from pathlib import Path
 
+import torch
+
 from common.cli import (
     add_router_flag,
     add_security_flags,
@@ -52,6 +54,11 @@ def main(argv: list[str] | None = None) -> None:
         help="train until this iteration (env CTS_ITERATIONS; default trainer.iterations); "
         "a complete run resumed with more goes on",
     )
+    parser.add_argument(
+        "--device",
+        default=env_default("device"),
+        help="torch device of the update, e.g. cuda (env CTS_DEVICE; default trainer.device)",
+    )
     add_router_flag(parser)
     add_security_flags(parser)
     args = parser.parse_args(argv)
@@ -62,6 +69,13 @@ def main(argv: list[str] | None = None) -> None:
         if int(args.iterations) < 1:
             parser.error(f"--iterations must be at least 1, got {args.iterations}")
         trainer = cfg.trainer.model_copy(update={"iterations": int(args.iterations)})
+        cfg = cfg.model_copy(update={"trainer": trainer})
+    if args.device:
+        try:
+            torch.device(args.device)
+        except RuntimeError as err:
+            parser.error(f"--device {args.device!r}: {err}")
+        trainer = cfg.trainer.model_copy(update={"device": args.device})
         cfg = cfg.model_copy(update={"trainer": trainer})
     run_dir = args.run_dir or Path(cfg.trainer.log_dir) / cfg.name
     port = None if args.metrics_port is None else int(args.metrics_port)

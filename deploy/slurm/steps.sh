@@ -1,0 +1,172 @@
+# The job steps of train.sbatch and actors.sbatch: started, watched and stopped here.
+# Sourced by both (bash); each service runs as ``srun ... python -m services.cluster.slurm
+# step ROLE``, which becomes the service.
+
+declare -A step_pids=()  # name -> pid of its srun (router, learner, curriculum)
+actor_pids=()            # pids of the actors' restart loops
+stopping=""
+
+# Where the project and the run are; exports what the steps read.
+slurm_cluster_init() {
+  export CTS_PROJECT="$1"
+  export CTS_PYTHON="${CTS_PYTHON:-$CTS_PROJECT/.venv/bin/python}"
+  cd "$CTS_PROJECT" || exit 2
+  if [ ! -x "$CTS_PYTHON" ]; then
+    echo "$0: no Python at $CTS_PYTHON (run ./scripts/install in $CTS_PROJECT, or set" \
+      "CTS_PYTHON)" >&2
+    exit 2
+  fi
+  if [ -z "${CTS_RUN_DIR:-}" ]; then
+    name="$("$CTS_PYTHON" -c 'import os
+from common.config import load_config, make_config
+c = os.environ.get("CTS_CONFIG")
+print((load_config(c) if c else make_config()).name)')" || exit 2
+    CTS_RUN_DIR="$CTS_PROJECT/runs/$name"
+  fi
+  export CTS_RUN_DIR
+  export CTS_ACTOR_RESTARTS="${CTS_ACTOR_RESTARTS:-3}"
+  slurm_logs="$CTS_RUN_DIR/logs"
+  mkdir -p "$slurm_logs" || exit 2
+  slurm_stop_file="$CTS_RUN_DIR/slurm/.stopping-$SLURM_JOB_ID"
+  rm -f "$slurm_stop_file"
+}
+
+slurm_head_node() {
+  scontrol show hostnames "${SLURM_JOB_NODELIST_HET_GROUP_0:-$SLURM_JOB_NODELIST}" | head -n 1
+}
+
+# slurm_start NAME SRUN_OPTION... -- ROLE: one service as a background job step.
+slurm_start() {
+  local name="$1"
+  shift
+  local opts=()
+  while [ "$1" != "--" ]; do opts+=("$1"); shift; done
+  srun -N 1 -n 1 "${opts[@]}" --open-mode=append \
+    -o "$slurm_logs/slurm-$SLURM_JOB_ID-$name.log" \
+    "$CTS_PYTHON" -m services.cluster.slurm step "$2" &
+  step_pids[$name]=$!
+}
+
+# slurm_actor INDEX SRUN_OPTION...: actor INDEX as a job step, started again when its step
+# dies (CTS_ACTOR_RESTARTS times; then the job goes on without it).
+slurm_actor() {
+  local i="$1"
+  shift
+  (
+    restarts=0
+    while :; do
+      srun -N 1 -n 1 "$@" --open-mode=append \
+        -o "$slurm_logs/slurm-$SLURM_JOB_ID-actor-$i.log" \
+        "$CTS_PYTHON" -m services.cluster.slurm step actor --index "$i"
+      rc=$?
+      [ -e "$slurm_stop_file" ] && exit 0
+      if [ "$restarts" -ge "$CTS_ACTOR_RESTARTS" ]; then
+        echo "actor $i: its step exited with code $rc after $restarts restarts; the job" \
+          "goes on without it (log: $slurm_logs/slurm-$SLURM_JOB_ID-actor-$i.log)" >&2
+        exit 1
+      fi
+      restarts=$((restarts + 1))
+      echo "actor $i: its step exited with code $rc; starting it again" \
+        "($restarts of $CTS_ACTOR_RESTARTS)" >&2
+      sleep 5
+    done
+  ) &
+  actor_pids+=($!)
+}
+
+# Send TERM to a process and wait up to $2 s for it to end, then KILL it.
+slurm_end() {
+  local pid="$1" wait_s="$2"
+  kill -TERM "$pid" 2>/dev/null || return 0
+  for _ in $(seq $((wait_s * 5))); do
+    kill -0 "$pid" 2>/dev/null || return 0
+    sleep 0.2
+  done
+  kill -KILL "$pid" 2>/dev/null
+}
+
+# Stop every step in order: the actors, the learner (it writes a checkpoint), the
+# curriculum service (it saves its levels), the router; and drop this job's metrics targets.
+slurm_stop_all() {
+  [ -n "$stopping" ] && return 0
+  stopping=1
+  touch "$slurm_stop_file"
+  local pid
+  for pid in "${actor_pids[@]}"; do pkill -TERM -P "$pid" 2>/dev/null; done
+  for pid in "${actor_pids[@]}"; do
+    for _ in $(seq 100); do kill -0 "$pid" 2>/dev/null || break; sleep 0.2; done
+    pkill -KILL -P "$pid" 2>/dev/null
+  done
+  for name in learner curriculum router; do
+    [ -n "${step_pids[$name]:-}" ] && slurm_end "${step_pids[$name]}" 60
+  done
+  rm -f "$CTS_RUN_DIR/slurm/targets/$SLURM_JOB_ID-"*.json "$slurm_stop_file"
+}
+
+# On the time-limit warning (--signal=B:USR1@...): stop in order, then requeue the job if
+# it was submitted with --requeue, so that it goes on in its next allocation.
+slurm_time_limit() {
+  echo "job $SLURM_JOB_ID: time limit near; stopping the cluster in order"
+  slurm_stop_all
+  if scontrol show job "$SLURM_JOB_ID" -o | grep -q "Requeue=1"; then
+    echo "job $SLURM_JOB_ID: requeueing it; it resumes from the checkpoint just written"
+    scontrol requeue "$SLURM_JOB_ID"
+  fi
+  exit 0
+}
+
+slurm_traps() {
+  trap 'slurm_time_limit' USR1
+  trap 'echo "job $SLURM_JOB_ID: stopping"; slurm_stop_all; exit 143' TERM
+  trap 'slurm_stop_all; exit 130' INT
+}
+
+slurm_live_actors() {
+  local n=0 pid
+  for pid in "${actor_pids[@]}"; do kill -0 "$pid" 2>/dev/null && n=$((n + 1)); done
+  echo "$n"
+}
+
+# The training job's watch: ends the job when the router, the learner or the curriculum
+# service ends, and says when actors are gone for good.
+slurm_watch() {
+  slurm_traps
+  local reported="${#actor_pids[@]}" name rc live
+  while :; do
+    sleep 2 &
+    wait $!
+    for name in learner router curriculum; do
+      kill -0 "${step_pids[$name]}" 2>/dev/null && continue
+      wait "${step_pids[$name]}"
+      rc=$?
+      if [ "$name" = learner ] && [ "$rc" -eq 0 ]; then
+        echo "job $SLURM_JOB_ID: the learner stopped by itself (its log says why:" \
+          "$slurm_logs/slurm-$SLURM_JOB_ID-learner.log); stopping the job"
+        slurm_stop_all
+        exit 0
+      fi
+      echo "job $SLURM_JOB_ID: the $name step exited with code $rc, so the job ends (log:" \
+        "$slurm_logs/slurm-$SLURM_JOB_ID-$name.log); to resume from the last checkpoint:" \
+        "scontrol requeue $SLURM_JOB_ID" >&2
+      slurm_stop_all
+      exit 1
+    done
+    live="$(slurm_live_actors)"
+    if [ "$live" -lt "$reported" ]; then
+      echo "job $SLURM_JOB_ID: $live of ${#actor_pids[@]} actors left" >&2
+      reported="$live"
+    fi
+  done
+}
+
+# The actor job's watch: ends when its last actor is gone for good.
+slurm_watch_actors() {
+  slurm_traps
+  while [ "$(slurm_live_actors)" -gt 0 ]; do
+    sleep 2 &
+    wait $!
+  done
+  echo "job $SLURM_JOB_ID: no actor left" >&2
+  slurm_stop_all
+  exit 1
+}

@@ -1,0 +1,79 @@
+#!/usr/bin/env bash
+# The training cluster as one Slurm batch job: the Zenoh router, the learner and the
+# curriculum service on the job's first node, and one actor per remaining task, each a
+# job step (srun) of its own.
+#
+#   sbatch --ntasks=5 --cpus-per-task=4 deploy/slurm/train.sbatch          # 4 actors
+#   sbatch --nodes=3 --ntasks=9 --cpus-per-task=8 --gres=gpu:1 deploy/slurm/train.sbatch
+#   CTS_CONFIG=configs/compact_cpu.yaml sbatch --ntasks=3 deploy/slurm/train.sbatch
+#
+# Tasks: the first is the learner's (its --cpus-per-task cores are its torch threads; with
+# --gres=gpu it updates on the GPU), every other one an actor with as many cores. The router
+# and the curriculum service share the learner's node and cores (srun --overlap); they
+# need little. A heterogeneous job works too: its first component runs the router, the
+# learner and the curriculum service, its second the actors, one per task:
+#   sbatch --ntasks=1 --cpus-per-task=8 --gres=gpu:1 : --ntasks=8 --cpus-per-task=4 \
+#       deploy/slurm/train.sbatch
+#
+# Environment (sbatch passes the submitting shell's environment on):
+#   CTS_PROJECT        the checkout, on every node (default: the folder sbatch ran in)
+#   CTS_PYTHON         its Python (default $CTS_PROJECT/.venv/bin/python, which
+#                      ./scripts/install makes)
+#   CTS_CONFIG         YAML overrides of the paper's run (default: none, the paper's run)
+#   CTS_RUN_DIR        the run folder, on a filesystem every node shares: checkpoints,
+#                      curriculum state, credentials, logs, metrics targets (default
+#                      $CTS_PROJECT/runs/<the config's name>)
+#   CTS_ROUTER_PORT    the router's port on the first node (default 7447)
+#   CTS_ACTOR_RESTARTS how often an actor step that dies is started again (default 3;
+#                      then the job goes on with fewer actors and says so)
+#   CTS_INSECURE=1     plain TCP, no credentials (a trusted network only)
+#
+# On the time limit: Slurm signals the job (--signal below) and the job stops its steps in
+# order (actors; the learner, which writes a checkpoint; the curriculum service, which
+# saves its levels; the router); a job submitted with --requeue then requeues itself and
+# goes on from there in its next allocation. A requeued or preempted job resumes the same
+# way. A learner, router or curriculum step that dies ends the job with a message naming
+# it; requeue the job (scontrol requeue <job>) to resume from the last checkpoint.
+# Logs: <run>/logs/slurm-<job>-<step>.log, and this script's own in slurm-<job>.out.
+#SBATCH --job-name=cts-moe
+#SBATCH --ntasks=3
+#SBATCH --cpus-per-task=1
+#SBATCH --signal=B:USR1@120
+#SBATCH --open-mode=append
+set -uo pipefail
+here="${CTS_PROJECT:-${SLURM_SUBMIT_DIR:-$PWD}}"
+. "$here/deploy/slurm/steps.sh"
+slurm_cluster_init "$here"
+
+if [ -n "${SLURM_HET_SIZE:-}" ]; then
+  head_group=(--het-group=0)
+  actor_group=(--het-group=1)
+  actors="${SLURM_NTASKS_HET_GROUP_1:?a heterogeneous job needs a second component}"
+  head_cpus="${SLURM_CPUS_PER_TASK_HET_GROUP_0:-1}"
+  actor_cpus="${SLURM_CPUS_PER_TASK_HET_GROUP_1:-1}"
+else
+  head_group=()
+  actor_group=()
+  actors=$(( ${SLURM_NTASKS:?} - 1 ))
+  head_cpus="${SLURM_CPUS_PER_TASK:-1}"
+  actor_cpus="$head_cpus"
+fi
+if [ "$actors" -lt 1 ]; then
+  echo "train.sbatch: $SLURM_NTASKS task(s): one is the learner's, so ask for at least 2" \
+    "(--ntasks)" >&2
+  exit 2
+fi
+
+"$CTS_PYTHON" -m services.cluster.slurm prepare || exit 1
+head="$(slurm_head_node)"
+echo "job $SLURM_JOB_ID (restart ${SLURM_RESTART_COUNT:-0}): router, learner and curriculum" \
+  "on $head ($head_cpus cores), $actors actors ($actor_cpus cores each)"
+
+slurm_start router "${head_group[@]}" -w "$head" --overlap -c 1 -- router
+sleep 2
+slurm_start learner "${head_group[@]}" -w "$head" --exact -c "$head_cpus" -- learner
+slurm_start curriculum "${head_group[@]}" -w "$head" --overlap -c 1 -- curriculum
+for i in $(seq 0 $((actors - 1))); do
+  slurm_actor "$i" "${actor_group[@]}" --exact -c "$actor_cpus"
+done
+slurm_watch

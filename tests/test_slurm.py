@@ -1,0 +1,345 @@
+"""The cluster as a Slurm job on a real Slurm: a one-node cluster of Debian's ``slurm-wlm``
+and ``munge`` (``deploy/slurm/one_node.py``: this machine as controller and compute node,
+its own munge key, loopback addresses) runs ``deploy/slurm/train.sbatch`` with the compact
+preset and two actor tasks, and the test breaks it in turn: an actor step killed, a second
+job of actors, a requeue, a dead learner, a cancel. It reads the services' metrics from the
+endpoints the job's discovery files name (and once through a real Prometheus with the
+job's config), and their logs from the run folder.
+``scripts/test-slurm`` installs what is missing and runs this module (``pytest -m slurm``)
+in a network namespace of its own. The steps run in order on one job: each starts from the
+state the previous one left.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from common.config import TRAIN_TASKS, load_config
+from common.curriculum_state import CurriculumState
+from services.learner.checkpoint import PATTERN, list_checkpoints
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "deploy" / "slurm"))
+from one_node import OneNodeSlurm
+
+pytestmark = pytest.mark.slurm
+
+ROOT = Path(__file__).resolve().parents[1]
+SLURM_DIR = ROOT / "deploy" / "slurm"
+CONFIG = ROOT / "configs" / "compact_cpu.yaml"
+ACTORS = 2
+
+
+def wait_for(what: str, check: Callable[[], Any], timeout: float, every: float = 1.0) -> Any:
+    """``check()``'s first truthy value within ``timeout`` s, else a failure naming ``what``."""
+    end = time.monotonic() + timeout
+    while True:
+        got = check()
+        if got:
+            return got
+        if time.monotonic() > end:
+            pytest.fail(f"after {timeout:.0f} s: {what}")
+        time.sleep(every)
+
+
+def scrape(url: str) -> dict[tuple[str, str], float]:
+    """(metric name, its labels as text) -> value, from one metrics endpoint ({} when down)."""
+    try:
+        with urllib.request.urlopen(url, timeout=5) as r:
+            text = r.read().decode()
+    except OSError:
+        return {}
+    out = {}
+    for line in text.splitlines():
+        if line and not line.startswith("#"):
+            key, _, value = line.rpartition(" ")
+            name, _, labels = key.partition("{")
+            out[(name, labels.rstrip("}"))] = float(value)
+    return out
+
+
+class Job:
+    """The test's Slurm cluster, its training job and its run folder."""
+
+    def __init__(self, slurm: OneNodeSlurm, run_dir: Path) -> None:
+        self.slurm = slurm
+        self.run_dir = run_dir
+        self.cfg = load_config(CONFIG)
+        self.env = {
+            **slurm.env,
+            "CTS_PROJECT": str(ROOT),
+            "CTS_PYTHON": sys.executable,
+            "CTS_CONFIG": str(CONFIG),
+            "CTS_RUN_DIR": str(run_dir),
+            "CTS_ROUTER_PORT": str(_free_port()),
+        }
+        self.id = ""
+
+    def submit(self, script: str, *flags: str) -> str:
+        p = subprocess.run(
+            ["sbatch", "--parsable", f"--output={self.run_dir}/slurm-%j.out", *flags,
+             str(SLURM_DIR / script)],
+            env=self.env, cwd=ROOT, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert p.returncode == 0, f"sbatch {script} failed: {p.stderr}"
+        return p.stdout.strip().split(";")[0]
+
+    def state(self, job: str) -> str:
+        """The job's state (RUNNING, PENDING, ...), '' once Slurm has forgotten it."""
+        p = self.slurm.run("scontrol", "show", "job", job, "-o", check=False)
+        m = re.search(r"\bJobState=(\S+)", p.stdout)
+        return m.group(1) if m else ""
+
+    def out(self, job: str) -> str:
+        """The batch script's own output."""
+        path = self.run_dir / f"slurm-{job}.out"
+        return path.read_text(errors="replace") if path.exists() else ""
+
+    def log(self, step: str, job: str | None = None) -> str:
+        path = self.run_dir / "logs" / f"slurm-{job or self.id}-{step}.log"
+        return path.read_text(errors="replace") if path.exists() else ""
+
+    def targets(self, job: str | None = None) -> dict[str, str]:
+        """service name -> metrics URL, from the job's discovery files."""
+        out = {}
+        for f in (self.run_dir / "slurm" / "targets").glob(f"{job or self.id}-*.json"):
+            try:
+                [group] = json.loads(f.read_text())
+            except (OSError, ValueError):
+                continue
+            out[group["labels"]["service"]] = f"http://{group['targets'][0]}/metrics"
+        return out
+
+    def metrics(self, service: str) -> dict[tuple[str, str], float]:
+        url = self.targets().get(service)
+        return scrape(url) if url else {}
+
+    def value(self, service: str, name: str) -> float | None:
+        return self.metrics(service).get((name, f'run="{self.cfg.name}"'))
+
+    def iteration(self) -> float:
+        return self.value("learner", "learner_iteration") or 0.0
+
+    def received(self) -> dict[str, float]:
+        """Rollout chunks the learner took, by actor id."""
+        return {
+            m.group(1): v
+            for (name, labels), v in self.metrics("learner").items()
+            if name == "learner_rollouts_received_total"
+            and (m := re.search(r'actor="([^"]+)"', labels))
+        }
+
+    def leased(self) -> float | None:
+        return self.value("curriculum", "curriculum_slots_leased")
+
+    def pids(self) -> list[int]:
+        """Every process that runs with this run folder in its environment (the steps)."""
+        needle = f"CTS_RUN_DIR={self.run_dir}".encode() + b"\0"
+        found = []
+        for d in Path("/proc").iterdir():
+            if d.name.isdigit() and int(d.name) != os.getpid():
+                try:
+                    if needle in (d / "environ").read_bytes():
+                        found.append(int(d.name))
+                except OSError:
+                    continue
+        return found
+
+    def service_pid(self, pattern: str) -> int:
+        """The pid of the one step process whose command line matches ``pattern``."""
+        hits = []
+        for pid in self.pids():
+            try:
+                cmd = (Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ")).decode()
+            except OSError:
+                continue
+            if re.search(pattern, cmd):
+                hits.append(pid)
+        assert len(hits) == 1, f"{pattern}: processes {hits}"
+        return hits[0]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def job(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Job]:
+    missing = [t for t in ("slurmctld", "slurmd", "munged", "sbatch", "prometheus")
+               if shutil.which(t) is None]  # fmt: skip
+    if missing:
+        pytest.fail(f"not installed: {', '.join(missing)}: run the test with scripts/test-slurm")
+    tmp = tmp_path_factory.mktemp("slurm")
+    slurm = OneNodeSlurm(tmp / "slurm", cpus=8).start()  # fails, never skips
+    job = Job(slurm, tmp / "run")
+    try:
+        yield job
+    finally:
+        slurm.stop()
+        left = job.pids()
+        for pid in left:
+            os.kill(pid, signal.SIGKILL)
+        assert not left, f"processes left after the cluster stopped: {left}"
+
+
+def per_actor(job: Job) -> int:
+    return job.cfg.env.num_envs
+
+
+def test_the_job_trains_on_two_actors(job: Job) -> None:
+    """Step 1: ``sbatch train.sbatch`` with 3 tasks (the learner's and two actors'): the
+    router's address comes from the allocation, iterations advance and both actors feed the
+    learner."""
+    t0 = time.monotonic()
+    job.id = job.submit("train.sbatch", "--ntasks=3", "--cpus-per-task=1")
+    wait_for("the job running", lambda: job.state(job.id) == "RUNNING", 60)
+    cluster = json.loads((job.run_dir / "slurm" / "cluster.json").read_text())
+    assert cluster["router"].startswith("tls/127.0.0.1:"), cluster  # the node's NodeAddr
+    assert cluster["job"] == job.id and cluster["run"] == job.cfg.name
+    wait_for("iteration 3", lambda: job.iteration() >= 3, 300)
+    first = time.monotonic() - t0
+    ids = {f"{job.id}-{i}" for i in range(ACTORS)}
+    wait_for("both actors feeding the learner", lambda: ids <= set(job.received()), 120)
+    assert set(job.targets()) == {"learner", "curriculum", "actor-0", "actor-1"}
+    assert job.leased() == ACTORS * per_actor(job)
+    print(f"sbatch to iteration 3: {first:.0f} s")
+
+
+def test_prometheus_finds_every_service_through_the_discovery_files(job: Job, tmp_path) -> None:
+    """Step 2: a real Prometheus with the config the job wrote finds the learner, the
+    curriculum service and both actors through ``targets/`` and scrapes them."""
+    port = _free_port()
+    prom = subprocess.Popen(
+        ["prometheus", f"--config.file={job.run_dir / 'slurm' / 'prometheus.yml'}",
+         f"--storage.tsdb.path={tmp_path / 'tsdb'}", f"--web.listen-address=127.0.0.1:{port}"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+
+    def up() -> dict[str, float]:
+        url = f"http://127.0.0.1:{port}/api/v1/query?query=up"
+        try:
+            with urllib.request.urlopen(url, timeout=5) as r:
+                result = json.load(r)["data"]["result"]
+        except OSError:
+            return {}
+        return {r["metric"]["service"]: float(r["value"][1]) for r in result}
+
+    try:
+        want = {"learner": 1.0, "curriculum": 1.0, "actor-0": 1.0, "actor-1": 1.0}
+        wait_for("Prometheus scraping all four services", lambda: up() == want, 120, every=2)
+        url = f"http://127.0.0.1:{port}/api/v1/query?query=curriculum_slots_leased"
+        with urllib.request.urlopen(url, timeout=5) as r:
+            [sample] = json.load(r)["data"]["result"]
+        assert sample["metric"]["job"] == "curriculum" and sample["metric"]["slurm_job"] == job.id
+    finally:
+        prom.terminate()
+        prom.wait(30)
+
+
+def test_a_killed_actor_step_is_started_again(job: Job) -> None:
+    """Step 3: kill one actor's process: its slots go back to the pool, the learner goes on,
+    and the job starts the actor again, which takes slots again."""
+    victim = f"{job.id}-1"
+    at = job.iteration()
+    os.kill(job.service_pid(rf"services\.actor .*--id {victim}\b"), signal.SIGKILL)
+    wait_for("the killed actor's slots back in the pool",
+             lambda: re.search(rf"actor {victim} is gone: {per_actor(job)} slots back",
+                               job.log("curriculum")), 60)  # fmt: skip
+    wait_for("the job saying it starts the actor again",
+             lambda: "actor 1: its step exited with code" in job.out(job.id), 60)  # fmt: skip
+    wait_for("the actor back, holding slots",
+             lambda: job.leased() == ACTORS * per_actor(job), 180)  # fmt: skip
+    wait_for("training going on", lambda: job.iteration() >= at + 3, 180)
+
+
+def test_a_second_job_of_actors_joins_and_its_slots_return(job: Job) -> None:
+    """Step 4: ``sbatch actors.sbatch`` with the run folder: its actor feeds the learner;
+    cancelled, its slots go back to the pool and none of its processes is left."""
+    extra = job.submit("actors.sbatch", "--ntasks=1", "--cpus-per-task=1")
+    name = f"{extra}-0"
+    wait_for("the second job's actor feeding the learner",
+             lambda: job.received().get(name, 0) > 0, 240)  # fmt: skip
+    assert job.leased() == (ACTORS + 1) * per_actor(job)
+    job.slurm.run("scancel", extra)
+    wait_for("the second job gone", lambda: job.state(extra) in ("", "CANCELLED"), 90)
+    wait_for("its slots back in the pool",
+             lambda: job.leased() == ACTORS * per_actor(job), 90)  # fmt: skip
+    assert re.search(rf"actor {name} is gone", job.log("curriculum"))
+    assert not list((job.run_dir / "slurm" / "targets").glob(f"{extra}-*.json"))
+    at = job.iteration()
+    wait_for("training going on", lambda: job.iteration() >= at + 2, 120)
+
+
+def _newest_iteration(job: Job) -> int:
+    newest = list_checkpoints(job.run_dir / "checkpoints")[-1]
+    return int(PATTERN.match(newest.name).group(1))
+
+
+def test_a_requeued_job_resumes_at_its_checkpoint_with_the_same_levels(job: Job) -> None:
+    """Step 5: requeue the running job (held, to read what it left): the learner stopped
+    with a checkpoint of its last iteration and the curriculum saved its levels; released,
+    the job resumes at that iteration with those levels, and trains on."""
+    learner_log, curriculum_log = len(job.log("learner")), len(job.log("curriculum"))
+    job.slurm.run("scontrol", "requeuehold", job.id)
+    wait_for("the job held, its steps gone",
+             lambda: job.state(job.id) == "PENDING" and not job.pids(), 120)  # fmt: skip
+    stopped = re.findall(r"learner stopped at iteration (\d+)", job.log("learner")[learner_log:])
+    assert stopped, job.log("learner")[-2000:]
+    iteration = int(stopped[-1])
+    assert _newest_iteration(job) == iteration  # the checkpoint of the last iteration
+    state_file = job.run_dir / job.cfg.cluster.curriculum_state
+    levels = CurriculumState.load(state_file, job.cfg).level_counts_text()
+    learner_log, curriculum_log = len(job.log("learner")), len(job.log("curriculum"))
+    job.slurm.run("scontrol", "release", job.id)
+    wait_for("the job running again", lambda: job.state(job.id) == "RUNNING", 120)
+    wait_for("the learner resumed at the checkpoint's iteration",
+             lambda: re.search(rf"resumed from \S+ at iteration {iteration}\b",
+                               job.log("learner")[learner_log:]), 180)  # fmt: skip
+    wait_for("the curriculum restored with the same levels",
+             lambda: f"restored slots per level (0/1/...): {levels}\n"
+             in job.log("curriculum")[curriculum_log:], 120)  # fmt: skip
+    wait_for("training going on", lambda: job.iteration() >= iteration + 2, 240)
+    assert set(TRAIN_TASKS) <= set(levels.replace(",", " ").split())
+
+
+def test_a_dead_learner_ends_the_job_and_a_requeue_resumes_it(job: Job) -> None:
+    """Step 6: kill the learner's process: the job ends with a message naming the learner
+    and how to resume; requeued, it resumes from the last checkpoint."""
+    os.kill(job.service_pid(r"services\.learner "), signal.SIGKILL)
+    wait_for("the job ended", lambda: job.state(job.id) in ("FAILED", "COMPLETED", ""), 120)
+    assert job.state(job.id) == "FAILED"
+    assert re.search(r"the learner step exited with code \d+, so the job ends",
+                     job.out(job.id)), job.out(job.id)[-2000:]  # fmt: skip
+    assert f"scontrol requeue {job.id}" in job.out(job.id)
+    wait_for("every step gone", lambda: not job.pids(), 60)
+    iteration = _newest_iteration(job)
+    learner_log = len(job.log("learner"))
+    job.slurm.run("scontrol", "requeue", job.id)
+    wait_for("the learner resumed from the newest checkpoint",
+             lambda: re.search(rf"resumed from \S+ at iteration {iteration}\b",
+                               job.log("learner")[learner_log:]), 240)  # fmt: skip
+    wait_for("training going on", lambda: job.iteration() >= iteration + 2, 240)
+
+
+def test_scancel_stops_every_process(job: Job) -> None:
+    """Step 7: ``scancel``: the job ends, every process of it stops, and its discovery files
+    are gone."""
+    job.slurm.run("scancel", job.id)
+    wait_for("the job gone", lambda: job.state(job.id) in ("", "CANCELLED"), 120)
+    wait_for("every step process gone", lambda: not job.pids(), 60)
+    assert not list((job.run_dir / "slurm" / "targets").glob(f"{job.id}-*.json"))

@@ -1,0 +1,96 @@
+"""The Slurm job's pieces that need no Slurm (``services/cluster/slurm.py``): the router's
+certificate made to cover the job's first node, the Prometheus config that reads the
+discovery files, and each step's command line. The job itself runs on a real Slurm in
+``tests/test_slurm.py``."""
+
+from __future__ import annotations
+
+import fnmatch
+import ssl
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from common.credentials import (
+    CredentialsError,
+    add_router_hosts,
+    make_credentials,
+    router_hosts,
+)
+from services.cluster import slurm
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_the_router_certificate_is_made_to_cover_a_new_head_node(tmp_path: Path) -> None:
+    creds = make_credentials(tmp_path / "c", ["node01"])
+    learner = (creds / "learner.pem").read_bytes()
+    assert "node01" in router_hosts(creds) and "127.0.0.1" in router_hosts(creds)
+    assert not add_router_hosts(creds, ["node01"])  # covered already: nothing issued
+    assert add_router_hosts(creds, ["10.2.3.4", "gpu7"])
+    hosts = router_hosts(creds)
+    assert {"node01", "10.2.3.4", "gpu7", "localhost"} <= set(hosts)
+    assert (creds / "learner.pem").read_bytes() == learner  # the other identities stay
+    # the new certificate is the CA's and goes with its new key
+    ctx = ssl.create_default_context(cafile=str(creds / "ca.pem"))
+    ctx.load_cert_chain(creds / "router.pem", creds / "router.key")
+    (creds / "ca.key").unlink()
+    with pytest.raises(CredentialsError, match=r"no ca\.key"):
+        add_router_hosts(creds, ["node99"])
+
+
+def test_the_prometheus_config_reads_each_roles_discovery_files() -> None:
+    text = slurm.prometheus_config(Path("/runs/x/slurm"))
+    jobs = {j["job_name"]: j["file_sd_configs"][0]["files"] for j in
+            yaml.safe_load(text)["scrape_configs"]}  # fmt: skip
+    assert set(jobs) == {"learner", "curriculum", "actor"}
+    files = {"12-learner.json": "learner", "12-curriculum.json": "curriculum",
+             "12-actor-0.json": "actor", "13-actor-5.json": "actor"}  # fmt: skip
+    for name, role in files.items():
+        path = f"targets/{name}"
+        matched = [j for j, [pattern] in jobs.items() if fnmatch.fnmatch(path, pattern)]
+        assert matched == [role], name
+
+
+INFO = {"router": "tls/10.0.0.1:7447", "run": "r", "config": "/c.yaml", "job": "12",
+        "insecure": False}  # fmt: skip
+
+
+def test_each_step_runs_its_service_with_the_jobs_router_and_its_cores(monkeypatch) -> None:
+    monkeypatch.setenv("SLURM_CPUS_PER_TASK", "6")
+    monkeypatch.setenv("SLURM_JOB_ID", "12")
+    monkeypatch.delenv("CUDA_VISIBLE_DEVICES", raising=False)
+    run = Path("/runs/r")
+    router = slurm.step_command("router", 0, INFO, run, 0)
+    assert router[1:] == ["-m", "services.router", "--listen", "tls/10.0.0.1:7447",
+                          "--credentials", "/runs/r/credentials"]  # fmt: skip
+    actor = slurm.step_command("actor", 3, INFO, run, 9105)
+    assert actor[actor.index("--id") + 1] == "12-3" and actor[actor.index("--threads") + 1] == "6"
+    assert actor[actor.index("--router") + 1] == "tls/10.0.0.1:7447"
+    learner = slurm.step_command("learner", 0, INFO, run, 9100)
+    assert learner[learner.index("--config") + 1] == "/c.yaml"
+    assert learner[learner.index("--threads") + 1] == "6" and "--device" not in learner
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0")  # --gres=gpu gave the step a GPU
+    learner = slurm.step_command("learner", 0, INFO, run, 9100)
+    assert learner[learner.index("--device") + 1] == "cuda"
+    curriculum = slurm.step_command("curriculum", 0, {**INFO, "insecure": True}, run, 9101)
+    assert "--insecure" in curriculum and "--credentials" not in curriculum
+    assert "--threads" not in curriculum
+
+
+def test_a_step_outside_a_job_says_what_is_missing(tmp_path: Path) -> None:
+    env = {"PATH": "/usr/bin:/bin", "CTS_RUN_DIR": str(tmp_path)}
+    p = subprocess.run([sys.executable, "-m", "services.cluster.slurm", "step", "actor"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert p.returncode != 0
+    assert "cluster.json" in p.stderr and "train.sbatch" in p.stderr, p.stderr
+
+
+def test_the_learner_refuses_an_unknown_device(tmp_path: Path) -> None:
+    p = subprocess.run([sys.executable, "-m", "services.learner", "--insecure", "--device",
+                        "gpux", "--run-dir", str(tmp_path)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)  # fmt: skip
+    assert p.returncode == 2 and "--device 'gpux'" in p.stderr, p.stderr
