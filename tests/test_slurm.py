@@ -77,6 +77,7 @@ class Job:
     def __init__(self, slurm: OneNodeSlurm, run_dir: Path) -> None:
         self.slurm = slurm
         self.run_dir = run_dir
+        run_dir.mkdir(parents=True, exist_ok=True)  # the batch output goes here
         self.cfg = load_config(CONFIG)
         self.env = {
             **slurm.env,
@@ -208,7 +209,9 @@ def test_the_job_trains_on_two_actors(job: Job) -> None:
     t0 = time.monotonic()
     job.id = job.submit("train.sbatch", "--ntasks=3", "--cpus-per-task=1")
     wait_for("the job running", lambda: job.state(job.id) == "RUNNING", 60)
-    cluster = json.loads((job.run_dir / "slurm" / "cluster.json").read_text())
+    path = job.run_dir / "slurm" / "cluster.json"
+    wait_for("the job's cluster.json", path.exists, 60)
+    cluster = json.loads(path.read_text())
     assert cluster["router"].startswith("tls/127.0.0.1:"), cluster  # the node's NodeAddr
     assert cluster["job"] == job.id and cluster["run"] == job.cfg.name
     wait_for("iteration 3", lambda: job.iteration() >= 3, 300)
@@ -221,31 +224,51 @@ def test_the_job_trains_on_two_actors(job: Job) -> None:
 
 
 def test_prometheus_finds_every_service_through_the_discovery_files(job: Job, tmp_path) -> None:
-    """Step 2: a real Prometheus with the config the job wrote finds the learner, the
-    curriculum service and both actors through ``targets/`` and scrapes them."""
+    """Step 2: a real Prometheus with the config the job wrote (and the compose cluster's
+    console page) finds the learner, the curriculum service and both actors through
+    ``targets/``, scrapes them, and the page "curriculum per terrain" shows all six
+    terrains with data."""
     port = _free_port()
+    consoles = ROOT / "deploy" / "compose" / "prometheus" / "consoles"
     prom = subprocess.Popen(
         ["prometheus", f"--config.file={job.run_dir / 'slurm' / 'prometheus.yml'}",
-         f"--storage.tsdb.path={tmp_path / 'tsdb'}", f"--web.listen-address=127.0.0.1:{port}"],
+         f"--storage.tsdb.path={tmp_path / 'tsdb'}", f"--web.listen-address=127.0.0.1:{port}",
+         f"--web.console.templates={consoles}", f"--web.console.libraries={consoles}"],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
+    base = f"http://127.0.0.1:{port}"
+
+    def get(path: str) -> str:
+        try:
+            with urllib.request.urlopen(base + path, timeout=10) as r:
+                return r.read().decode()
+        except OSError:
+            return ""
 
     def up() -> dict[str, float]:
-        url = f"http://127.0.0.1:{port}/api/v1/query?query=up"
-        try:
-            with urllib.request.urlopen(url, timeout=5) as r:
-                result = json.load(r)["data"]["result"]
-        except OSError:
-            return {}
+        body = get("/api/v1/query?query=up")
+        result = json.loads(body)["data"]["result"] if body else []
         return {r["metric"]["service"]: float(r["value"][1]) for r in result}
+
+    def console_rows() -> dict[str, list[str]]:
+        page = get(f"/consoles/curriculum.html?run={job.cfg.name}")
+        rows = re.findall(r'<tr class="terrain" data-terrain="(\w+)">(.*?)</tr>', page, re.S)
+        cells = {t: re.findall(r'<td class="num">\s*([0-9.]+)\s*</td>', row) for t, row in rows}
+        ok = set(cells) == set(TRAIN_TASKS) and all(len(c) == 4 for c in cells.values())
+        return cells if ok else {}
 
     try:
         want = {"learner": 1.0, "curriculum": 1.0, "actor-0": 1.0, "actor-1": 1.0}
         wait_for("Prometheus scraping all four services", lambda: up() == want, 120, every=2)
-        url = f"http://127.0.0.1:{port}/api/v1/query?query=curriculum_slots_leased"
-        with urllib.request.urlopen(url, timeout=5) as r:
-            [sample] = json.load(r)["data"]["result"]
+        [sample] = json.loads(get("/api/v1/query?query=curriculum_slots_leased"))["data"][
+            "result"
+        ]
         assert sample["metric"]["job"] == "curriculum" and sample["metric"]["slurm_job"] == job.id
+        cells = wait_for("the console page with all six terrains", console_rows, 120, every=5)
+        for terrain, (slots, level, success, _) in cells.items():
+            assert float(slots) > 0 and 0 <= float(level) <= 5 and 0 <= float(success) <= 1, (
+                terrain, cells[terrain],
+            )  # fmt: skip
     finally:
         prom.terminate()
         prom.wait(30)

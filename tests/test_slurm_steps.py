@@ -62,10 +62,10 @@ INFO = {"router": "tls/10.0.0.1:7447", "run": "r", "config": "/c.yaml", "job": "
 def test_each_step_runs_its_service_with_the_jobs_router_and_its_cores(monkeypatch) -> None:
     monkeypatch.setenv("SLURM_CPUS_PER_TASK", "6")
     monkeypatch.setenv("SLURM_JOB_ID", "12")
-    monkeypatch.delenv("CUDA_VISIBLE_DEVICES", raising=False)
+    monkeypatch.delenv("SLURM_GPUS_ON_NODE", raising=False)
     run = Path("/runs/r")
     router = slurm.step_command("router", 0, INFO, run, 0)
-    assert router[1:] == ["-m", "services.router", "--listen", "tls/10.0.0.1:7447",
+    assert router[1:] == ["-m", "services.router", "--listen", "tls/0.0.0.0:7447",
                           "--credentials", "/runs/r/credentials"]  # fmt: skip
     actor = slurm.step_command("actor", 3, INFO, run, 9105)
     assert actor[actor.index("--id") + 1] == "12-3" and actor[actor.index("--threads") + 1] == "6"
@@ -73,7 +73,7 @@ def test_each_step_runs_its_service_with_the_jobs_router_and_its_cores(monkeypat
     learner = slurm.step_command("learner", 0, INFO, run, 9100)
     assert learner[learner.index("--config") + 1] == "/c.yaml"
     assert learner[learner.index("--threads") + 1] == "6" and "--device" not in learner
-    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0")  # --gres=gpu gave the step a GPU
+    monkeypatch.setenv("SLURM_GPUS_ON_NODE", "1")  # --gres=gpu gave the step a GPU
     learner = slurm.step_command("learner", 0, INFO, run, 9100)
     assert learner[learner.index("--device") + 1] == "cuda"
     curriculum = slurm.step_command("curriculum", 0, {**INFO, "insecure": True}, run, 9101)

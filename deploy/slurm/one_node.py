@@ -8,7 +8,9 @@ Needs Debian's ``slurm-wlm`` and ``munge`` (``slurmctld``, ``slurmd``, ``munged`
 ``mungekey``), run as root. Everything is the folder's own: a munge key and socket, the
 controller's state, the logs, ports picked free. The plugins need no cgroups
 (``proctrack/linuxproc``, ``task/none``, ``jobacct_gather/none``), and the node declares
-``--cpus`` CPUs whatever the machine has (``SlurmdParameters=config_overrides``).
+``--cpus`` CPUs whatever the machine has (``SlurmdParameters=config_overrides``). A
+requeued job waits ``cred_expire`` + 1 s before it starts again: 11 s here, against
+Slurm's default of 121 s.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ SlurmdPort={slurmd_port}
 SlurmUser=root
 SlurmdUser=root
 AuthType=auth/munge
-AuthInfo=socket={folder}/munge/munge.socket
+AuthInfo=socket={folder}/munge/munge.socket,cred_expire=10
 CredType=cred/munge
 StateSaveLocation={folder}/state
 SlurmdSpoolDir={folder}/spool
@@ -50,7 +52,7 @@ ReturnToService=2
 MpiDefault=none
 MailProg=/bin/true
 KillWait=30
-MinJobAge=30
+MinJobAge=300
 NodeName={host} NodeAddr=127.0.0.1 CPUs={cpus} State=UNKNOWN
 PartitionName=debug Nodes=ALL Default=YES MaxTime=INFINITE State=UP
 """
@@ -95,7 +97,7 @@ class OneNodeSlurm:
         munge = self.folder / "munge"
         for d in (munge, self.folder / "state", self.folder / "spool"):
             d.mkdir(parents=True, exist_ok=True)
-        os.chmod(munge, 0o700)
+        os.chmod(munge, 0o755)  # munged wants its socket's folder open to all; the key is 0600
         key = munge / "munge.key"
         if not key.exists():
             subprocess.run(["mungekey", "--create", f"--keyfile={key}"], check=True,

@@ -1,12 +1,19 @@
 # The job steps of train.sbatch and actors.sbatch: started, watched and stopped here.
 # Sourced by both (bash); each service runs as ``srun ... python -m services.cluster.slurm
 # step ROLE``, which becomes the service.
+#
+# Steps are stopped with one SIGINT to their srun: with -X (--disable-status) srun passes
+# it on to the service, which stops as on SIGTERM (the learner writes a checkpoint, the
+# curriculum service saves its levels). A SIGTERM to srun would SIGKILL the step instead.
+# Every step takes --mem=0 (the job's memory on its node, taking none from other steps),
+# and all but the learner --gres=none (no GPU of the job's).
 
 declare -A step_pids=()  # name -> pid of its srun (router, learner, curriculum)
 actor_pids=()            # pids of the actors' restart loops
 stopping=""
+SRUN=(srun -X -N 1 -n 1 --mem=0 --open-mode=append)
 
-# Where the project and the run are; exports what the steps read.
+# Where the project and the run are; exports what the steps read; sets the traps.
 slurm_cluster_init() {
   export CTS_PROJECT="$1"
   export CTS_PYTHON="${CTS_PYTHON:-$CTS_PROJECT/.venv/bin/python}"
@@ -26,9 +33,12 @@ print((load_config(c) if c else make_config()).name)')" || exit 2
   export CTS_RUN_DIR
   export CTS_ACTOR_RESTARTS="${CTS_ACTOR_RESTARTS:-3}"
   slurm_logs="$CTS_RUN_DIR/logs"
-  mkdir -p "$slurm_logs" || exit 2
+  mkdir -p "$slurm_logs" "$CTS_RUN_DIR/slurm" || exit 2
   slurm_stop_file="$CTS_RUN_DIR/slurm/.stopping-$SLURM_JOB_ID"
   rm -f "$slurm_stop_file"
+  trap 'slurm_time_limit' USR1
+  trap 'echo "job $SLURM_JOB_ID: stopping"; slurm_stop_all; exit 143' TERM
+  trap 'slurm_stop_all; exit 130' INT
 }
 
 slurm_head_node() {
@@ -41,10 +51,22 @@ slurm_start() {
   shift
   local opts=()
   while [ "$1" != "--" ]; do opts+=("$1"); shift; done
-  srun -N 1 -n 1 "${opts[@]}" --open-mode=append \
-    -o "$slurm_logs/slurm-$SLURM_JOB_ID-$name.log" \
+  "${SRUN[@]}" "${opts[@]}" -o "$slurm_logs/slurm-$SLURM_JOB_ID-$name.log" \
     "$CTS_PYTHON" -m services.cluster.slurm step "$2" &
   step_pids[$name]=$!
+}
+
+# Wait until the learner's step has started its service (it writes its discovery file just
+# before), so that actor steps cannot take the cores it was placed on.
+slurm_wait_learner() {
+  local target="$CTS_RUN_DIR/slurm/targets/$SLURM_JOB_ID-learner.json"
+  while [ ! -e "$target" ]; do
+    if ! kill -0 "${step_pids[learner]}" 2>/dev/null; then
+      return 0  # its step ended: slurm_watch says so
+    fi
+    sleep 1 &
+    wait $!
+  done
 }
 
 # slurm_actor INDEX SRUN_OPTION...: actor INDEX as a job step, started again when its step
@@ -53,10 +75,10 @@ slurm_actor() {
   local i="$1"
   shift
   (
+    trap - USR1 TERM INT
     restarts=0
-    while :; do
-      srun -N 1 -n 1 "$@" --open-mode=append \
-        -o "$slurm_logs/slurm-$SLURM_JOB_ID-actor-$i.log" \
+    while [ ! -e "$slurm_stop_file" ]; do
+      "${SRUN[@]}" --gres=none "$@" -o "$slurm_logs/slurm-$SLURM_JOB_ID-actor-$i.log" \
         "$CTS_PYTHON" -m services.cluster.slurm step actor --index "$i"
       rc=$?
       [ -e "$slurm_stop_file" ] && exit 0
@@ -74,51 +96,52 @@ slurm_actor() {
   actor_pids+=($!)
 }
 
-# Send TERM to a process and wait up to $2 s for it to end, then KILL it.
-slurm_end() {
-  local pid="$1" wait_s="$2"
-  kill -TERM "$pid" 2>/dev/null || return 0
+# Wait up to $1 s for every pid after it to end; then SIGKILL what is left (and the
+# children of what is left: an actor loop's srun).
+slurm_wait_all() {
+  local wait_s="$1" pid live
+  shift
   for _ in $(seq $((wait_s * 5))); do
-    kill -0 "$pid" 2>/dev/null || return 0
+    live=0
+    for pid in "$@"; do kill -0 "$pid" 2>/dev/null && live=1; done
+    [ "$live" -eq 0 ] && return 0
     sleep 0.2
   done
-  kill -KILL "$pid" 2>/dev/null
+  for pid in "$@"; do
+    pkill -KILL -P "$pid" 2>/dev/null
+    kill -KILL "$pid" 2>/dev/null
+  done
 }
 
 # Stop every step in order: the actors, the learner (it writes a checkpoint), the
-# curriculum service (it saves its levels), the router; and drop this job's metrics targets.
+# curriculum service (it saves its levels), the router; at most about 100 s in all.
 slurm_stop_all() {
   [ -n "$stopping" ] && return 0
   stopping=1
   touch "$slurm_stop_file"
-  local pid
-  for pid in "${actor_pids[@]}"; do pkill -TERM -P "$pid" 2>/dev/null; done
-  for pid in "${actor_pids[@]}"; do
-    for _ in $(seq 100); do kill -0 "$pid" 2>/dev/null || break; sleep 0.2; done
-    pkill -KILL -P "$pid" 2>/dev/null
-  done
+  rm -f "$CTS_RUN_DIR/slurm/targets/$SLURM_JOB_ID-"*.json
+  local pid name
+  for pid in "${actor_pids[@]}"; do pkill -INT -P "$pid" 2>/dev/null; done
+  [ "${#actor_pids[@]}" -gt 0 ] && slurm_wait_all 20 "${actor_pids[@]}"
   for name in learner curriculum router; do
-    [ -n "${step_pids[$name]:-}" ] && slurm_end "${step_pids[$name]}" 60
+    pid="${step_pids[$name]:-}"
+    [ -z "$pid" ] && continue
+    kill -INT "$pid" 2>/dev/null
+    slurm_wait_all "$([ "$name" = learner ] && echo 50 || echo 15)" "$pid"
   done
-  rm -f "$CTS_RUN_DIR/slurm/targets/$SLURM_JOB_ID-"*.json "$slurm_stop_file"
+  rm -f "$slurm_stop_file"
 }
 
-# On the time-limit warning (--signal=B:USR1@...): stop in order, then requeue the job if
-# it was submitted with --requeue, so that it goes on in its next allocation.
+# On the time-limit warning (--signal=B:USR1@...): stop in order, then requeue the job
+# (unless it was submitted with --no-requeue), so that it goes on in its next allocation.
 slurm_time_limit() {
   echo "job $SLURM_JOB_ID: time limit near; stopping the cluster in order"
   slurm_stop_all
-  if scontrol show job "$SLURM_JOB_ID" -o | grep -q "Requeue=1"; then
+  if [[ "$(scontrol show job "$SLURM_JOB_ID" -o)" == *Requeue=1* ]]; then
     echo "job $SLURM_JOB_ID: requeueing it; it resumes from the checkpoint just written"
     scontrol requeue "$SLURM_JOB_ID"
   fi
   exit 0
-}
-
-slurm_traps() {
-  trap 'slurm_time_limit' USR1
-  trap 'echo "job $SLURM_JOB_ID: stopping"; slurm_stop_all; exit 143' TERM
-  trap 'slurm_stop_all; exit 130' INT
 }
 
 slurm_live_actors() {
@@ -130,7 +153,6 @@ slurm_live_actors() {
 # The training job's watch: ends the job when the router, the learner or the curriculum
 # service ends, and says when actors are gone for good.
 slurm_watch() {
-  slurm_traps
   local reported="${#actor_pids[@]}" name rc live
   while :; do
     sleep 2 &
@@ -139,15 +161,15 @@ slurm_watch() {
       kill -0 "${step_pids[$name]}" 2>/dev/null && continue
       wait "${step_pids[$name]}"
       rc=$?
-      if [ "$name" = learner ] && [ "$rc" -eq 0 ]; then
-        echo "job $SLURM_JOB_ID: the learner stopped by itself (its log says why:" \
-          "$slurm_logs/slurm-$SLURM_JOB_ID-learner.log); stopping the job"
+      if [ "$name" = learner ] && [ "$rc" -eq 0 ] && "$CTS_PYTHON" -m services.cluster.slurm complete; then
+        echo "job $SLURM_JOB_ID: the run is complete; stopping the job"
         slurm_stop_all
         exit 0
       fi
       echo "job $SLURM_JOB_ID: the $name step exited with code $rc, so the job ends (log:" \
-        "$slurm_logs/slurm-$SLURM_JOB_ID-$name.log); to resume from the last checkpoint:" \
-        "scontrol requeue $SLURM_JOB_ID" >&2
+        "$slurm_logs/slurm-$SLURM_JOB_ID-$name.log). To resume from the last checkpoint," \
+        "requeue it (scontrol requeue $SLURM_JOB_ID, while Slurm still holds the job) or" \
+        "submit it again with the same CTS_RUN_DIR" >&2
       slurm_stop_all
       exit 1
     done
@@ -161,7 +183,6 @@ slurm_watch() {
 
 # The actor job's watch: ends when its last actor is gone for good.
 slurm_watch_actors() {
-  slurm_traps
   while [ "$(slurm_live_actors)" -gt 0 ]; do
     sleep 2 &
     wait $!

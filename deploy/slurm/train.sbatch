@@ -28,17 +28,20 @@
 #                      then the job goes on with fewer actors and says so)
 #   CTS_INSECURE=1     plain TCP, no credentials (a trusted network only)
 #
-# On the time limit: Slurm signals the job (--signal below) and the job stops its steps in
-# order (actors; the learner, which writes a checkpoint; the curriculum service, which
-# saves its levels; the router); a job submitted with --requeue then requeues itself and
-# goes on from there in its next allocation. A requeued or preempted job resumes the same
-# way. A learner, router or curriculum step that dies ends the job with a message naming
-# it; requeue the job (scontrol requeue <job>) to resume from the last checkpoint.
+# On the time limit: Slurm signals the job 5 min before (--signal below) and the job stops
+# its steps in order (the actors; the learner, which writes a checkpoint; the curriculum
+# service, which saves its levels; the router), then requeues itself (unless submitted
+# with --no-requeue, or the site sets JobRequeue=0) and goes on from there in its next
+# allocation. A job requeued by hand (scontrol requeue) or preempted resumes the same way;
+# Slurm holds a requeued job for about 2 minutes (its cred_expire) before it starts again.
+# A learner, router or curriculum step that dies ends the job with a message naming it;
+# requeue the job (or submit it again with the same CTS_RUN_DIR) to resume from the last
+# checkpoint. When the learner has done the run's iterations the job ends.
 # Logs: <run>/logs/slurm-<job>-<step>.log, and this script's own in slurm-<job>.out.
 #SBATCH --job-name=cts-moe
 #SBATCH --ntasks=3
 #SBATCH --cpus-per-task=1
-#SBATCH --signal=B:USR1@120
+#SBATCH --signal=B:USR1@300
 #SBATCH --open-mode=append
 set -uo pipefail
 here="${CTS_PROJECT:-${SLURM_SUBMIT_DIR:-$PWD}}"
@@ -59,8 +62,8 @@ else
   actor_cpus="$head_cpus"
 fi
 if [ "$actors" -lt 1 ]; then
-  echo "train.sbatch: $SLURM_NTASKS task(s): one is the learner's, so ask for at least 2" \
-    "(--ntasks)" >&2
+  echo "train.sbatch: no task for an actor: the first task is the learner's, so ask for at" \
+    "least 2 (--ntasks)" >&2
   exit 2
 fi
 
@@ -69,11 +72,15 @@ head="$(slurm_head_node)"
 echo "job $SLURM_JOB_ID (restart ${SLURM_RESTART_COUNT:-0}): router, learner and curriculum" \
   "on $head ($head_cpus cores), $actors actors ($actor_cpus cores each)"
 
-slurm_start router "${head_group[@]}" -w "$head" --overlap -c 1 -- router
-sleep 2
-slurm_start learner "${head_group[@]}" -w "$head" --exact -c "$head_cpus" -- learner
-slurm_start curriculum "${head_group[@]}" -w "$head" --overlap -c 1 -- curriculum
+# the learner's step first, so that no actor step takes the cores it is placed on
+slurm_start router ${head_group[@]+"${head_group[@]}"} -w "$head" --overlap -c 1 \
+  --gres=none -- router
+slurm_start learner ${head_group[@]+"${head_group[@]}"} -w "$head" --exact \
+  -c "$head_cpus" -- learner
+slurm_start curriculum ${head_group[@]+"${head_group[@]}"} -w "$head" --overlap -c 1 \
+  --gres=none -- curriculum
+slurm_wait_learner
 for i in $(seq 0 $((actors - 1))); do
-  slurm_actor "$i" "${actor_group[@]}" --exact -c "$actor_cpus"
+  slurm_actor "$i" ${actor_group[@]+"${actor_group[@]}"} --exact -c "$actor_cpus"
 done
 slurm_watch

@@ -2,6 +2,7 @@
 
     python -m services.cluster.slurm prepare        # the batch step, on the job's first node
     python -m services.cluster.slurm step ROLE [--index I]   # inside each ``srun`` step
+    python -m services.cluster.slurm complete       # exit 0 if the run has done its iterations
 
 ``prepare`` finds the router's address from the allocation (the address Slurm knows the
 job's first node by, ``NodeAddr``), makes the run's credentials in the run folder once (and
@@ -13,8 +14,10 @@ prometheus.yml``, a Prometheus config that finds every service through ``targets
 ``step ROLE`` (router, learner, curriculum or actor) writes this step's metrics endpoint
 (its node's address and a free port) to ``<run>/slurm/targets/<job>-<name>.json``, a
 Prometheus file-based service discovery file, and then becomes the service (``exec``), so
-that Slurm's signals reach it: on SIGTERM the learner writes a checkpoint and the
-curriculum service saves its levels. Each step reads only its own role's identity.
+that Slurm's signals reach it: on SIGTERM or SIGINT the learner writes a checkpoint and
+the curriculum service saves its levels. Each step reads only its own role's identity. The
+router and the metrics endpoints listen on every address of their node (other nodes and a
+Prometheus elsewhere reach them), and are named by the node's Slurm address.
 
 Environment (the sbatch scripts set it): ``CTS_RUN_DIR`` (the run folder, on a filesystem
 every node shares; required), ``CTS_CONFIG`` (YAML overrides), ``CTS_ROUTER_PORT`` (default
@@ -155,14 +158,16 @@ def step_command(role: str, index: int, info: dict, run_dir: Path, port: int) ->
     cpus = os.environ.get("SLURM_CPUS_PER_TASK", "1")
     py = [sys.executable, "-m", f"services.{role}"]
     if role == "router":
-        return [*py, "--listen", info["router"], *security]
+        scheme, _, address = info["router"].partition("/")
+        port = address.rpartition(":")[2]
+        return [*py, "--listen", f"{scheme}/0.0.0.0:{port}", *security]
     common = ["--router", info["router"], "--metrics-port", str(port), *security]
     if role == "actor":
         job = env("SLURM_JOB_ID")
         return [*py, "--run", info["run"], "--id", f"{job}-{index}", "--threads", cpus, *common]
     config = ["--config", info["config"]] if info["config"] else []
     extra = ["--threads", cpus] if role == "learner" else []
-    if role == "learner" and os.environ.get("CUDA_VISIBLE_DEVICES"):  # --gres gave a GPU
+    if role == "learner" and int(os.environ.get("SLURM_GPUS_ON_NODE") or 0) > 0:  # --gres
         extra += ["--device", "cuda"]
     return [*py, *config, "--run-dir", str(run_dir), *common, *extra]
 
@@ -172,24 +177,38 @@ def step(role: str, index: int) -> None:
     run_dir = Path(env("CTS_RUN_DIR")).resolve()
     info = read_cluster(run_dir)
     address = node_address(env("SLURMD_NODENAME"))
-    port = 0 if role == "router" else free_port(address)
+    port = 0 if role == "router" else free_port("0.0.0.0")
     job = env("SLURM_JOB_ID")
     name = f"{role}-{index}" if role == "actor" else role
     if port:
         target = [{"targets": [f"{address}:{port}"],
                    "labels": {"slurm_job": job, "service": name}}]  # fmt: skip
         write_text(slurm_dir(run_dir) / "targets" / f"{job}-{name}.json", json.dumps(target))
-    os.environ.update(CTS_METRICS_ADDR=address, PYTHONUNBUFFERED="1")
+    os.environ.update(CTS_METRICS_ADDR="0.0.0.0", PYTHONUNBUFFERED="1")
     cmd = step_command(role, index, info, run_dir, port)
     print(f"slurm job {job} step {os.environ.get('SLURM_STEP_ID', '?')} on "
           f"{os.environ.get('SLURMD_NODENAME')}: {' '.join(cmd)}", flush=True)  # fmt: skip
     os.execv(cmd[0], cmd)
 
 
+def complete() -> bool:
+    """Whether the run's newest checkpoint has reached ``trainer.iterations``."""
+    from services.learner.checkpoint import PATTERN, list_checkpoints  # torch: only here
+
+    run_dir = Path(env("CTS_RUN_DIR")).resolve()
+    info = read_cluster(run_dir)
+    cfg = load_config(info["config"]) if info["config"] else make_config()
+    checkpoints = list_checkpoints(run_dir / "checkpoints")
+    if not checkpoints:
+        return False
+    return int(PATTERN.match(checkpoints[-1].name).group(1)) >= cfg.trainer.iterations
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("prepare", help="credentials, cluster.json, prometheus.yml (batch step)")
+    sub.add_parser("complete", help="exit status 0 if the run has done its iterations, else 1")
     p = sub.add_parser("step", help="one role's service, inside an srun step")
     p.add_argument("role", choices=ROLES)
     p.add_argument("--index", type=int, default=0, help="the actor's number in its job")
@@ -199,6 +218,8 @@ def main(argv: list[str] | None = None) -> None:
             info = prepare()
             print(f"cluster {info['run']} of job {info['job']}: router {info['router']}",
                   flush=True)  # fmt: skip
+        elif args.command == "complete":
+            sys.exit(0 if complete() else 1)
         else:
             step(args.role, args.index)
     except SlurmError as err:
