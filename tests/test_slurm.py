@@ -340,8 +340,37 @@ def test_a_requeued_job_resumes_at_its_checkpoint_with_the_same_levels(job: Job)
     assert set(TRAIN_TASKS) <= set(levels.replace(",", " ").split())
 
 
+def test_the_time_limit_warning_stops_in_order_and_requeues(job: Job) -> None:
+    """Step 6: the warning the job asks for before its time limit (``USR1`` to the batch
+    shell, sent here by ``scancel --batch``): the job stops its steps itself, in order (the
+    actors first; the learner writes a checkpoint of its last iteration), requeues itself
+    and resumes at that iteration."""
+    learner_log, curriculum_log = len(job.log("learner")), len(job.log("curriculum"))
+    out = len(job.out(job.id))
+    job.slurm.run("scancel", "--batch", "--signal=USR1", job.id)
+    wait_for("the job requeueing itself",
+             lambda: "requeueing it" in job.out(job.id)[out:], 180)  # fmt: skip
+    log = job.log("learner")[learner_log:]
+    stopped = re.findall(r"learner stopped at iteration (\d+)", log)
+    assert stopped, log[-2000:]
+    iteration = int(stopped[-1])
+    assert _newest_iteration(job) == iteration
+    # stopped by the script (one SIGINT through srun), not by Slurm (SIGTERM) or a SIGKILL
+    assert "received SIGINT" in log, log[-2000:]
+    # in order: the curriculum service saw both actors go before its own stop
+    curriculum = job.log("curriculum")[curriculum_log:]
+    stop = curriculum.find("received SIGINT")
+    assert stop > 0, curriculum[-2000:]
+    for i in range(ACTORS):
+        assert 0 <= curriculum.find(f"actor {job.id}-{i} is gone") < stop, curriculum[-2000:]
+    wait_for("the learner resumed at that iteration",
+             lambda: re.search(rf"resumed from \S+ at iteration {iteration}\b",
+                               job.log("learner")[learner_log:]), 240)  # fmt: skip
+    wait_for("training going on", lambda: job.iteration() >= iteration + 2, 240)
+
+
 def test_a_dead_learner_ends_the_job_and_a_requeue_resumes_it(job: Job) -> None:
-    """Step 6: kill the learner's process: the job ends with a message naming the learner
+    """Step 7: kill the learner's process: the job ends with a message naming the learner
     and how to resume; requeued, it resumes from the last checkpoint."""
     os.kill(job.service_pid(r"services\.learner "), signal.SIGKILL)
     wait_for("the job ended", lambda: job.state(job.id) in ("FAILED", "COMPLETED", ""), 120)
@@ -360,7 +389,7 @@ def test_a_dead_learner_ends_the_job_and_a_requeue_resumes_it(job: Job) -> None:
 
 
 def test_scancel_stops_every_process(job: Job) -> None:
-    """Step 7: ``scancel``: the job ends, every process of it stops, and its discovery files
+    """Step 8: ``scancel``: the job ends, every process of it stops, and its discovery files
     are gone."""
     job.slurm.run("scancel", job.id)
     wait_for("the job gone", lambda: job.state(job.id) in ("", "CANCELLED"), 120)
