@@ -6,6 +6,7 @@ discovery files, and each step's command line. The job itself runs on a real Slu
 from __future__ import annotations
 
 import fnmatch
+import json
 import ssl
 import subprocess
 import sys
@@ -94,3 +95,25 @@ def test_the_learner_refuses_an_unknown_device(tmp_path: Path) -> None:
                         "gpux", "--run-dir", str(tmp_path)], cwd=ROOT, capture_output=True,
                        text=True, timeout=60)  # fmt: skip
     assert p.returncode == 2 and "--device 'gpux'" in p.stderr, p.stderr
+
+
+def test_the_run_is_complete_once_a_checkpoint_reaches_its_iterations(tmp_path: Path) -> None:
+    """What the job asks when the learner's step ends with status 0: the run's iterations
+    done (the job ends), or not (a stop from outside: the job ends as failed)."""
+    config = tmp_path / "run.yaml"
+    config.write_text("trainer:\n  iterations: 10\n")
+    (tmp_path / "slurm").mkdir()
+    (tmp_path / "slurm" / "cluster.json").write_text(json.dumps({**INFO, "config": str(config)}))
+    checkpoints = tmp_path / "checkpoints"
+    checkpoints.mkdir()
+    env = {"PATH": "/usr/bin:/bin", "CTS_RUN_DIR": str(tmp_path)}
+
+    def complete() -> int:
+        cmd = [sys.executable, "-m", "services.cluster.slurm", "complete"]
+        return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, timeout=60).returncode
+
+    assert complete() == 1  # no checkpoint yet
+    (checkpoints / "model_000009.pt").write_bytes(b"")
+    assert complete() == 1
+    (checkpoints / "model_000010.pt").write_bytes(b"")
+    assert complete() == 0

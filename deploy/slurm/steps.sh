@@ -17,6 +17,10 @@ SRUN=(srun -X -N 1 -n 1 --mem=0 --open-mode=append)
 slurm_cluster_init() {
   export CTS_PROJECT="$1"
   export CTS_PYTHON="${CTS_PYTHON:-$CTS_PROJECT/.venv/bin/python}"
+  case "${CTS_RUN_DIR:-/}" in  # a relative run folder: from where sbatch ran
+    /*) ;;
+    *) CTS_RUN_DIR="${SLURM_SUBMIT_DIR:-$PWD}/$CTS_RUN_DIR" ;;
+  esac
   cd "$CTS_PROJECT" || exit 2
   if [ ! -x "$CTS_PYTHON" ]; then
     echo "$0: no Python at $CTS_PYTHON (run ./scripts/install in $CTS_PROJECT, or set" \
