@@ -28,9 +28,9 @@ threads' cores in a sample, that is, while it updated), so that what runs beside
 update on the same cores shows. The overlapped bound: with the learner and the actor each
 on cores of their own, an iteration takes at least the slower of the learner's update and
 the actor's collection (its last chunk's env-steps/s, sampled), so the in-process iteration
-over that bounds (c)'s ratio. The hand-off's iteration, split into the actor's collection,
-the learner's update and the rest (the hand-off chain), beside the in-process one's
-collection and update. The services log to files in each run's temporary folder: a
+over that bounds (c)'s ratio. It splits the hand-off's iteration into the actor's
+collection, the learner's update and the rest (the hand-off chain), beside the in-process
+one's collection and update. The services log to files in each run's temporary folder: a
 run that fails prints their tails, and the actor's notes of published weights it used
 more than ``SLOW_WEIGHTS_S`` after the learner published them are printed.
 """

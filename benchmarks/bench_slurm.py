@@ -27,6 +27,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,8 +40,8 @@ from one_node import OneNodeSlurm  # noqa: E402
 STEPS = "learner_env_steps_total"
 
 
-def measure(read_steps, read_iteration, t0: float, warmup_s: float, window_s: float
-            ) -> tuple[float, float]:  # fmt: skip
+def measure(read_steps: Callable[[], float], read_iteration: Callable[[], float], t0: float,
+            warmup_s: float, window_s: float) -> tuple[float, float]:  # fmt: skip
     """(env-steps/s over ``window_s`` after ``warmup_s`` of training, seconds from ``t0``
     to the first iteration)."""
     end = time.monotonic() + 900

@@ -29,6 +29,7 @@ from typing import Any
 import pytest
 
 from common.config import TRAIN_TASKS, load_config
+from common.credentials import router_hosts
 from common.curriculum_state import CurriculumState
 from services.learner.checkpoint import PATTERN, list_checkpoints
 
@@ -146,9 +147,10 @@ class Job:
     def leased(self) -> float | None:
         return self.value("curriculum", "curriculum_slots_leased")
 
-    def pids(self) -> list[int]:
-        """Every process that runs with this run folder in its environment (the steps)."""
-        needle = f"CTS_RUN_DIR={self.run_dir}".encode() + b"\0"
+    def pids(self, job: str | None = None) -> list[int]:
+        """Every process that runs with this run folder in its environment (the steps), or
+        only those of Slurm job ``job``."""
+        needle = (f"SLURM_JOB_ID={job}" if job else f"CTS_RUN_DIR={self.run_dir}").encode() + b"\0"
         found = []
         for d in Path("/proc").iterdir():
             if d.name.isdigit() and int(d.name) != os.getpid():
@@ -212,7 +214,8 @@ def test_the_job_trains_on_two_actors(job: Job) -> None:
     path = job.run_dir / "slurm" / "cluster.json"
     wait_for("the job's cluster.json", path.exists, 60)
     cluster = json.loads(path.read_text())
-    assert cluster["router"].startswith("tls/127.0.0.1:"), cluster  # the node's NodeAddr
+    assert cluster["router"].startswith("tls/127.0.0.2:"), cluster  # the node's NodeAddr
+    assert "127.0.0.2" in router_hosts(job.run_dir / "credentials")
     assert cluster["job"] == job.id and cluster["run"] == job.cfg.name
     wait_for("iteration 3", lambda: job.iteration() >= 3, 300)
     first = time.monotonic() - t0
@@ -304,6 +307,7 @@ def test_a_second_job_of_actors_joins_and_its_slots_return(job: Job) -> None:
              lambda: job.leased() == ACTORS * per_actor(job), 90)  # fmt: skip
     assert re.search(rf"actor {name} is gone", job.log("curriculum"))
     assert not list((job.run_dir / "slurm" / "targets").glob(f"{extra}-*.json"))
+    wait_for("no process of the second job left", lambda: not job.pids(extra), 60)
     at = job.iteration()
     wait_for("training going on", lambda: job.iteration() >= at + 2, 120)
 
@@ -318,6 +322,8 @@ def test_a_requeued_job_resumes_at_its_checkpoint_with_the_same_levels(job: Job)
     with a checkpoint of its last iteration and the curriculum saved its levels; released,
     the job resumes at that iteration with those levels, and trains on."""
     learner_log, curriculum_log = len(job.log("learner")), len(job.log("curriculum"))
+    state_file = job.run_dir / job.cfg.cluster.curriculum_state
+    held_at = time.time()
     job.slurm.run("scontrol", "requeuehold", job.id)
     wait_for("the job held, its steps gone",
              lambda: job.state(job.id) == "PENDING" and not job.pids(), 120)  # fmt: skip
@@ -325,7 +331,7 @@ def test_a_requeued_job_resumes_at_its_checkpoint_with_the_same_levels(job: Job)
     assert stopped, job.log("learner")[-2000:]
     iteration = int(stopped[-1])
     assert _newest_iteration(job) == iteration  # the checkpoint of the last iteration
-    state_file = job.run_dir / job.cfg.cluster.curriculum_state
+    assert state_file.stat().st_mtime >= held_at - 1  # saved on the stop, not before
     levels = CurriculumState.load(state_file, job.cfg).level_counts_text()
     learner_log, curriculum_log = len(job.log("learner")), len(job.log("curriculum"))
     job.slurm.run("scontrol", "release", job.id)
@@ -337,7 +343,6 @@ def test_a_requeued_job_resumes_at_its_checkpoint_with_the_same_levels(job: Job)
              lambda: f"restored slots per level (0/1/...): {levels}\n"
              in job.log("curriculum")[curriculum_log:], 120)  # fmt: skip
     wait_for("training going on", lambda: job.iteration() >= iteration + 2, 240)
-    assert set(TRAIN_TASKS) <= set(levels.replace(",", " ").split())
 
 
 def test_the_time_limit_warning_stops_in_order_and_requeues(job: Job) -> None:

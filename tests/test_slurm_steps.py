@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from cryptography import x509
 
 from common.credentials import (
     CredentialsError,
@@ -35,9 +36,11 @@ def test_the_router_certificate_is_made_to_cover_a_new_head_node(tmp_path: Path)
     hosts = router_hosts(creds)
     assert {"node01", "10.2.3.4", "gpu7", "localhost"} <= set(hosts)
     assert (creds / "learner.pem").read_bytes() == learner  # the other identities stay
-    # the new certificate is the CA's and goes with its new key
-    ctx = ssl.create_default_context(cafile=str(creds / "ca.pem"))
-    ctx.load_cert_chain(creds / "router.pem", creds / "router.key")
+    # the new certificate is the CA's, and goes with the new key
+    ca = x509.load_pem_x509_certificate((creds / "ca.pem").read_bytes())
+    router = x509.load_pem_x509_certificate((creds / "router.pem").read_bytes())
+    router.verify_directly_issued_by(ca)
+    ssl.create_default_context().load_cert_chain(creds / "router.pem", creds / "router.key")
     (creds / "ca.key").unlink()
     with pytest.raises(CredentialsError, match=r"no ca\.key"):
         add_router_hosts(creds, ["node99"])
@@ -56,8 +59,8 @@ def test_the_prometheus_config_reads_each_roles_discovery_files() -> None:
         assert matched == [role], name
 
 
-INFO = {"router": "tls/10.0.0.1:7447", "run": "r", "config": "/c.yaml", "job": "12",
-        "insecure": False}  # fmt: skip
+INFO = {"router": "tls/10.0.0.1:7447", "run": "r", "config": "/c.yaml", "iterations": 40,
+        "job": "12", "insecure": False}  # fmt: skip
 
 
 def test_each_step_runs_its_service_with_the_jobs_router_and_its_cores(monkeypatch) -> None:
@@ -73,6 +76,7 @@ def test_each_step_runs_its_service_with_the_jobs_router_and_its_cores(monkeypat
     assert actor[actor.index("--router") + 1] == "tls/10.0.0.1:7447"
     learner = slurm.step_command("learner", 0, INFO, run, 9100)
     assert learner[learner.index("--config") + 1] == "/c.yaml"
+    assert learner[learner.index("--iterations") + 1] == "40"
     assert learner[learner.index("--threads") + 1] == "6" and "--device" not in learner
     monkeypatch.setenv("SLURM_GPUS_ON_NODE", "1")  # --gres=gpu gave the step a GPU
     learner = slurm.step_command("learner", 0, INFO, run, 9100)
@@ -98,12 +102,10 @@ def test_the_learner_refuses_an_unknown_device(tmp_path: Path) -> None:
 
 
 def test_the_run_is_complete_once_a_checkpoint_reaches_its_iterations(tmp_path: Path) -> None:
-    """What the job asks when the learner's step ends with status 0: the run's iterations
-    done (the job ends), or not (a stop from outside: the job ends as failed)."""
-    config = tmp_path / "run.yaml"
-    config.write_text("trainer:\n  iterations: 10\n")
+    """``complete``, which the job asks when the learner's step ends with status 0: exit
+    status 0 once the newest checkpoint has reached the job's iterations, else 1."""
     (tmp_path / "slurm").mkdir()
-    (tmp_path / "slurm" / "cluster.json").write_text(json.dumps({**INFO, "config": str(config)}))
+    (tmp_path / "slurm" / "cluster.json").write_text(json.dumps({**INFO, "iterations": 10}))
     checkpoints = tmp_path / "checkpoints"
     checkpoints.mkdir()
     env = {"PATH": "/usr/bin:/bin", "CTS_RUN_DIR": str(tmp_path)}
@@ -117,3 +119,23 @@ def test_the_run_is_complete_once_a_checkpoint_reaches_its_iterations(tmp_path: 
     assert complete() == 1
     (checkpoints / "model_000010.pt").write_bytes(b"")
     assert complete() == 0
+
+
+def test_relative_paths_are_from_where_sbatch_ran(tmp_path: Path) -> None:
+    """The batch scripts' set-up (``steps.sh``): a relative run folder and config are taken
+    from the submit folder, and the project's path is made absolute, before it changes into
+    the project."""
+    submit = tmp_path / "submit"
+    submit.mkdir()
+    script = (f". {ROOT}/deploy/slurm/steps.sh && slurm_cluster_init {ROOT} && "
+              'echo "$CTS_PROJECT|$CTS_RUN_DIR|$CTS_CONFIG|$PWD"')  # fmt: skip
+    env = {"PATH": "/usr/bin:/bin", "SLURM_SUBMIT_DIR": str(submit), "SLURM_JOB_ID": "7",
+           "CTS_PYTHON": sys.executable, "CTS_RUN_DIR": "runs/x",
+           "CTS_CONFIG": "my.yaml"}  # fmt: skip
+    p = subprocess.run(["bash", "-c", script], cwd=submit, env=env, capture_output=True,
+                       text=True, timeout=60)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    project, run_dir, config, cwd = p.stdout.strip().split("|")
+    assert project == str(ROOT) and cwd == str(ROOT)
+    assert run_dir == f"{submit}/runs/x" and config == f"{submit}/my.yaml"
+    assert (submit / "runs" / "x" / "logs").is_dir()

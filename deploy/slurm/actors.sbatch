@@ -20,7 +20,10 @@ if [ -z "${CTS_RUN_DIR:-}" ]; then
   exit 2
 fi
 here="${CTS_PROJECT:-${SLURM_SUBMIT_DIR:-$PWD}}"
-. "$here/deploy/slurm/steps.sh"
+. "$here/deploy/slurm/steps.sh" || {
+  echo "no deploy/slurm/steps.sh in $here: run sbatch in the checkout, or set CTS_PROJECT" >&2
+  exit 2
+}
 slurm_cluster_init "$here"
 if [ ! -f "$CTS_RUN_DIR/slurm/cluster.json" ]; then
   echo "actors.sbatch: $CTS_RUN_DIR/slurm/cluster.json is missing: is $CTS_RUN_DIR the run" \

@@ -4,7 +4,9 @@ Slurm test and benchmark): this machine as controller and compute node, on loopb
     python deploy/slurm/one_node.py DIR [--cpus 8]     # starts it; Ctrl-C stops it
     SLURM_CONF=DIR/slurm.conf sbatch --ntasks=3 deploy/slurm/train.sbatch
 
-Needs Debian's ``slurm-wlm`` and ``munge`` (``slurmctld``, ``slurmd``, ``munged``,
+The node's address is 127.0.0.2 (the controller's 127.0.0.1), so that what a job finds
+from its allocation cannot be mistaken for a default. Needs Debian's ``slurm-wlm`` and
+``munge`` (``slurmctld``, ``slurmd``, ``munged``,
 ``mungekey``), run as root. Everything is the folder's own: a munge key and socket, the
 controller's state, the logs, ports picked free. The plugins need no cgroups
 (``proctrack/linuxproc``, ``task/none``, ``jobacct_gather/none``), and the node declares
@@ -22,6 +24,7 @@ import signal
 import socket
 import subprocess
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 TOOLS = ("munged", "mungekey", "slurmctld", "slurmd", "sinfo")
@@ -53,7 +56,7 @@ MpiDefault=none
 MailProg=/bin/true
 KillWait=30
 MinJobAge=300
-NodeName={host} NodeAddr=127.0.0.1 CPUs={cpus} State=UNKNOWN
+NodeName={host} NodeAddr=127.0.0.2 CPUs={cpus} State=UNKNOWN
 PartitionName=debug Nodes=ALL Default=YES MaxTime=INFINITE State=UP
 """
 
@@ -102,7 +105,7 @@ class OneNodeSlurm:
         if not key.exists():
             subprocess.run(["mungekey", "--create", f"--keyfile={key}"], check=True,
                            capture_output=True)  # fmt: skip
-        self._spawn("munged", munge / "munged.log", [
+        self._spawn("munged", [
             "munged", "--foreground", "--force", f"--socket={munge}/munge.socket",
             f"--key-file={key}", f"--pid-file={munge}/munged.pid",
             f"--log-file={munge}/munged.log", f"--seed-file={munge}/munged.seed",
@@ -113,19 +116,18 @@ class OneNodeSlurm:
             host=self.host, folder=self.folder, cpus=self.cpus, ctld_port=_free_port(),
             slurmd_port=_free_port(),
         ))  # fmt: skip
-        self._spawn("slurmctld", self.folder / "slurmctld.log",
-                    ["slurmctld", "-D", "-i", "-f", str(self.conf)])  # fmt: skip
-        self._spawn("slurmd", self.folder / "slurmd.log", ["slurmd", "-D", "-f", str(self.conf)])
+        self._spawn("slurmctld", ["slurmctld", "-D", "-i", "-f", str(self.conf)])
+        self._spawn("slurmd", ["slurmd", "-D", "-f", str(self.conf)])
         self._wait(self._node_ready, "slurmctld and slurmd", self.folder / "slurmctld.log",
                    timeout_s)  # fmt: skip
         return self
 
-    def _spawn(self, name: str, log: Path, cmd: list[str]) -> None:
+    def _spawn(self, name: str, cmd: list[str]) -> None:
         with open(self.folder / f"{name}.out", "ab") as out:
             self.procs[name] = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT,
                                                 env=self.env, start_new_session=True)  # fmt: skip
 
-    def _wait(self, ready, what: str, log: Path, timeout_s: float) -> None:
+    def _wait(self, ready: Callable[[], bool], what: str, log: Path, timeout_s: float) -> None:
         end = time.monotonic() + timeout_s
         while not ready():
             dead = [n for n, p in self.procs.items() if p.poll() is not None]

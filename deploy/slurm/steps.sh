@@ -15,16 +15,17 @@ SRUN=(srun -X -N 1 -n 1 --mem=0 --open-mode=append)
 
 # Where the project and the run are; exports what the steps read; sets the traps.
 slurm_cluster_init() {
-  export CTS_PROJECT="$1"
+  local submit="${SLURM_SUBMIT_DIR:-$PWD}"
+  CTS_PROJECT="$(cd "$submit" && cd "$1" && pwd)" || exit 2
+  export CTS_PROJECT
   export CTS_PYTHON="${CTS_PYTHON:-$CTS_PROJECT/.venv/bin/python}"
-  case "${CTS_RUN_DIR:-/}" in  # a relative run folder: from where sbatch ran
-    /*) ;;
-    *) CTS_RUN_DIR="${SLURM_SUBMIT_DIR:-$PWD}/$CTS_RUN_DIR" ;;
-  esac
+  # relative paths are from where sbatch ran
+  case "${CTS_RUN_DIR:-/}" in /*) ;; *) export CTS_RUN_DIR="$submit/$CTS_RUN_DIR" ;; esac
+  case "${CTS_CONFIG:-/}" in /*) ;; *) export CTS_CONFIG="$submit/$CTS_CONFIG" ;; esac
   cd "$CTS_PROJECT" || exit 2
   if [ ! -x "$CTS_PYTHON" ]; then
-    echo "$0: no Python at $CTS_PYTHON (run ./scripts/install in $CTS_PROJECT, or set" \
-      "CTS_PYTHON)" >&2
+    echo "cts-moe job: no Python at $CTS_PYTHON (run ./scripts/install in $CTS_PROJECT, or" \
+      "set CTS_PYTHON)" >&2
     exit 2
   fi
   if [ -z "${CTS_RUN_DIR:-}" ]; then
@@ -39,7 +40,9 @@ print((load_config(c) if c else make_config()).name)')" || exit 2
   slurm_logs="$CTS_RUN_DIR/logs"
   mkdir -p "$slurm_logs" "$CTS_RUN_DIR/slurm" || exit 2
   slurm_stop_file="$CTS_RUN_DIR/slurm/.stopping-$SLURM_JOB_ID"
-  rm -f "$slurm_stop_file"
+  # what an earlier run of this job id left (a requeue after a lost node): the learner's
+  # discovery file would let actors start before the learner's step
+  rm -f "$slurm_stop_file" "$CTS_RUN_DIR/slurm/targets/$SLURM_JOB_ID-"*.json
   trap 'slurm_time_limit' USR1
   trap 'echo "job $SLURM_JOB_ID: stopping"; slurm_stop_all; exit 143' TERM
   trap 'slurm_stop_all; exit 130' INT
@@ -125,7 +128,7 @@ slurm_stop_all() {
   touch "$slurm_stop_file"
   rm -f "$CTS_RUN_DIR/slurm/targets/$SLURM_JOB_ID-"*.json
   local pid name
-  for pid in "${actor_pids[@]}"; do pkill -INT -P "$pid" 2>/dev/null; done
+  for pid in ${actor_pids[@]+"${actor_pids[@]}"}; do pkill -INT -P "$pid" 2>/dev/null; done
   [ "${#actor_pids[@]}" -gt 0 ] && slurm_wait_all 20 "${actor_pids[@]}"
   for name in learner curriculum router; do
     pid="${step_pids[$name]:-}"
@@ -143,14 +146,18 @@ slurm_time_limit() {
   slurm_stop_all
   if [[ "$(scontrol show job "$SLURM_JOB_ID" -o)" == *Requeue=1* ]]; then
     echo "job $SLURM_JOB_ID: requeueing it; it resumes from the checkpoint just written"
-    scontrol requeue "$SLURM_JOB_ID"
+    scontrol requeue "$SLURM_JOB_ID" && exit 0
   fi
-  exit 0
+  echo "job $SLURM_JOB_ID: stopped at its time limit, not requeued (submitted with" \
+    "--no-requeue?); submit it again with the same CTS_RUN_DIR to go on" >&2
+  exit 1
 }
 
 slurm_live_actors() {
   local n=0 pid
-  for pid in "${actor_pids[@]}"; do kill -0 "$pid" 2>/dev/null && n=$((n + 1)); done
+  for pid in ${actor_pids[@]+"${actor_pids[@]}"}; do
+    kill -0 "$pid" 2>/dev/null && n=$((n + 1))
+  done
   echo "$n"
 }
 

@@ -18,12 +18,16 @@
 # Environment (sbatch passes the submitting shell's environment on):
 #   CTS_PROJECT        the checkout, on every node (default: the folder sbatch ran in)
 #   CTS_PYTHON         its Python (default $CTS_PROJECT/.venv/bin/python, which
-#                      ./scripts/install makes)
-#   CTS_CONFIG         YAML overrides of the paper's run (default: none, the paper's run)
+#                      ./scripts/install makes; for a GPU learner, CTS_LOCK=
+#                      requirements/gpu.lock ./scripts/install: torch's CUDA build)
+#   CTS_CONFIG         YAML overrides of the paper's run (default: none, the paper's run);
+#                      relative paths here are from where sbatch ran
 #   CTS_RUN_DIR        the run folder, on a filesystem every node shares: checkpoints,
 #                      curriculum state, credentials, logs, metrics targets (default
 #                      $CTS_PROJECT/runs/<the config's name>)
-#   CTS_ROUTER_PORT    the router's port on the first node (default 7447)
+#   CTS_ROUTER_PORT    the router's port on the first node (default: one free there;
+#                      <run>/slurm/cluster.json holds the router's address)
+#   CTS_ITERATIONS     train until this iteration (default: the config's)
 #   CTS_ACTOR_RESTARTS how often an actor step that dies is started again (default 3;
 #                      then the job goes on with fewer actors and says so)
 #   CTS_INSECURE=1     plain TCP, no credentials (a trusted network only)
@@ -45,7 +49,10 @@
 #SBATCH --open-mode=append
 set -uo pipefail
 here="${CTS_PROJECT:-${SLURM_SUBMIT_DIR:-$PWD}}"
-. "$here/deploy/slurm/steps.sh"
+. "$here/deploy/slurm/steps.sh" || {
+  echo "no deploy/slurm/steps.sh in $here: run sbatch in the checkout, or set CTS_PROJECT" >&2
+  exit 2
+}
 slurm_cluster_init "$here"
 
 if [ -n "${SLURM_HET_SIZE:-}" ]; then

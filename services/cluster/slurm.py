@@ -20,8 +20,10 @@ router and the metrics endpoints listen on every address of their node (other no
 Prometheus elsewhere reach them), and are named by the node's Slurm address.
 
 Environment (the sbatch scripts set it): ``CTS_RUN_DIR`` (the run folder, on a filesystem
-every node shares; required), ``CTS_CONFIG`` (YAML overrides), ``CTS_ROUTER_PORT`` (default
-7447), ``CTS_INSECURE=1`` (plain TCP: no credentials), and Slurm's own variables.
+every node shares; required), ``CTS_CONFIG`` (YAML overrides), ``CTS_ITERATIONS`` (train
+until this iteration; default ``trainer.iterations``), ``CTS_ROUTER_PORT`` (default: a port
+free on the first node), ``CTS_INSECURE=1`` (plain TCP: no credentials), and Slurm's own
+variables.
 """
 
 from __future__ import annotations
@@ -39,7 +41,6 @@ from common.config import load_config, make_config
 from common.credentials import ACTOR_BUNDLE, add_router_hosts, has_credentials, make_credentials
 
 ROLES = ("router", "learner", "curriculum", "actor")
-DEFAULT_ROUTER_PORT = 7447
 PROMETHEUS_YML = """\
 # Written by the Slurm job (python -m services.cluster.slurm prepare): every service of the
 # run's jobs, found through the file-based service discovery files in targets/.
@@ -110,11 +111,14 @@ def prepare() -> dict:
                   f"machines need {creds / ACTOR_BUNDLE})", flush=True)  # fmt: skip
         elif add_router_hosts(creds, [address]):
             print(f"the router's certificate now covers {address} too", flush=True)
-    port = int(env("CTS_ROUTER_PORT", str(DEFAULT_ROUTER_PORT)))
+    # the batch step runs on the first node: a port free there (a fixed one could be another
+    # job's), unless CTS_ROUTER_PORT names one
+    port = int(os.environ.get("CTS_ROUTER_PORT") or free_port("0.0.0.0"))
     info = {
         "router": f"{'tcp' if insecure else 'tls'}/{address}:{port}",
         "run": cfg.name,
         "config": str(Path(config).resolve()) if config else None,
+        "iterations": int(os.environ.get("CTS_ITERATIONS") or cfg.trainer.iterations),
         "job": env("SLURM_JOB_ID"),
         "insecure": insecure,
     }
@@ -159,17 +163,18 @@ def step_command(role: str, index: int, info: dict, run_dir: Path, port: int) ->
     py = [sys.executable, "-m", f"services.{role}"]
     if role == "router":
         scheme, _, address = info["router"].partition("/")
-        port = address.rpartition(":")[2]
-        return [*py, "--listen", f"{scheme}/0.0.0.0:{port}", *security]
-    common = ["--router", info["router"], "--metrics-port", str(port), *security]
+        return [*py, "--listen", f"{scheme}/0.0.0.0:{address.rpartition(':')[2]}", *security]
+    client = ["--router", info["router"], "--metrics-port", str(port), *security]
     if role == "actor":
         job = env("SLURM_JOB_ID")
-        return [*py, "--run", info["run"], "--id", f"{job}-{index}", "--threads", cpus, *common]
+        return [*py, "--run", info["run"], "--id", f"{job}-{index}", "--threads", cpus, *client]
     config = ["--config", info["config"]] if info["config"] else []
-    extra = ["--threads", cpus] if role == "learner" else []
-    if role == "learner" and int(os.environ.get("SLURM_GPUS_ON_NODE") or 0) > 0:  # --gres
-        extra += ["--device", "cuda"]
-    return [*py, *config, "--run-dir", str(run_dir), *common, *extra]
+    extra = []
+    if role == "learner":
+        extra = ["--threads", cpus, "--iterations", str(info["iterations"])]
+        if int(os.environ.get("SLURM_GPUS_ON_NODE") or 0) > 0:  # --gres gave it a GPU
+            extra += ["--device", "cuda"]
+    return [*py, *config, "--run-dir", str(run_dir), *client, *extra]
 
 
 def step(role: str, index: int) -> None:
@@ -192,16 +197,16 @@ def step(role: str, index: int) -> None:
 
 
 def complete() -> bool:
-    """Whether the run's newest checkpoint has reached ``trainer.iterations``."""
+    """Whether the run's newest checkpoint has reached the job's iterations
+    (``cluster.json``: ``CTS_ITERATIONS``, else ``trainer.iterations``)."""
     from services.learner.checkpoint import PATTERN, list_checkpoints  # torch: only here
 
     run_dir = Path(env("CTS_RUN_DIR")).resolve()
     info = read_cluster(run_dir)
-    cfg = load_config(info["config"]) if info["config"] else make_config()
     checkpoints = list_checkpoints(run_dir / "checkpoints")
     if not checkpoints:
         return False
-    return int(PATTERN.match(checkpoints[-1].name).group(1)) >= cfg.trainer.iterations
+    return int(PATTERN.match(checkpoints[-1].name).group(1)) >= info["iterations"]
 
 
 def main(argv: list[str] | None = None) -> None:

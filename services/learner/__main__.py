@@ -72,9 +72,13 @@ def main(argv: list[str] | None = None) -> None:
         cfg = cfg.model_copy(update={"trainer": trainer})
     if args.device:
         try:
-            torch.device(args.device)
+            device = torch.device(args.device)
         except RuntimeError as err:
             parser.error(f"--device {args.device!r}: {err}")
+        if device.type == "cuda" and not torch.cuda.is_available():
+            parser.error(f"--device {args.device}: this torch ({torch.__version__}) sees no CUDA "
+                         "device (a CPU build, or no GPU here; CTS_LOCK=requirements/gpu.lock "
+                         "./scripts/install installs the CUDA build)")  # fmt: skip
         trainer = cfg.trainer.model_copy(update={"device": args.device})
         cfg = cfg.model_copy(update={"trainer": trainer})
     run_dir = args.run_dir or Path(cfg.trainer.log_dir) / cfg.name
