@@ -188,7 +188,9 @@ def router_hosts(folder: str | Path) -> list[str]:
 def add_router_hosts(folder: str | Path, hosts: list[str], days: int = VALID_DAYS) -> bool:
     """Make the router's certificate in ``folder`` valid for ``hosts`` too, issuing a new
     one from the folder's CA (``ca.key``) when it is not yet; every other identity stays.
-    Returns whether it issued one."""
+    Returns whether it issued one. The key and the certificate are written one after the
+    other: a crash between the two leaves a pair that does not match, which the next call
+    replaces (the certificate then lacks ``hosts``)."""
     folder = Path(folder)
     have = router_hosts(folder)
     if all(h in have for h in hosts):
