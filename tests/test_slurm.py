@@ -86,8 +86,8 @@ class Job:
             "CTS_PYTHON": sys.executable,
             "CTS_CONFIG": str(CONFIG),
             "CTS_RUN_DIR": str(run_dir),
-            "CTS_ROUTER_PORT": str(_free_port()),
         }
+        self.env.pop("CTS_ROUTER_PORT", None)  # the job picks one
         self.id = ""
 
     def submit(self, script: str, *flags: str) -> str:
@@ -335,6 +335,7 @@ def test_a_requeued_job_resumes_at_its_checkpoint_with_the_same_levels(job: Job)
     levels = CurriculumState.load(state_file, job.cfg).level_counts_text()
     learner_log, curriculum_log = len(job.log("learner")), len(job.log("curriculum"))
     job.slurm.run("scontrol", "release", job.id)
+    router = json.loads((job.run_dir / "slurm" / "cluster.json").read_text())["router"]
     wait_for("the job running again", lambda: job.state(job.id) == "RUNNING", 120)
     wait_for("the learner resumed at the checkpoint's iteration",
              lambda: re.search(rf"resumed from \S+ at iteration {iteration}\b",
@@ -343,6 +344,8 @@ def test_a_requeued_job_resumes_at_its_checkpoint_with_the_same_levels(job: Job)
              lambda: f"restored slots per level (0/1/...): {levels}\n"
              in job.log("curriculum")[curriculum_log:], 120)  # fmt: skip
     wait_for("training going on", lambda: job.iteration() >= iteration + 2, 240)
+    # the router's port was free again: the same address, for actors of other jobs
+    assert json.loads((job.run_dir / "slurm" / "cluster.json").read_text())["router"] == router
 
 
 def test_the_time_limit_warning_stops_in_order_and_requeues(job: Job) -> None:

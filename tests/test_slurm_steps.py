@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import fnmatch
 import json
+import socket
 import ssl
 import subprocess
 import sys
@@ -139,3 +140,18 @@ def test_relative_paths_are_from_where_sbatch_ran(tmp_path: Path) -> None:
     assert project == str(ROOT) and cwd == str(ROOT)
     assert run_dir == f"{submit}/runs/x" and config == f"{submit}/my.yaml"
     assert (submit / "runs" / "x" / "logs").is_dir()
+
+
+def test_a_requeued_job_keeps_its_router_port_when_it_can(tmp_path: Path, monkeypatch) -> None:
+    """Without ``CTS_ROUTER_PORT`` the router's port is the last run's on the same address
+    while that port is free, so actors of other jobs find it again; else a free one."""
+    monkeypatch.delenv("CTS_ROUTER_PORT", raising=False)
+    first = slurm.router_port(tmp_path, "10.0.0.1")  # no cluster.json yet: a free port
+    (tmp_path / "cluster.json").write_text(json.dumps({"router": f"tls/10.0.0.1:{first}"}))
+    assert slurm.router_port(tmp_path, "10.0.0.1") == first
+    with socket.socket() as taken:
+        taken.bind(("0.0.0.0", first))
+        taken.listen()
+        assert slurm.router_port(tmp_path, "10.0.0.1") != first  # in use: another
+    monkeypatch.setenv("CTS_ROUTER_PORT", "7447")
+    assert slurm.router_port(tmp_path, "10.0.0.1") == 7447

@@ -111,9 +111,7 @@ def prepare() -> dict:
                   f"machines need {creds / ACTOR_BUNDLE})", flush=True)  # fmt: skip
         elif add_router_hosts(creds, [address]):
             print(f"the router's certificate now covers {address} too", flush=True)
-    # the batch step runs on the first node: a port free there (a fixed one could be another
-    # job's), unless CTS_ROUTER_PORT names one
-    port = int(os.environ.get("CTS_ROUTER_PORT") or free_port("0.0.0.0"))
+    port = router_port(slurm_dir(run_dir), address)
     info = {
         "router": f"{'tcp' if insecure else 'tls'}/{address}:{port}",
         "run": cfg.name,
@@ -127,6 +125,29 @@ def prepare() -> dict:
     write_text(folder / "cluster.json", json.dumps(info, indent=1))
     write_text(folder / "prometheus.yml", prometheus_config(folder))
     return info
+
+
+def router_port(folder: Path, address: str) -> int:
+    """``CTS_ROUTER_PORT``; else the port of the job's last router when it was on this same
+    address and the port is free (so that actors of other jobs find it again after a
+    requeue); else a port free on this node, the first (a fixed one could be another
+    job's)."""
+    if port := os.environ.get("CTS_ROUTER_PORT"):
+        return int(port)
+    try:
+        last = json.loads((folder / "cluster.json").read_text())["router"]
+    except (OSError, ValueError, KeyError):
+        last = ""
+    host, _, port = last.partition("/")[2].rpartition(":")
+    if host == address and port.isdigit():
+        with socket.socket() as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind(("0.0.0.0", int(port)))
+                return int(port)
+            except OSError:
+                pass
+    return free_port("0.0.0.0")
 
 
 def prometheus_config(folder: Path) -> str:
