@@ -35,6 +35,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -50,26 +51,32 @@ COMPOSE_DIR = ROOT / "deploy" / "compose"
 STEPS = "learner_env_steps_total"
 
 
-def measure(read, warmup_s: float, window_s: float) -> float:
-    """Env-steps/s of ``read()`` (a counter, nan while unreachable) over ``window_s`` after
-    ``warmup_s`` of training (counted from the first env-step)."""
+def measure(read: Callable[[], float], t0: float, warmup_s: float, window_s: float
+            ) -> tuple[float, float]:  # fmt: skip
+    """(env-steps/s of ``read()`` (a counter, nan while unreachable) over ``window_s`` after
+    ``warmup_s`` of training, seconds from ``t0`` to its first env-steps: the first
+    update's)."""
     end = time.monotonic() + 900
     while not read() > 0:
         if time.monotonic() > end:
             raise RuntimeError("no env-steps after 15 min")
-        time.sleep(2)
+        time.sleep(0.5)
+    first = time.monotonic() - t0
     time.sleep(warmup_s)
-    t0, n0 = time.monotonic(), read()
+    t1, n0 = time.monotonic(), read()
     time.sleep(window_s)
-    rate = (read() - n0) / (time.monotonic() - t0)
+    rate = (read() - n0) / (time.monotonic() - t1)
     if not rate > 0:
         raise RuntimeError(f"no env-steps/s measured ({rate})")
-    return rate
+    return rate, first
 
 
-def run_processes(config: str, actors: int, warmup_s: float, window_s: float) -> float:
+def run_processes(config: str, actors: int, warmup_s: float, window_s: float
+                  ) -> tuple[float, float]:  # fmt: skip
+    """``measure`` of the cluster as ``python -m services.cluster`` runs it."""
     port = free_port()
     with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.monotonic()
         p = subprocess.Popen(
             [sys.executable, "-m", "services.cluster", "--config", config, "--actors",
              str(actors), "--run-dir", tmp, "--port", str(free_port()),
@@ -77,7 +84,7 @@ def run_processes(config: str, actors: int, warmup_s: float, window_s: float) ->
             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
         try:
-            return measure(lambda: scrape(port, STEPS), warmup_s, window_s)
+            return measure(lambda: scrape(port, STEPS), t0, warmup_s, window_s)
         finally:
             p.send_signal(signal.SIGINT)
             p.wait(120)
@@ -124,9 +131,10 @@ def run_compose(config: str, actors: int, warmup_s: float, window_s: float, debi
             )
 
         try:
+            t0 = time.monotonic()
             compose("up", "-d", "--scale", f"actor={actors}", "router", "learner", "curriculum",
                     "actor")  # fmt: skip
-            return measure(read, warmup_s, window_s)
+            return measure(read, t0, warmup_s, window_s)[0]
         finally:
             compose("down", "-v")
 
@@ -155,7 +163,7 @@ def main() -> None:
     plan = core_plan(sorted(os.sched_getaffinity(0)), args.actors, cfg.cluster.max_policy_lag == 0)
     threads_only = dataclasses.replace(plan, learner_cpus=None, actor_cpus=None)
     sides = {
-        "processes": lambda: run_processes(args.config, args.actors, warmup, window),
+        "processes": lambda: run_processes(args.config, args.actors, warmup, window)[0],
         "compose, threads and cores": lambda: run_compose(args.config, args.actors, warmup,
                                                           window, args.debian, plan),
     }  # fmt: skip

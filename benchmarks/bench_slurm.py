@@ -21,13 +21,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,47 +33,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "deploy" / "slurm"))
 
 from bench_cluster import free_port, scrape  # noqa: E402
+from bench_compose import STEPS, measure, run_processes  # noqa: E402
 from one_node import OneNodeSlurm  # noqa: E402
-
-STEPS = "learner_env_steps_total"
-
-
-def measure(read_steps: Callable[[], float], read_iteration: Callable[[], float], t0: float,
-            warmup_s: float, window_s: float) -> tuple[float, float]:  # fmt: skip
-    """(env-steps/s over ``window_s`` after ``warmup_s`` of training, seconds from ``t0``
-    to the first iteration)."""
-    end = time.monotonic() + 900
-    while not read_iteration() >= 1:
-        if time.monotonic() > end:
-            raise RuntimeError("no iteration after 15 min")
-        time.sleep(0.5)
-    first = time.monotonic() - t0
-    time.sleep(warmup_s)
-    t1, n0 = time.monotonic(), read_steps()
-    time.sleep(window_s)
-    rate = (read_steps() - n0) / (time.monotonic() - t1)
-    if not rate > 0:
-        raise RuntimeError(f"no env-steps/s measured ({rate})")
-    return rate, first
-
-
-def run_processes(config: str, actors: int, warmup_s: float, window_s: float
-                  ) -> tuple[float, float]:  # fmt: skip
-    port = free_port()
-    with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.monotonic()
-        p = subprocess.Popen(
-            [sys.executable, "-m", "services.cluster", "--config", config, "--actors",
-             str(actors), "--run-dir", tmp, "--port", str(free_port()),
-             "--metrics-base", str(port)],
-            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        )  # fmt: skip
-        try:
-            return measure(lambda: scrape(port, STEPS), lambda: scrape(port, "learner_iteration"),
-                           t0, warmup_s, window_s)  # fmt: skip
-        finally:
-            p.send_signal(signal.SIGINT)
-            p.wait(120)
 
 
 def run_slurm(slurm: OneNodeSlurm, config: str, actors: int, warmup_s: float, window_s: float
@@ -94,16 +53,16 @@ def run_slurm(slurm: OneNodeSlurm, config: str, actors: int, warmup_s: float, wi
         job = p.stdout.strip().split(";")[0]
         learner = run_dir / "slurm" / "targets" / f"{job}-learner.json"
 
-        def read(name: str) -> float:
+        def steps() -> float:
+            """The learner's counter, from the endpoint its discovery file names."""
             try:
                 [group] = json.loads(learner.read_text())
             except (OSError, ValueError):
                 return float("nan")
-            return scrape(int(group["targets"][0].rsplit(":", 1)[1]), name)
+            return scrape(int(group["targets"][0].rsplit(":", 1)[1]), STEPS)
 
         try:
-            return measure(lambda: read(STEPS), lambda: read("learner_iteration"), t0,
-                           warmup_s, window_s)  # fmt: skip
+            return measure(steps, t0, warmup_s, window_s)
         finally:
             slurm.run("scancel", job, check=False)
             end = time.monotonic() + 120

@@ -24,11 +24,12 @@ import subprocess
 import time
 import urllib.parse
 import urllib.request
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
+from waiting import wait_for
 
 from common.config import TRAIN_TASKS, load_config
 from common.credentials import make_credentials
@@ -132,17 +133,6 @@ class Cluster:
     def iteration(self, since: float = 0.0) -> float | None:
         return self.value(self.fresh("max(learner_iteration)", since))
 
-
-def wait_for(what: str, check: Callable[[], Any], timeout: float, every: float = 2.0) -> Any:
-    """``check()``'s first truthy value within ``timeout`` s, else a failure naming ``what``."""
-    end = time.monotonic() + timeout
-    while True:
-        got = check()
-        if got:
-            return got
-        if time.monotonic() > end:
-            pytest.fail(f"after {timeout:.0f} s: {what}")
-        time.sleep(every)
 
 
 def _docker_ready() -> None:

@@ -22,11 +22,11 @@ import subprocess
 import sys
 import time
 import urllib.request
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
+from waiting import wait_for
 
 from common.config import TRAIN_TASKS, load_config
 from common.credentials import router_hosts
@@ -43,17 +43,6 @@ SLURM_DIR = ROOT / "deploy" / "slurm"
 CONFIG = ROOT / "configs" / "compact_cpu.yaml"
 ACTORS = 2
 
-
-def wait_for(what: str, check: Callable[[], Any], timeout: float, every: float = 1.0) -> Any:
-    """``check()``'s first truthy value within ``timeout`` s, else a failure naming ``what``."""
-    end = time.monotonic() + timeout
-    while True:
-        got = check()
-        if got:
-            return got
-        if time.monotonic() > end:
-            pytest.fail(f"after {timeout:.0f} s: {what}")
-        time.sleep(every)
 
 
 def scrape(url: str) -> dict[tuple[str, str], float]:
