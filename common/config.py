@@ -461,6 +461,16 @@ class ClusterConfig(_Model):
         description="the curriculum's slot pool never grows beyond this (the wire limits of "
         "a curriculum state message hold up to 65536 slots)",
     )
+    pool_slots: int = Field(
+        4096,
+        ge=1,
+        le=1 << 16,
+        description="the pool's configured layout: a released slot below it keeps its level "
+        "for the next actor, one beyond it goes away (common/curriculum_state.py)",
+    )
+    max_actors: int = Field(
+        1024, ge=1, le=4096, description="actor ids that may hold slots at once"
+    )
     # Bounds a rollout chunk's values must keep where the env itself bounds nothing (the
     # others follow from the env config: ``common.rollout.rollout_bounds``)
     max_abs_reward: float = Field(
@@ -488,6 +498,12 @@ class ClusterConfig(_Model):
     metrics_port_learner: int = Field(9100, ge=0, le=65535, description="0: no endpoint")
     metrics_port_curriculum: int = Field(9101, ge=0, le=65535)
     metrics_port_actor: int = Field(9102, ge=0, le=65535, description="first actor's port")
+
+    @model_validator(mode="after")
+    def _layout_fits_pool(self) -> ClusterConfig:
+        if self.pool_slots > self.max_slots:
+            raise ValueError(f"pool_slots {self.pool_slots} exceeds max_slots {self.max_slots}")
+        return self
 
     @model_validator(mode="after")
     def _window_fits_lag(self) -> ClusterConfig:

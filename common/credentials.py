@@ -1,31 +1,44 @@
-"""A cluster's credentials: a certificate authority and one TLS identity per role.
+"""A cluster's credentials: a certificate authority and TLS identities.
 
-``python -m common.credentials DIR [--host NAME ...]`` writes, in ``DIR``::
+``python -m common.credentials DIR [--host NAME ...] [--actors N]`` writes, in ``DIR``::
 
     ca.pem  ca.key               the cluster's CA (keep ca.key off the cluster's machines)
     router.pem  router.key       the router's server certificate (its names: --host)
-    learner.pem  learner.key     one client identity per role: the certificate's common
-    curriculum.pem ...           name is the role, which the router's access control reads
-    actor.pem  actor.key
-    observer.pem  observer.key   read-only: the cluster console, dashboards, evaluation
-    actor-bundle/                what a remote actor machine needs: ca.pem, actor.pem,
-                                 actor.key
+    learner.pem  learner.key     one client identity per service role: the certificate's
+    curriculum.pem ...           common name is the role, which the router's access
+    observer.pem  observer.key   control reads (observer: read-only, for consoles,
+                                 dashboards and evaluation)
+    actors/<name>/               one identity per actor: ca.pem, actor.pem, actor.key (all
+                                 an actor machine needs); the certificate's common name
+                                 ``actor.<name>`` binds it to actor id <name>
+    access/actors.json           the actor identities issued and revoked, which the router
+                                 reads (and reloads when the file changes)
+
+``add-actor DIR NAME ...`` issues more actor identities, ``revoke DIR NAME ...`` revokes
+some and ``list DIR`` shows them; the router takes each change within seconds, without a
+restart of any service. ``--shared-actor`` also writes one identity that every actor may
+share (``actor.pem``, ``actor-bundle/``), for a trusted single machine only: whoever holds
+it can speak for any actor id that is not live.
 
 Every link to the router is TLS with client certificates (mutual TLS): the router accepts
 only clients whose certificate this CA signed, and grants each the operations of its role
-(``services/router/access_control.py``). Keys are ECDSA P-256 (``cryptography``), written
-owner-readable only.
+(``services/router/access_control.py``); an actor identity gets its own actor id's keys
+only. Keys are ECDSA P-256 (``cryptography``), written owner-readable only.
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
+import fcntl
 import ipaddress
+import json
 import os
+import re
 import shutil
 import socket
-from dataclasses import dataclass
+import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from cryptography import x509
@@ -33,9 +46,16 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-ROLES = ("learner", "curriculum", "actor", "observer")  # client identities
+from common.atomic_file import write_atomic
+
+SERVICE_ROLES = ("learner", "curriculum", "observer")  # one client identity each
+ROLES = (*SERVICE_ROLES, "actor")  # "actor": the shared actor identity (--shared-actor)
 ROUTER = "router"
-ACTOR_BUNDLE = "actor-bundle"
+ACTOR_BUNDLE = "actor-bundle"  # the shared actor identity, as a machine needs it
+ACTORS = "actors"  # one folder per actor identity
+ACCESS = Path("access") / "actors.json"  # the router's list of actor identities
+ACTOR_CN = "actor."  # an actor identity's common name: actor.<actor id>
+_ACTOR_NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")  # an actor id (``common.keys``)
 DEFAULT_HOSTS = ("localhost", "127.0.0.1", "router")  # "router": compose's service name
 VALID_DAYS = 365
 
@@ -66,6 +86,127 @@ class Credentials:
                 "(make one with: python -m common.credentials DIR)"
             )
         return creds
+
+
+@dataclass
+class ActorAccess:
+    """What the router grants actors: the identities issued (actor ids, in order), those
+    revoked, and whether the shared identity (common name ``actor``) is valid."""
+
+    issued: list[str] = field(default_factory=list)
+    revoked: list[str] = field(default_factory=list)
+    shared: bool = False
+
+    @property
+    def valid(self) -> list[str]:
+        """The actor ids whose identity the router takes."""
+        return [n for n in self.issued if n not in self.revoked]
+
+
+def read_access(folder: str | Path) -> ActorAccess:
+    """The ``access/actors.json`` of a credentials folder. A folder without one was made
+    before per-actor identities: its shared actor identity stays valid. Raises
+    ``CredentialsError`` on a file that is not such a list."""
+    path = Path(folder) / ACCESS
+    if not path.is_file():
+        return ActorAccess(shared=(Path(folder) / "actor.pem").is_file())
+    try:
+        data = json.loads(path.read_text())
+        access = ActorAccess(list(data["issued"]), list(data["revoked"]), bool(data["shared"]))
+    except (ValueError, KeyError, TypeError) as err:
+        raise CredentialsError(f"{path}: not a list of actor identities ({err!r})") from None
+    bad = [n for n in (*access.issued, *access.revoked) if not _is_actor_name(n)]
+    if bad:
+        raise CredentialsError(f"{path}: {bad[:3]} are not actor ids")
+    return access
+
+
+def _write_access(folder: Path, access: ActorAccess) -> None:
+    data = {"issued": access.issued, "revoked": access.revoked, "shared": access.shared}
+    text = (json.dumps(data, indent=1) + "\n").encode()
+    write_atomic(folder / ACCESS, lambda f: f.write(text))  # a reader sees old or new
+
+
+def _is_actor_name(name: object) -> bool:
+    return isinstance(name, str) and bool(_ACTOR_NAME.match(name))
+
+
+def actor_name(cert_path: str | Path) -> str | None:
+    """The actor id an actor certificate is bound to (common name ``actor.<id>``), or None
+    for the shared actor identity (common name ``actor``)."""
+    cert = x509.load_pem_x509_certificate(Path(cert_path).read_bytes())
+    names = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+    cn = str(names[0].value) if names else ""
+    if cn == "actor":
+        return None
+    if not (cn.startswith(ACTOR_CN) and _is_actor_name(cn[len(ACTOR_CN):])):
+        raise CredentialsError(f"{cert_path}: common name {cn!r} is not an actor identity")
+    return cn[len(ACTOR_CN):]
+
+
+@dataclass
+class ActorIdentity:
+    """An actor's credentials and the actor id they speak for; ``hold`` keeps the claim on
+    an identity taken from a folder of identities (released when the process ends)."""
+
+    credentials: Credentials
+    actor: str
+    hold: object = None
+
+
+def actor_identity(folder: str | Path, actor: str | None) -> ActorIdentity:
+    """The identity an actor process uses, from ``folder``:
+
+    - a folder of identities (``actors/``, or a credentials folder that has one): the one
+      of ``actor``, else the first one that no other process on this machine holds (each
+      holds its identity's ``actor.pem`` locked while it runs);
+    - else one identity (``actor.pem``: an ``actors/<name>`` folder, or the shared
+      ``actor-bundle``): a bound identity speaks for its own actor id only, which ``actor``
+      (if given) must be; the shared one for ``actor``, which must then be given.
+
+    Raises ``CredentialsError`` naming what is missing or does not match."""
+    folder = Path(folder)
+    pool = folder / ACTORS if (folder / ACTORS).is_dir() else folder
+    names = sorted(p.parent.name for p in pool.glob("*/actor.pem"))
+    if names and (actor is None or actor in names):
+        for name in [actor] if actor else names:
+            hold = _claim(pool / name / "actor.pem")
+            if hold is not None:
+                creds = Credentials.load(pool / name, "actor")
+                return ActorIdentity(creds, actor_name(creds.cert) or name, hold)
+        raise CredentialsError(
+            f"actor identity {actor!r} in {pool} is in use by another process" if actor else
+            f"all {len(names)} actor identities in {pool} are in use by other processes (add "
+            "one with: python -m common.credentials add-actor DIR NAME)"
+        )  # fmt: skip
+    if not (folder / "actor.pem").is_file():
+        raise CredentialsError(
+            f"{folder} holds no actor identity" + (f" for actor {actor!r}" if actor else "")
+            + " (make one with: python -m common.credentials add-actor DIR NAME)"
+        )
+    creds = Credentials.load(folder, "actor")
+    bound = actor_name(creds.cert)
+    if bound is None:
+        if actor is None:
+            raise CredentialsError(f"{folder}: the shared actor identity needs an actor id")
+        return ActorIdentity(creds, actor)
+    if actor is not None and actor != bound:
+        raise CredentialsError(
+            f"{folder}: this identity is actor {bound!r}'s, not {actor!r} (leave the actor id "
+            "out, or use that id's identity)"
+        )
+    return ActorIdentity(creds, bound)
+
+
+def _claim(path: Path) -> object | None:
+    """An open file of ``path`` locked for this process (None: another process holds it)."""
+    f = open(path, "rb")  # held open (and locked) for the process' life
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.close()
+        return None
+    return f
 
 
 # ---------------------------------------------------------------------- making them
@@ -154,27 +295,107 @@ def _make_ca(days: int) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
 
 
 def make_credentials(
-    folder: str | Path, hosts: list[str] | None = None, days: int = VALID_DAYS
+    folder: str | Path,
+    hosts: list[str] | None = None,
+    days: int = VALID_DAYS,
+    actors: list[str] | tuple[str, ...] = (),
+    shared_actor: bool = False,
 ) -> Path:
     """Write a new CA, the router's certificate (valid for ``hosts`` as well as
-    ``DEFAULT_HOSTS``) and one identity per role into ``folder`` (made if missing; files of
-    an earlier set are replaced); returns the folder."""
+    ``DEFAULT_HOSTS``), one identity per service role and one per actor id of ``actors``
+    into ``folder`` (made if missing; files of an earlier set are replaced, its actor
+    identities dropped); ``shared_actor`` also writes the identity every actor may share
+    (see the module docstring). Returns the folder."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     names = list(dict.fromkeys([*DEFAULT_HOSTS, *(hosts or [])]))
     ca_key, ca = _make_ca(days)
     _write_key(ca_key, folder / "ca.key")
     _write_cert(ca, folder / "ca.pem")
-    for role in (ROUTER, *ROLES):
+    for role in (ROUTER, *SERVICE_ROLES, *(["actor"] if shared_actor else [])):
         key, cert = _issue(ca_key, ca, role, names if role == ROUTER else [role], days)
         _write_key(key, folder / f"{role}.key")
         _write_cert(cert, folder / f"{role}.pem")
-    bundle = folder / ACTOR_BUNDLE
-    bundle.mkdir(exist_ok=True)
-    for name in ("ca.pem", "actor.pem", "actor.key"):
-        shutil.copy2(folder / name, bundle / name)
-    os.chmod(bundle / "actor.key", 0o600)
+    for stale in (folder / ACTORS, *([] if shared_actor else [folder / ACTOR_BUNDLE])):
+        shutil.rmtree(stale, ignore_errors=True)
+    if not shared_actor:
+        for name in ("actor.pem", "actor.key"):
+            (folder / name).unlink(missing_ok=True)
+    else:
+        bundle = folder / ACTOR_BUNDLE
+        bundle.mkdir(exist_ok=True)
+        for name in ("ca.pem", "actor.pem", "actor.key"):
+            shutil.copy2(folder / name, bundle / name)
+        os.chmod(bundle / "actor.key", 0o600)
+    _write_access(folder, ActorAccess(shared=shared_actor))
+    if actors:
+        add_actors(folder, list(actors), days)
     return folder
+
+
+def add_actors(folder: str | Path, names: list[str], days: int = VALID_DAYS) -> list[Path]:
+    """Issue an identity for each actor id of ``names`` from the folder's CA (``ca.key``),
+    each in ``actors/<name>/`` with the CA's certificate, and list them for the router;
+    returns their folders. Refuses ids already issued (revoked ones included: a revoked
+    certificate names its id for as long as it is valid) with ``CredentialsError``."""
+    folder = Path(folder)
+    access = read_access(folder)
+    bad = [n for n in names if not _is_actor_name(n)]
+    taken = [n for n in names if n in access.issued]
+    if bad or taken or len(set(names)) != len(names):
+        raise CredentialsError(
+            f"actor ids {bad} are not 1 to 64 letters, digits, '_' or '-'" if bad else
+            f"actor ids {taken} have identities already (revoked ones stay taken)" if taken
+            else "an actor id is named twice"
+        )  # fmt: skip
+    ca_key, ca = _load_ca(folder)
+    made = []
+    for name in names:
+        out = folder / ACTORS / name
+        out.mkdir(parents=True, exist_ok=True)
+        key, cert = _issue(ca_key, ca, ACTOR_CN + name, [name], days)
+        _write_key(key, out / "actor.key")
+        _write_cert(cert, out / "actor.pem")
+        shutil.copy2(folder / "ca.pem", out / "ca.pem")
+        made.append(out)
+    access.issued += names
+    _write_access(folder, access)
+    return made
+
+
+def ensure_actors(folder: str | Path, names: list[str], days: int = VALID_DAYS) -> list[str]:
+    """Issue the identities of ``names`` that the folder lacks (``add_actors``, one write of
+    the access list for all); returns the ids issued now. A revoked id raises
+    ``CredentialsError``."""
+    access = read_access(folder)
+    revoked = [n for n in names if n in access.revoked]
+    if revoked:
+        raise CredentialsError(f"actor ids {revoked} were revoked: name the actors otherwise")
+    missing = [n for n in names if n not in access.issued]
+    if missing:
+        add_actors(folder, missing, days)
+    return missing
+
+
+def revoke_actors(folder: str | Path, names: list[str]) -> None:
+    """Revoke the identities of ``names``: the router denies them everything from its next
+    reload (seconds), and their files are deleted. The ids stay taken."""
+    folder = Path(folder)
+    access = read_access(folder)
+    unknown = [n for n in names if n not in access.issued]
+    if unknown:
+        raise CredentialsError(f"no actor identity was issued for {unknown}")
+    access.revoked += [n for n in names if n not in access.revoked]
+    _write_access(folder, access)
+    for name in names:
+        shutil.rmtree(folder / ACTORS / name, ignore_errors=True)
+
+
+def _load_ca(folder: Path) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
+    if not (folder / "ca.key").is_file():
+        raise CredentialsError(f"{folder} has no ca.key to issue identities with")
+    ca_key = serialization.load_pem_private_key((folder / "ca.key").read_bytes(), None)
+    return ca_key, x509.load_pem_x509_certificate((folder / "ca.pem").read_bytes())
 
 
 def router_hosts(folder: str | Path) -> list[str]:
@@ -200,8 +421,7 @@ def add_router_hosts(folder: str | Path, hosts: list[str], days: int = VALID_DAY
             f"the router's certificate in {folder} is not valid for {', '.join(hosts)}, and "
             "there is no ca.key to issue one that is"
         )
-    ca_key = serialization.load_pem_private_key((folder / "ca.key").read_bytes(), None)
-    ca = x509.load_pem_x509_certificate((folder / "ca.pem").read_bytes())
+    ca_key, ca = _load_ca(folder)
     key, cert = _issue(ca_key, ca, ROUTER, list(dict.fromkeys([*have, *hosts])), days)
     _write_key(key, folder / f"{ROUTER}.key")
     _write_cert(cert, folder / f"{ROUTER}.pem")
@@ -209,13 +429,17 @@ def add_router_hosts(folder: str | Path, hosts: list[str], days: int = VALID_DAY
 
 
 def has_credentials(folder: str | Path) -> bool:
-    """Whether ``folder`` holds a complete set (the CA, the router and every role)."""
+    """Whether ``folder`` holds a complete set (the CA, the router and every service role)."""
     folder = Path(folder)
-    stems = ["ca", ROUTER, *ROLES]
+    stems = ["ca", ROUTER, *SERVICE_ROLES]
     return all((folder / f"{s}.pem").is_file() and (folder / f"{s}.key").is_file() for s in stems)
 
 
 def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] in ("add-actor", "revoke", "list"):
+        _manage(argv)
+        return
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("folder", type=Path, help="where to write them")
     parser.add_argument(
@@ -226,18 +450,56 @@ def main(argv: list[str] | None = None) -> None:
         "127.0.0.1, 'router' and this machine's name are always included)",
     )
     parser.add_argument("--days", type=int, default=VALID_DAYS, help="validity (default 365)")
+    parser.add_argument(
+        "--actors", type=int, default=0, help="actor identities actor-0 ... actor-<N-1>"
+    )
+    parser.add_argument(
+        "--shared-actor",
+        action="store_true",
+        help="also one actor identity that every actor may share (actor-bundle/): for a "
+        "trusted single machine only, as whoever holds it can speak for any actor id that "
+        "is not live, lease slots under it and put on any actor's keys",
+    )
     parser.add_argument("--force", action="store_true", help="replace an existing set")
     args = parser.parse_args(argv)
     if has_credentials(args.folder) and not args.force:
         parser.error(f"{args.folder} already holds credentials (--force replaces them)")
     if args.days < 1:
         parser.error("--days must be at least 1")
-    make_credentials(args.folder, [socket.gethostname(), *args.host], args.days)
+    names = [f"actor-{i}" for i in range(args.actors)]
+    make_credentials(args.folder, [socket.gethostname(), *args.host], args.days, names,
+                     args.shared_actor)  # fmt: skip
     print(
-        f"wrote the CA, the router's certificate and the identities {', '.join(ROLES)} to "
-        f"{args.folder}; give remote actor machines {args.folder / ACTOR_BUNDLE} "
-        "(ca.pem, actor.pem, actor.key) and keep ca.key off the cluster"
+        f"wrote the CA, the router's certificate, the identities {', '.join(SERVICE_ROLES)}"
+        f"{', actor (shared)' if args.shared_actor else ''} and {len(names)} actor "
+        f"identities to {args.folder}; give each actor machine one folder of "
+        f"{args.folder / ACTORS} and keep ca.key off the cluster"
     )
+
+
+def _manage(argv: list[str]) -> None:
+    """``add-actor DIR NAME ...``, ``revoke DIR NAME ...``, ``list DIR``."""
+    parser = argparse.ArgumentParser(prog="python -m common.credentials " + argv[0])
+    parser.add_argument("folder", type=Path, help="the credentials folder (with ca.key)")
+    if argv[0] != "list":
+        parser.add_argument("names", nargs="+", help="actor ids")
+    if argv[0] == "add-actor":
+        parser.add_argument("--days", type=int, default=VALID_DAYS)
+    args = parser.parse_args(argv[1:])
+    try:
+        if argv[0] == "add-actor":
+            for out in add_actors(args.folder, args.names, args.days):
+                print(f"actor identity {out.name}: {out} (give this folder to its machine)")
+        elif argv[0] == "revoke":
+            revoke_actors(args.folder, args.names)
+            print(f"revoked {', '.join(args.names)}: the router denies them within seconds")
+        else:
+            access = read_access(args.folder)
+            for name in access.issued:
+                print(f"{name}\t{'revoked' if name in access.revoked else 'valid'}")
+            print(f"shared actor identity: {'valid' if access.shared else 'none'}")
+    except CredentialsError as err:
+        sys.exit(f"credentials: {err}")
 
 
 if __name__ == "__main__":

@@ -1,9 +1,17 @@
 """The curriculum's state: a pool of global env slots and per-task episode counters.
 
 A *slot* is one env of one actor, named by a global id the curriculum owns. It carries an
-assignment (task, level, group) and, while an actor uses it, that actor's lease. Slots are
-never deleted: a released slot goes back to the pool with its level, so the curriculum's
-progress survives actors coming and going.
+assignment (task, level, group) and, while an actor uses it, that actor's lease. A released
+slot of the configured layout (ids below ``cluster.pool_slots``) goes back to the pool with
+its level, so the curriculum's progress survives actors coming and going. A released slot
+beyond the layout goes away (it starts afresh if it is made again), and so does a free slot
+that never ran an episode, once no higher slot is leased: after leases that were never used
+(a runaway or hostile actor) the pool returns to its size. The level figures count the
+slots that ran an episode and are leased or of the layout, never such leftovers.
+
+Quotas: an actor leases at most ``env.num_envs`` slots (what an actor of the run runs) and
+at most ``cluster.max_actors`` actor ids hold slots at once; the pool never grows beyond
+``cluster.max_slots``. A lease beyond one is refused (``LeaseError`` naming its reason).
 
 Slot layout (which task and group a new slot gets): with the student fraction
 ``f = student_fraction`` (as an exact fraction) slot ``i`` is a student slot iff
@@ -66,8 +74,13 @@ class StateError(ValueError):
     """A state file or state dict is not a valid curriculum state."""
 
 
-class PoolFullError(RuntimeError):
-    """A lease would grow the pool beyond its limit."""
+class LeaseError(RuntimeError):
+    """A lease the quotas refuse; ``reason`` is the drop label: ``pool_full``,
+    ``too_many_slots`` or ``too_many_actors``."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
 
 
 # ---------------------------------------------------------------------- wire / file models
@@ -82,6 +95,7 @@ class SlotState(_Msg):
     group: int = Field(ge=0, le=1)
     actor: _ActorName | None = Field(None, description="the actor holding the lease")
     last_actor: _ActorName | None = Field(None, description="the last actor that held it")
+    ran: bool = Field(True, description="an episode of it was recorded (older files: True)")
 
 
 class TaskCounters(_Msg):
@@ -113,6 +127,7 @@ class Slot:
     group: int
     actor: str | None = None
     last_actor: str | None = None
+    ran: bool = False  # an episode of it was recorded
 
     def assignment(self) -> SlotAssignment:
         return SlotAssignment(slot=self.slot, task=self.task, level=self.level, group=self.group)
@@ -139,6 +154,9 @@ class CurriculumState:
         self.max_initial_level = cfg.trainer.max_initial_level
         self.seed = cfg.seed
         self.max_slots = cfg.cluster.max_slots if max_slots is None else max_slots
+        self.pool_slots = cfg.cluster.pool_slots
+        self.max_actors = cfg.cluster.max_actors
+        self.max_per_actor = cfg.env.num_envs
         self.slots: list[Slot] = []
         self.counters: dict[int, TaskCounters] = {}
         self.ignored: dict[str, int] = {}
@@ -146,16 +164,38 @@ class CurriculumState:
         self.unconfirmed: set[str] = set()
 
     # ------------------------------------------------------------------ leases
+    def _initial_level(self, i: int) -> int:
+        if self.max_initial_level == 0:
+            return 0
+        rng = np.random.default_rng([self.seed % 2**32, i])
+        return int(rng.integers(0, self.max_initial_level + 1))
+
     def _new_slot(self) -> Slot:
         i = len(self.slots)
         task, group = slot_layout(i, self.tasks, self.student_fraction)
-        level = 0
-        if self.max_initial_level > 0:
-            rng = np.random.default_rng([self.seed % 2**32, i])
-            level = int(rng.integers(0, self.max_initial_level + 1))
-        slot = Slot(slot=i, task=task, level=level, group=group)
+        slot = Slot(slot=i, task=task, level=self._initial_level(i), group=group)
         self.slots.append(slot)
         return slot
+
+    def _free(self, slot: Slot) -> None:
+        """End a slot's lease: beyond the layout it starts afresh (then ``_trim``)."""
+        slot.actor = None
+        if slot.slot >= self.pool_slots:
+            slot.level, slot.ran, slot.last_actor = self._initial_level(slot.slot), False, None
+
+    def _trim(self) -> None:
+        """Drop the free slots at the end of the pool that beyond the layout or unrun hold
+        nothing worth keeping."""
+        while self.slots and self._leftover(self.slots[-1]):
+            self.slots.pop()
+
+    def _leftover(self, s: Slot) -> bool:
+        return s.actor is None and (s.slot >= self.pool_slots or not s.ran)
+
+    def counted(self) -> list[Slot]:
+        """The slots the level figures count: those that ran an episode, leased or of the
+        layout (a lease never used counts nowhere)."""
+        return [s for s in self.slots if s.ran and not self._leftover(s)]
 
     def leased_to(self, actor: str) -> list[Slot]:
         return [s for s in self.slots if s.actor == actor]
@@ -167,11 +207,18 @@ class CurriculumState:
         ids, each with its level), then new slots. Confirms the actor's leases."""
         if n < 1:
             raise ValueError(f"num_slots must be positive, got {n}")
+        if n > self.max_per_actor:
+            raise LeaseError("too_many_slots", f"{n} slots > {self.max_per_actor} per actor")
         mine = self.leased_to(actor)
+        if not mine:
+            holders = {s.actor for s in self.slots if s.actor is not None}
+            if len(holders) >= self.max_actors:
+                raise LeaseError("too_many_actors", f"{len(holders)} actors hold slots already")
         self.unconfirmed.discard(actor)
         if len(mine) >= n:
             for s in mine[n:]:
-                s.actor = None
+                self._free(s)
+            self._trim()
             return [s.assignment() for s in mine[:n]]
         need = n - len(mine)
         free = sorted(
@@ -180,7 +227,8 @@ class CurriculumState:
         )[:need]
         new = need - len(free)
         if len(self.slots) + new > self.max_slots:
-            raise PoolFullError(f"{len(self.slots)} slots + {new} new > limit {self.max_slots}")
+            detail = f"{len(self.slots)} slots + {new} new > limit {self.max_slots}"
+            raise LeaseError("pool_full", detail)
         taken = free + [self._new_slot() for _ in range(new)]
         for s in taken:
             s.actor = s.last_actor = actor
@@ -191,8 +239,9 @@ class CurriculumState:
         self.unconfirmed.discard(actor)
         ids = []
         for s in self.leased_to(actor):
-            s.actor = None
+            self._free(s)
             ids.append(s.slot)
+        self._trim()
         return ids
 
     def confirm(self, actor: str) -> bool:
@@ -244,6 +293,7 @@ class CurriculumState:
             c.failures += int(o.failure)
             self.resyncs += int(o.level != s.level)
             s.level = o.next_level
+            s.ran = True
         if recorded:
             self.unconfirmed.discard(outcomes.actor)
         return recorded
@@ -254,8 +304,9 @@ class CurriculumState:
         return sorted(set(self.tasks) | {s.task for s in self.slots})
 
     def level_counts(self) -> dict[int, list[int]]:
+        """Per task, the counted slots (``counted``) at each level."""
         counts = {t: [0] * NUM_LEVELS for t in self.task_ids()}
-        for s in self.slots:
+        for s in self.counted():
             counts[s.task][s.level] += 1
         return counts
 
@@ -296,6 +347,7 @@ class CurriculumState:
                     group=s.group,
                     actor=s.actor,
                     last_actor=s.last_actor,
+                    ran=s.ran,
                 )
                 for s in self.slots
             ],
@@ -326,7 +378,8 @@ class CurriculumState:
         limit = cfg.cluster.max_slots if max_slots is None else max_slots
         state = cls(cfg, max_slots=max(limit, len(msg.slots)))
         state.slots = [
-            Slot(s.slot, s.task, s.level, s.group, s.actor, s.last_actor) for s in msg.slots
+            Slot(s.slot, s.task, s.level, s.group, s.actor, s.last_actor, s.ran)
+            for s in msg.slots
         ]
         state.counters = {TRAIN_TASKS.index(k): v.model_copy() for k, v in msg.counters.items()}
         state.ignored = dict(msg.ignored)

@@ -67,6 +67,12 @@ class Keys:
         return str(key).rsplit("/", 1)[-1]
 
 
+def is_wildcard(key: str) -> bool:
+    """Whether a key expression has a wildcard chunk (``*``, ``**``, ``$*``): a put or a
+    token on one names no single actor, and the services refuse it (``wildcard_key``)."""
+    return "*" in str(key)
+
+
 def _check(name: str) -> str:
     if not _NAME.match(name):
         raise ValueError(f"{name[:80]!r}: use 1 to 64 letters, digits, '_' and '-'")

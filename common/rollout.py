@@ -155,7 +155,7 @@ def rollout_specs(cfg: RunConfig) -> dict[str, ArraySpec]:
     return out
 
 
-Bounds = tuple[float | None, float | None]
+Bounds = tuple[float | None, float | str | None]
 
 
 def rollout_bounds(cfg: RunConfig) -> dict[str, Bounds]:
@@ -163,8 +163,8 @@ def rollout_bounds(cfg: RunConfig) -> dict[str, Bounds]:
     no bound on that side; the bool fields have none). Observations, action std, log-probs
     from above, GRU states and the reward floor are what the env, the policy and the
     collector guarantee; rewards from above, log-probs from below, actions, action means,
-    student latents and contact forces take the ``cluster`` bounds. Student columns are
-    checked against the chunk's envs by ``RolloutBatch.validate``."""
+    student latents and contact forces take the ``cluster`` bounds; student columns are
+    indices of the chunk's envs (``N``)."""
     c = cfg.cluster
     obs = _symmetric(_proprio_bound(cfg.env))
     policy = _symmetric(c.max_abs_policy_output, slack=0.0)
@@ -182,7 +182,7 @@ def rollout_bounds(cfg: RunConfig) -> dict[str, Bounds]:
         "action_mean": policy,
         "action_std": ACTION_STD_RANGE,  # exact: compared in float32
         "rewards": (_reward_floor(cfg.env, c.max_abs_reward), c.max_abs_reward),
-        "student_ids": (0, None),
+        "student_ids": (0, "N"),  # env columns of the chunk
         "history": obs,
         "depth": _symmetric(0.5),  # clipped to [near, far], mapped to [-0.5, 0.5]
         "student_latent": policy,

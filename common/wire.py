@@ -265,18 +265,22 @@ def _array(name: str, item: Any) -> np.ndarray:
         size *= d
     if len(data) != dt.itemsize * size:
         raise DecodeError("bad_array", f"{name}: {len(data)} bytes for shape {shape} {dtype}")
-    return np.frombuffer(data, dtype=dt).reshape(shape)
+    raw = np.frombuffer(data, dtype=np.uint8 if dt.kind == "b" else dt)
+    if dt.kind == "b" and raw.size and raw.max() > 1:  # numpy and torch leave them undefined
+        raise DecodeError("bad_array", f"{name}: {int((raw > 1).sum())} bool bytes not 0 or 1")
+    return raw.view(dt).reshape(shape)
 
 
 @dataclass(frozen=True)
 class ArraySpec:
     """Expected dtype and shape of one array; a str dim is looked up in ``dims``. ``low``
-    and ``high`` bound its values, inclusive (None: no bound on that side)."""
+    and ``high`` bound its values, inclusive (None: no bound on that side); a str ``high``
+    names a dim whose indices the values are (``high`` is that dim less one)."""
 
     dtype: str
     shape: tuple[int | str, ...]
     low: float | None = None
-    high: float | None = None
+    high: float | str | None = None
 
     def resolve(self, dims: dict[str, int]) -> tuple[int, ...]:
         """The concrete shape, each str dim looked up in ``dims``."""
@@ -287,7 +291,8 @@ def check_arrays(
     arrays: dict[str, np.ndarray], specs: dict[str, ArraySpec], dims: dict[str, int]
 ) -> None:
     """Exactly the named arrays, each of its dtype and shape, floats all finite ("non_finite")
-    and values within the spec's bounds ("out_of_range"); one min and one max per array."""
+    and values within the spec's bounds: "out_of_range" for floats, "bad_array" for the
+    integer codes (ids, indices) outside their domain; one min and one max per array."""
     missing, extra = specs.keys() - arrays.keys(), arrays.keys() - specs.keys()
     if missing or extra:
         raise DecodeError("arrays", f"missing {sorted(missing)}, unexpected {sorted(extra)}")
@@ -298,22 +303,22 @@ def check_arrays(
             raise DecodeError("dtype", f"{name}: {a.dtype.name}, expected {spec.dtype}")
         if a.shape != want:
             raise DecodeError("shape", f"{name}: {a.shape}, expected {want}")
-        _check_values(name, a, spec)
+        high = dims[spec.high] - 1 if isinstance(spec.high, str) else spec.high
+        _check_values(name, a, spec.low, high)
 
 
-def _check_values(name: str, a: np.ndarray, spec: ArraySpec) -> None:
+def _check_values(name: str, a: np.ndarray, low: float | None, high: float | None) -> None:
     floats = a.dtype.kind == "f"
-    bounded = spec.low is not None or spec.high is not None
+    bounded = low is not None or high is not None
     if not a.size or a.dtype.kind == "b" or not (floats or bounded):
         return
     lo, hi = a.min(), a.max()  # NaN propagates into both
     if floats and not (np.isfinite(lo) and np.isfinite(hi)):
         raise DecodeError("non_finite", f"{name}: {int((~np.isfinite(a)).sum())} values")
-    low, high = _in_type(spec.low, a.dtype), _in_type(spec.high, a.dtype)
-    if (low is not None and lo < low) or (high is not None and hi > high):
-        raise DecodeError(
-            "out_of_range", f"{name}: values in [{lo}, {hi}], allowed [{spec.low}, {spec.high}]"
-        )
+    typed_low, typed_high = _in_type(low, a.dtype), _in_type(high, a.dtype)
+    if (typed_low is not None and lo < typed_low) or (typed_high is not None and hi > typed_high):
+        reason = "out_of_range" if floats else "bad_array"
+        raise DecodeError(reason, f"{name}: values in [{lo}, {hi}], allowed [{low}, {high}]")
 
 
 def _in_type(bound: float | None, dtype: np.dtype) -> float | None:

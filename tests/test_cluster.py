@@ -98,15 +98,18 @@ def wait_until(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
+ACTORS = ("a1", "a2", "a3")  # each has an identity of its own
+
+
 class Cluster:
     def __init__(self, tmp: Path) -> None:
         self.tmp = tmp
         self.cfg = tmp / "run.yaml"
         self.cfg.write_text(CONFIG)
         self.run_dir = tmp / "run"
-        self.creds = make_credentials(tmp / "credentials")
+        self.creds = make_credentials(tmp / "credentials", actors=[*ACTORS, "intruder"])
         self.router = f"tls/127.0.0.1:{free_port()}"
-        self.ports = {k: free_port() for k in ("learner", "curriculum", "a1", "a2", "a3")}
+        self.ports = {k: free_port() for k in ("learner", "curriculum", *ACTORS)}
         self.procs: dict[str, subprocess.Popen] = {}
         self.keys = Keys(RUN)
 
@@ -200,8 +203,10 @@ def session(cluster: Cluster):
 
 @pytest.fixture(scope="module")
 def actor_session(cluster: Cluster):
-    """A client with the actor identity, as a misbehaving actor machine has."""
-    s = open_client(cluster.router, Credentials.load(cluster.creds, "actor"))
+    """A client with an actor identity (of actor id ``intruder``), as a misbehaving actor
+    machine has."""
+    creds = Credentials.load(cluster.creds / "actors" / "intruder", "actor")
+    s = open_client(cluster.router, creds)
     yield s
     s.close()
 

@@ -16,7 +16,7 @@ from common.curriculum_rule import is_allowed, next_level
 from common.curriculum_state import (
     CurriculumState,
     CurriculumStateMsg,
-    PoolFullError,
+    LeaseError,
     StateError,
     slot_layout,
 )
@@ -102,7 +102,7 @@ def test_layout_keeps_proportions_over_every_prefix(fraction: float, num_tasks: 
 
 
 def test_layout_spreads_students_over_tasks() -> None:
-    cfg = make_config({"student_fraction": 1 / 6})  # six tasks: i % 6 would be one task
+    cfg = make_config({"student_fraction": 1 / 6, "env": {"num_envs": 120}})  # i % 6: one task
     st = CurriculumState(cfg)
     slots = st.lease("a", 120)
     student_tasks = Counter(s.task for s in slots if s.group == STUDENT)
@@ -155,20 +155,72 @@ def test_lease_is_idempotent() -> None:
         st.lease("a1", 0)
 
 
+def _run(st: CurriculumState, actor: str, success: bool = True) -> None:
+    """One episode on each of ``actor``'s slots."""
+    outs = [_outcome(s, success=success) for s in st.leased_to(actor)]
+    assert st.apply(Outcomes(actor=actor, session=S, outcomes=outs)) == len(outs)
+
+
 def test_lease_prefers_an_actors_former_slots() -> None:
     st = _state()
     st.lease("a1", 4)
     st.lease("a2", 4)
+    _run(st, "a1")
+    _run(st, "a2")
     st.release("a1")
     st.release("a2")
     assert [s.slot for s in st.lease("a2", 4)] == [4, 5, 6, 7]
     assert [s.slot for s in st.lease("a1", 4)] == [0, 1, 2, 3]
 
 
+def test_leases_never_used_leave_the_pool_and_the_levels_as_they_were() -> None:
+    st = _state()
+    st.lease("a1", 8)
+    _run(st, "a1")
+    before = (len(st.slots), st.summary().mean_level, st.summary().level_counts)
+    for i in range(20):  # a hostile or runaway actor: ids that lease and never run
+        st.lease(f"x{i}", 64)
+    assert len(st.slots) == 8 + 20 * 64
+    assert st.summary().mean_level == before[1]  # unrun slots count nowhere
+    for i in range(20):
+        st.release(f"x{i}")
+    assert (len(st.slots), st.summary().mean_level, st.summary().level_counts) == before
+
+
+def test_released_slots_beyond_the_layout_go_away_and_count_nowhere() -> None:
+    st = _state(cluster={"pool_slots": 8})
+    for actor in ("a1", "a2", "a3"):  # slots 0-7, 8-11, 12-15
+        st.lease(actor, 8 if actor == "a1" else 4)
+        _run(st, actor)
+    assert st.summary().level_counts["flat"][1] > 0
+    st.release("a2")  # 8-11: beyond the layout, under a3's: kept, afresh, not counted
+    assert len(st.slots) == 16 and {st.slots[i].level for i in range(8, 12)} == {0}
+    assert sum(map(sum, st.summary().level_counts.values())) == 12
+    st.release("a3")  # now nothing above them: the pool is its layout again
+    assert len(st.slots) == 8
+    st.release("a1")  # within the layout: kept, with their levels
+    assert len(st.slots) == 8 and sum(map(sum, st.summary().level_counts.values())) == 8
+    assert [s.slot for s in st.lease("a1", 8)] == list(range(8))
+
+
+def test_quotas_refuse_too_many_slots_or_actors() -> None:
+    st = _state(cluster={"max_actors": 2})
+    with pytest.raises(LeaseError, match="too_many_slots"):
+        st.lease("a1", 65)  # an actor of the run runs env.num_envs = 64
+    st.lease("a1", 64)
+    st.lease("a2", 1)
+    with pytest.raises(LeaseError, match="too_many_actors") as err:
+        st.lease("a3", 1)
+    assert err.value.reason == "too_many_actors"
+    assert len(st.lease("a2", 4)) == 4  # a holder asks again: no new actor
+    st.release("a1")
+    assert len(st.lease("a3", 1)) == 1
+
+
 def test_pool_limit() -> None:
     st = CurriculumState(make_config(), max_slots=10)
     st.lease("a", 8)
-    with pytest.raises(PoolFullError):
+    with pytest.raises(LeaseError):
         st.lease("b", 3)
     assert len(st.slots) == 8 and st.leased_to("b") == []
     assert len(st.lease("b", 2)) == 2
@@ -266,6 +318,7 @@ def test_save_load_round_trip(tmp_path: Path) -> None:
     for _ in range(5):
         outs = [_outcome(s, success=bool(s.slot % 3)) for s in st.slots if s.actor == "a1"]
         st.apply(Outcomes(actor="a1", session=S, outcomes=outs))
+    _run(st, "a2", success=False)
     st.release("a2")
     st.lease("a3", 2)
     path = tmp_path / "sub" / "state.json"

@@ -274,7 +274,7 @@ def test_leases_outcomes_liveliness_and_restart(cluster: Cluster) -> None:
     assert after.counters == before.counters
     st = c.state_when(lambda s: not s.unconfirmed, "leases to settle", timeout=8.0)
     assert {s.slot for s in st.slots if s.actor == "a2"} == set(levels)
-    assert [s.actor for s in st.slots if s.slot in (8, 9)] == [None, None]
+    assert len(st.slots) == 8  # a3's slots never ran an episode: they went away
     assert c.assign("a2", 8) == a2  # re-requesting after the restart: same slots
 
     text = c.service.metrics()

@@ -18,7 +18,7 @@ from batches import small_config
 import common.curriculum_state as curriculum_state
 from common.atomic_file import WriteError, fsync_dir, write_atomic
 from common.config import NUM_LEVELS, make_config
-from common.curriculum_state import CurriculumState, PoolFullError, TaskCounters, previous_path
+from common.curriculum_state import CurriculumState, LeaseError, TaskCounters, previous_path
 from services.learner.checkpoint import (
     CheckpointError,
     NonFiniteCheckpointError,
@@ -339,11 +339,11 @@ def test_a_failed_state_write_keeps_both_files(saved_twice, monkeypatch) -> None
 
 
 def test_the_pool_limit_comes_from_the_config() -> None:
-    small = make_config({"cluster": {"max_slots": 5}})
+    small = make_config({"cluster": {"max_slots": 5, "pool_slots": 5}})
     st = CurriculumState(small)
     assert st.max_slots == 5 and CurriculumState(make_config()).max_slots == 8192
     st.lease("a", 5)
-    with pytest.raises(PoolFullError):
+    with pytest.raises(LeaseError):
         st.lease("b", 1)
     big = played(make_config(), 8, 0)
     back = CurriculumState.from_dict(big.to_dict(), small)
@@ -377,7 +377,7 @@ def test_a_real_full_disk(small_disk: Path) -> None:
     assert list_checkpoints(folder) == [first] and temp_files(folder) == []
     assert torch.equal(load_checkpoint(first)["algorithm"]["w"], torch.ones(4))
 
-    cfg = make_config()
+    cfg = make_config({"env": {"num_envs": 2000}})  # two actors of 2000 envs below
     path = small_disk / "curriculum_state.json"
     older, newer = played(cfg, 3, 1), played(cfg, 5, 2)
     older.save(path)

@@ -60,7 +60,7 @@ def test_a_chunk_with_unknown_task_ids_is_refused_on_arrival(tmp_path) -> None:
     # task ids are bounded at decode, on the Zenoh thread, with numpy
     with pytest.raises(DecodeError) as err:
         decode_chunk(message(tasks=10), cfg)
-    assert err.value.reason == "out_of_range" and "task" in err.value.detail
+    assert err.value.reason == "bad_array" and "task" in err.value.detail
     learner._arrive(decode_chunk(message(tasks=6), cfg))
     chunks, batch = learner.next_batch(timeout_s=0.1)
     assert len(chunks) == 1 and int(batch.task.max()) == 5

@@ -49,6 +49,7 @@ from services.learner.checkpoint import list_checkpoints, load_checkpoint, non_f
 RUN = "security-test"
 CONFIG = CLUSTER_CONFIG.replace("name: cluster-test", f"name: {RUN}")  # the same tiny run
 S1, S2 = "1111111111111111", "2222222222222222"  # two actor session ids
+IDENTITIES = ["eve", "bob"]  # actor ids with identities of their own
 RSS_BOUND_MIB = 200  # what a service's resident memory may grow by under the bombs
 
 
@@ -60,7 +61,8 @@ class Secure:
         self.cfg_path = tmp / "run.yaml"
         self.cfg_path.write_text(CONFIG)
         self.cfg = load_config(self.cfg_path)
-        self.creds = make_credentials(tmp / "credentials")
+        # the shared actor identity too: what it may not do is refused by the services
+        self.creds = make_credentials(tmp / "credentials", actors=IDENTITIES, shared_actor=True)
         self.port = free_port()
         self.router = f"tls/127.0.0.1:{self.port}"
         self.ports = {"learner": free_port(), "curriculum": free_port()}

@@ -453,6 +453,10 @@ def test_a_real_chunk_with_an_episode_summary_per_env_step_of_the_largest_chunk_
     assert len(_check_chunk(encode(ROLLOUT, header, arrays), chunk_cfg).episodes) == MAX_EPISODES
 
 
+def _set_student_beyond_envs(arrays: dict[str, np.ndarray]) -> None:
+    arrays["student_ids"][0] = arrays["dones"].shape[1]
+
+
 def _set(field: str, value: float, at: tuple[int, ...] = (0,)) -> Change:
     def change(arrays: dict[str, np.ndarray]) -> None:
         arrays[field][at] = value
@@ -478,9 +482,10 @@ def _set(field: str, value: float, at: tuple[int, ...] = (0,)) -> Change:
         (_set("depth", 0.51), "out_of_range"),
         (_set("student_latent", 1e5), "out_of_range"),
         (_set("hidden0", 1.01), "out_of_range"),  # a GRU state lies within [-1, 1]
-        (_set("task", NUM_TASKS), "out_of_range"),  # not a training task
-        (_set("task", -1), "out_of_range"),
-        (_set("student_ids", -1), "out_of_range"),
+        (_set("task", NUM_TASKS), "bad_array"),  # not a training task
+        (_set("task", -1), "bad_array"),
+        (_set("student_ids", -1), "bad_array"),
+        (_set_student_beyond_envs, "bad_array"),  # not one of the chunk's env columns
         (_set("rewards", np.nan), "non_finite"),
         (_set("proprio", np.inf), "non_finite"),
     ],
@@ -494,6 +499,19 @@ def test_a_chunk_with_a_value_out_of_its_bounds_is_refused(
     with pytest.raises(DecodeError) as err:
         _check_chunk(encode(ROLLOUT, header, arrays), chunk_cfg)
     assert err.value.reason == reason
+
+
+@pytest.mark.parametrize("field", ["dones", "timeouts", "student"])
+@pytest.mark.parametrize("byte", [2, 0xFF])
+def test_a_bool_byte_other_than_0_or_1_is_refused_before_training(
+    chunk_cfg: RunConfig, chunk: Parts, field: str, byte: int
+) -> None:
+    header, arrays = chunk
+    arrays = {k: a.copy() for k, a in arrays.items()}
+    arrays[field].view(np.uint8).flat[-1] = byte  # what numpy would never write itself
+    with pytest.raises(DecodeError) as err:
+        _check_chunk(encode(ROLLOUT, header, arrays), chunk_cfg)
+    assert err.value.reason == "bad_array" and field in err.value.detail
 
 
 def test_values_at_the_env_s_own_bounds_pass(chunk_cfg: RunConfig, chunk: Parts) -> None:
@@ -588,7 +606,8 @@ def test_array_bounds_check_ints_and_floats_in_their_own_type() -> None:
         arrays = {**good, name: np.array(bad, good[name].dtype)}
         with pytest.raises(DecodeError) as err:
             check_arrays(arrays, specs, {})
-        assert err.value.reason == "out_of_range" and err.value.detail.startswith(name)
+        reason = "bad_array" if name == "i" else "out_of_range"  # an integer code, a float
+        assert err.value.reason == reason and err.value.detail.startswith(name)
     unreachable = {"wide": ArraySpec("float32", (1,), 1e300, None)}  # no float32 is this large
     with pytest.raises(DecodeError, match="out_of_range"):
         check_arrays({"wide": good["wide"]}, unreachable, {})

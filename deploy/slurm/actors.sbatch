@@ -6,8 +6,9 @@
 #
 # CTS_RUN_DIR (required) is the training job's run folder, on a filesystem these nodes share
 # with it: the router's address (slurm/cluster.json) and the credentials come from there.
-# The actors are named <this job>-<task>; the learner's per-actor metrics show them, and
-# when this job ends (scancel, its time limit) their slots go back to the pool. An actor
+# The actors are named <this job>-<task>, each with an identity of its own (issued at the
+# start, from the run folder's CA: the router takes them within seconds, every service
+# stays up); the learner's per-actor metrics show them, and when this job ends (scancel, its time limit) their slots go back to the pool. An actor
 # step that dies is started again CTS_ACTOR_RESTARTS times (default 3). CTS_PROJECT and
 # CTS_PYTHON as in train.sbatch.
 #SBATCH --job-name=cts-moe-actors
@@ -31,6 +32,8 @@ if [ ! -f "$CTS_RUN_DIR/slurm/cluster.json" ]; then
   exit 2
 fi
 echo "job $SLURM_JOB_ID: ${SLURM_NTASKS:?} actors for the cluster of $CTS_RUN_DIR"
+# one identity each, issued at once: the router takes them in one reload
+"$CTS_PYTHON" -m services.cluster.slurm identities "$SLURM_NTASKS" || exit 1
 for i in $(seq 0 $((SLURM_NTASKS - 1))); do
   slurm_actor "$i" --exact -c "${SLURM_CPUS_PER_TASK:-1}"
 done

@@ -75,6 +75,7 @@ if [ "$actors" -lt 1 ]; then
 fi
 
 "$CTS_PYTHON" -m services.cluster.slurm prepare || exit 1
+"$CTS_PYTHON" -m services.cluster.slurm identities "$actors" || exit 1
 head="$(slurm_head_node)"
 echo "job $SLURM_JOB_ID (restart ${SLURM_RESTART_COUNT:-0}): router, learner and curriculum" \
   "on $head ($head_cpus cores), $actors actors ($actor_cpus cores each)"

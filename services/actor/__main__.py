@@ -1,8 +1,10 @@
 """An actor: ``python -m services.actor --run NAME --credentials DIR [--router tls/host:7447]``.
 
-Everything else (config, weights, env slots) comes from the cluster. ``DIR`` needs the
-cluster's ``ca.pem`` and an actor identity (``actor.pem``, ``actor.key``): the
-``actor-bundle`` folder that ``python -m common.credentials`` writes.
+Everything else (config, weights, env slots) comes from the cluster. ``DIR`` is one actor
+identity (an ``actors/<id>`` folder that ``python -m common.credentials`` writes: the
+cluster's ``ca.pem``, ``actor.pem``, ``actor.key``), whose actor id the actor takes, or a
+folder of them (``actors/``, or the credentials folder), from which it takes ``--id``'s or
+the first one no other actor on this machine holds (``common.credentials.actor_identity``).
 """
 
 from __future__ import annotations
@@ -17,12 +19,12 @@ import torch
 from common.cli import (
     add_router_flag,
     add_security_flags,
-    credentials_from_args,
     default_router,
     env_default,
     setup_logging,
 )
 from common.config import ConfigError, RunConfig, load_config
+from common.credentials import CredentialsError, actor_identity
 from common.keys import Keys
 from services.actor.service import ActorService
 
@@ -50,8 +52,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--id",
         default=env_default("actor_id"),
-        help="actor id: 1 to 64 letters, digits, '_' or '-' (env CTS_ACTOR_ID; default "
-        "<host>-<pid>)",
+        help="actor id: 1 to 64 letters, digits, '_' or '-' (env CTS_ACTOR_ID; default: the "
+        "identity's, or <host>-<pid> with --insecure)",
     )
     parser.add_argument(
         "--metrics-port",
@@ -69,12 +71,24 @@ def main(argv: list[str] | None = None) -> None:
     add_security_flags(parser)
     args = parser.parse_args(argv)
     setup_logging("actor")
-    creds = credentials_from_args(parser, args, "actor")
+    creds, hold, actor = None, None, args.id
+    if args.insecure:
+        actor = actor or f"{socket.gethostname()}-{os.getpid()}".replace(".", "-")[-64:]
+    elif not args.credentials:
+        parser.error(
+            "no credentials: pass --credentials DIR (env CTS_CREDENTIALS; an actor identity "
+            "from python -m common.credentials), or --insecure to run without TLS"
+        )
+    else:
+        try:
+            identity = actor_identity(args.credentials, args.id)
+        except CredentialsError as err:
+            parser.error(str(err))
+        creds, hold, actor = identity.credentials, identity.hold, identity.actor
     try:
         args.run = run_name(args.run)
     except (ConfigError, OSError) as err:
         parser.error(f"CTS_CONFIG: {err}")
-    actor = args.id or f"{socket.gethostname()}-{os.getpid()}".replace(".", "-")[-64:]
     try:
         Keys(args.run).rollout(actor)
     except ValueError as err:
@@ -82,7 +96,9 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
     router = args.router or default_router(creds, RunConfig().cluster.router)
     service = ActorService(actor, args.run, router, args.metrics_port, credentials=creds)
-    sys.exit(service.run_forever())
+    status = service.run_forever()
+    del hold  # the claim on the identity ends with the process
+    sys.exit(status)
 
 
 if __name__ == "__main__":

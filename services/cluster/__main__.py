@@ -2,7 +2,8 @@
 
 Starts a Zenoh router, the learner, the curriculum service and N actors as separate
 processes on this machine, all on mutual TLS with the run's credentials
-(``<run-dir>/credentials``, made on the first start; ``--insecure``: plain TCP). Their logs
+(``<run-dir>/credentials``, made on the first start, with an identity of its own for each
+actor; ``--insecure``: plain TCP). Their logs
 go to ``<run-dir>/logs/``; ``cores.core_plan`` shares the cores among them: torch threads
 per process and, when the learner and the actors work at once, disjoint cores. It prints
 one line per learner iteration (iteration, samples/s, mean reward, actors, curriculum level
@@ -29,7 +30,7 @@ import time
 from pathlib import Path
 
 from common.config import load_config, make_config
-from common.credentials import Credentials, has_credentials, make_credentials
+from common.credentials import Credentials, ensure_actors, has_credentials, make_credentials
 from common.keys import Keys
 from common.messages import CURRICULUM_SUMMARY, PROGRESS, CurriculumSummary, Progress
 from common.transport import open_client
@@ -81,9 +82,12 @@ class Cluster:
         """The services' security flags; makes the run's credentials on first use."""
         if self.creds_dir is None:
             return ["--insecure"]
+        names = [f"actor-{i}" for i in range(self.args.actors)]
         if not has_credentials(self.creds_dir):
-            make_credentials(self.creds_dir)
+            make_credentials(self.creds_dir, actors=names)
             print(f"made the run's credentials in {self.creds_dir}", flush=True)
+        elif added := ensure_actors(self.creds_dir, names):
+            print(f"issued actor identities {', '.join(added)}", flush=True)
         return ["--credentials", str(self.creds_dir)]
 
     def start(self) -> None:

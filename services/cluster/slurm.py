@@ -1,6 +1,7 @@
 """The cluster as a Slurm job: what ``deploy/slurm/train.sbatch`` and ``actors.sbatch`` run.
 
     python -m services.cluster.slurm prepare        # the batch step, on the job's first node
+    python -m services.cluster.slurm identities N   # the batch step: N actors' identities
     python -m services.cluster.slurm step ROLE [--index I]   # inside each ``srun`` step
     python -m services.cluster.slurm complete       # exit 0 if the run has done its iterations
 
@@ -10,6 +11,10 @@ has the router's certificate cover that address, which a requeued job may not sh
 the last one), and writes ``<run>/slurm/cluster.json`` (the router, the run, the config),
 which every step and every later ``actors.sbatch`` job reads, and ``<run>/slurm/
 prometheus.yml``, a Prometheus config that finds every service through ``targets/``.
+
+``identities N`` issues the identities of the job's actors ``<job>-0`` ... ``<job>-<N-1>``
+that the run's credentials lack (all at once: a running router reloads its access control
+once); a requeued job keeps its id, and so its actors' identities.
 
 ``step ROLE`` (router, learner, curriculum or actor) writes this step's metrics endpoint
 (its node's address and a free port) to ``<run>/slurm/targets/<job>-<name>.json``, a
@@ -38,7 +43,14 @@ from pathlib import Path
 
 from common.atomic_file import write_atomic
 from common.config import load_config, make_config
-from common.credentials import ACTOR_BUNDLE, add_router_hosts, has_credentials, make_credentials
+from common.credentials import (
+    ACTORS,
+    CredentialsError,
+    add_router_hosts,
+    ensure_actors,
+    has_credentials,
+    make_credentials,
+)
 
 ROLES = ("router", "learner", "curriculum", "actor")
 PROMETHEUS_YML = """\
@@ -107,8 +119,8 @@ def prepare() -> dict:
     if not insecure:
         if not has_credentials(creds):
             make_credentials(creds, [address])
-            print(f"made the run's credentials in {creds} (actors of other jobs and "
-                  f"machines need {creds / ACTOR_BUNDLE})", flush=True)  # fmt: skip
+            print(f"made the run's credentials in {creds} (an actor elsewhere needs one "
+                  f"folder of {creds / ACTORS})", flush=True)  # fmt: skip
         elif add_router_hosts(creds, [address]):
             print(f"the router's certificate now covers {address} too", flush=True)
     port = router_port(slurm_dir(run_dir), address)
@@ -125,6 +137,23 @@ def prepare() -> dict:
     write_text(folder / "cluster.json", json.dumps(info, indent=1))
     write_text(folder / "prometheus.yml", prometheus_config(folder))
     return info
+
+
+def actor_names(count: int) -> list[str]:
+    """The ids of this job's ``count`` actors: ``<job>-<index>``."""
+    job = env("SLURM_JOB_ID")
+    return [f"{job}-{i}" for i in range(count)]
+
+
+def identities(count: int) -> list[str]:
+    """Issue the identities this job's actors lack; returns those issued now."""
+    run_dir = Path(env("CTS_RUN_DIR")).resolve()
+    if read_cluster(run_dir)["insecure"]:
+        return []
+    try:
+        return ensure_actors(run_dir / "credentials", actor_names(count))
+    except CredentialsError as err:
+        raise SlurmError(str(err)) from None
 
 
 def router_port(folder: Path, address: str) -> int:
@@ -178,8 +207,10 @@ def free_port(address: str) -> int:
 
 def step_command(role: str, index: int, info: dict, run_dir: Path, port: int) -> list[str]:
     """The service's command line in a step of ``role`` (actor: the ``index``-th of its job)."""
-    creds = ["--credentials", str(run_dir / "credentials")]
-    security = ["--insecure"] if info["insecure"] else creds
+    creds = run_dir / "credentials"
+    if role == "actor":  # its own identity only
+        creds = creds / ACTORS / actor_names(index + 1)[index]
+    security = ["--insecure"] if info["insecure"] else ["--credentials", str(creds)]
     cpus = os.environ.get("SLURM_CPUS_PER_TASK", "1")
     py = [sys.executable, "-m", f"services.{role}"]
     if role == "router":
@@ -187,8 +218,8 @@ def step_command(role: str, index: int, info: dict, run_dir: Path, port: int) ->
         return [*py, "--listen", f"{scheme}/0.0.0.0:{address.rpartition(':')[2]}", *security]
     client = ["--router", info["router"], "--metrics-port", str(port), *security]
     if role == "actor":
-        job = env("SLURM_JOB_ID")
-        return [*py, "--run", info["run"], "--id", f"{job}-{index}", "--threads", cpus, *client]
+        name = actor_names(index + 1)[index]
+        return [*py, "--run", info["run"], "--id", name, "--threads", cpus, *client]
     config = ["--config", info["config"]] if info["config"] else []
     extra = []
     if role == "learner":
@@ -235,6 +266,8 @@ def main(argv: list[str] | None = None) -> None:
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("prepare", help="credentials, cluster.json, prometheus.yml (batch step)")
     sub.add_parser("complete", help="exit status 0 if the run has done its iterations, else 1")
+    p = sub.add_parser("identities", help="the identities of this job's actors (batch step)")
+    p.add_argument("count", type=int, help="the job's actors")
     p = sub.add_parser("step", help="one role's service, inside an srun step")
     p.add_argument("role", choices=ROLES)
     p.add_argument("--index", type=int, default=0, help="the actor's number in its job")
@@ -244,6 +277,9 @@ def main(argv: list[str] | None = None) -> None:
             info = prepare()
             print(f"cluster {info['run']} of job {info['job']}: router {info['router']}",
                   flush=True)  # fmt: skip
+        elif args.command == "identities":
+            if added := identities(args.count):
+                print(f"issued actor identities {', '.join(added)}", flush=True)
         elif args.command == "complete":
             sys.exit(0 if complete() else 1)
         else:

@@ -60,11 +60,11 @@ from common.config import TRAIN_TASKS, RunConfig, config_differences
 from common.credentials import Credentials
 from common.curriculum_state import (
     CurriculumState,
-    PoolFullError,
+    LeaseError,
     TaskCounters,
     save_json_atomic,
 )
-from common.keys import Keys
+from common.keys import Keys, is_wildcard
 from common.messages import (
     ASSIGN_REQUEST,
     ASSIGNMENTS,
@@ -226,9 +226,9 @@ class CurriculumService(Service):
                 return
             try:
                 slots = self.state.lease(req.actor, req.num_slots)
-            except PoolFullError as err:
-                self.drops.drop("assign", "pool_full", str(err))
-                query.reply_err(b"pool_full")
+            except LeaseError as err:
+                self.drops.drop("assign", err.reason, str(err))
+                query.reply_err(err.reason.encode())
                 return
             self._changed()
         query.reply(query.key_expr, encode(ASSIGNMENTS, Assignments(actor=req.actor, slots=slots)))
@@ -244,6 +244,9 @@ class CurriculumService(Service):
             msg = self._decode(sample.payload.to_bytes(), OUTCOMES, Outcomes)
         except DecodeError as err:
             self.drops.drop("outcomes", err.reason, err.detail)
+            return
+        if is_wildcard(sample.key_expr):
+            self.drops.drop("outcomes", "wildcard_key", str(sample.key_expr)[:200])
             return
         sender = Keys.last_chunk(str(sample.key_expr))
         if sender != msg.actor:
@@ -302,6 +305,9 @@ class CurriculumService(Service):
             self.request_stop()
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
+        if is_wildcard(sample.key_expr):
+            self.drops.drop("liveliness", "wildcard_key", str(sample.key_expr)[:200])
+            return
         actor, session = Keys.actor_token(str(sample.key_expr))
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:

@@ -52,7 +52,7 @@ from common.actor_sessions import ActorSessions
 from common.atomic_file import WriteError
 from common.config import NUM_LEVELS, TRAIN_TASKS, RunConfig
 from common.credentials import Credentials
-from common.keys import Keys
+from common.keys import Keys, is_wildcard
 from common.messages import (
     CONFIG,
     CURRICULUM_SUMMARY,
@@ -168,11 +168,11 @@ class LearnerMetrics:
         # per actor, from the chunks themselves: actors on other machines, which no
         # Prometheus scrapes, show up here too
         self.actor_steps = svc.counter(
-            "learner_actor_env_steps", "Env-steps in the chunks received from each actor", "actor"
+            "learner_actor_env_steps", "Env-steps in the chunks used from each actor", "actor"
         )
         self.actor_seconds = svc.counter(
             "learner_actor_collect_seconds",
-            "Actor wall time spent on the chunks received from it, s",
+            "Actor wall time spent on the chunks used from it, s",
             "actor",
         )
         self.env_steps = svc.counter("learner_env_steps", "Env-steps used in updates")
@@ -277,6 +277,9 @@ class LearnerService(Service):
         query.reply(query.key_expr, payload)
 
     def _on_actor_alive(self, sample: zenoh.Sample) -> None:
+        if is_wildcard(sample.key_expr):
+            self.drops.drop("liveliness", "wildcard_key", str(sample.key_expr)[:200])
+            return
         actor, session = Keys.actor_token(str(sample.key_expr))
         with self._queue_lock:
             if sample.kind == zenoh.SampleKind.PUT:
@@ -292,8 +295,11 @@ class LearnerService(Service):
 
     def _sender_refused(self, key: str, h: RolloutHeader) -> str | None:
         """Why a chunk is not the actor's it claims to be (queue lock held): another actor's
-        key (``actor_mismatch``), no live token of its session (``no_token``), a session that
-        is not the id's first (``id_in_use``), or a number it sent before (``duplicate``)."""
+        key or a wildcard one (``wildcard_key``, ``actor_mismatch``), no live token of its
+        session (``no_token``), a session that is not the id's first (``id_in_use``), or a
+        number it sent before (``duplicate``)."""
+        if is_wildcard(key):
+            return "wildcard_key"
         if Keys.last_chunk(key) != h.actor:
             return "actor_mismatch"
         if refused := self._sessions.refused(h.actor, h.session):
@@ -327,8 +333,6 @@ class LearnerService(Service):
         if refused:
             self.drops.drop("rollout", refused, f"{h.actor} session {h.session} chunk {h.chunk}")
             return
-        self.metrics.actor_steps.labels(self.cfg.name, h.actor).inc(h.num_steps * h.num_envs)
-        self.metrics.actor_seconds.labels(self.cfg.name, h.actor).inc(h.seconds)
         self._arrive(chunk)
 
     def _arrive(self, chunk: Chunk) -> None:
@@ -475,8 +479,10 @@ class LearnerService(Service):
         m.report.write(scalars)
         if self.writer is not None:
             write_tensorboard(self.writer, scalars, self.iteration)
-        for c in chunks:
+        for c in chunks:  # per-actor counters: of the chunks used only
             m.received.labels(run, c.header.actor).inc()
+            m.actor_steps.labels(run, c.header.actor).inc(c.header.num_steps * c.header.num_envs)
+            m.actor_seconds.labels(run, c.header.actor).inc(c.header.seconds)
             m.lag.labels(run).observe(self.iteration - 1 - c.header.policy_version)
         stale = sum(v for (_, r), v in self.drops.counts().items() if r == "stale")
         progress = Progress(

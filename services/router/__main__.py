@@ -3,18 +3,33 @@
 With credentials (``--credentials DIR``, env ``CTS_CREDENTIALS``; made by
 ``python -m common.credentials DIR``) it listens on TLS, accepts only clients whose
 certificate the cluster's CA signed, and grants each role its operations
-(``services/router/access_control.py``). ``--insecure`` runs it on plain TCP with no
+(``services/router/access_control.py``). It reads the actor identities that it grants
+from the credentials folder's ``access/actors.json`` and checks that file every
+``ACCESS_POLL_S``: when identities were added or revoked (``python -m common.credentials
+add-actor`` / ``revoke``) it reopens its Zenoh session with the new access control, as
+Zenoh cannot change it in a running session. Every client reconnects by itself within
+about a second; no other service restarts. ``--insecure`` runs it on plain TCP with no
 authentication at all, and says so in its log.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import sys
+from pathlib import Path
 
 import zenoh
 
 from common.cli import add_security_flags, credentials_from_args, env_default, setup_logging
-from common.credentials import ROUTER, Credentials
+from common.credentials import (
+    ACCESS,
+    ROUTER,
+    ActorAccess,
+    Credentials,
+    CredentialsError,
+    read_access,
+)
 from common.service import Service
 from common.transport import DEFAULT_MAX_MESSAGE_BYTES, INSECURE_WARNING, router_config
 from services.router.access_control import access_control
@@ -22,6 +37,7 @@ from services.router.access_control import access_control
 # the router carries every run's messages: room for the largest a run may send (the default
 # ``cluster.max_message_bytes``), plus Zenoh's own framing
 ROUTER_MAX_MESSAGE_BYTES = DEFAULT_MAX_MESSAGE_BYTES + 2**20
+ACCESS_POLL_S = 1.0  # how often the router checks the credentials' list of actor identities
 
 
 class Router(Service):
@@ -38,19 +54,74 @@ class Router(Service):
         self.max_message_bytes = max_message_bytes
 
     def start(self) -> None:
-        acl = access_control() if self.credentials is not None else None
-        config = router_config(self.listen, self.credentials, acl, self.max_message_bytes)
-        self.session = zenoh.open(config)
+        self.access = self._read_access() if self.credentials is not None else None
+        self._access_seen = self._access_stamp()
+        self._open()
         if self.credentials is None:
             self.log.warning(INSECURE_WARNING)
         self.log.info(
             "zenoh router listening on %s (%s)",
             self.listen,
-            "mutual TLS, access control per role" if acl else "NO TLS, NO ACCESS CONTROL",
+            "mutual TLS, access control per role" if self.access else "NO TLS, NO ACCESS CONTROL",
         )
+
+    def _open(self) -> None:
+        acl = access_control(self.access) if self.access is not None else None
+        config = router_config(self.listen, self.credentials, acl, self.max_message_bytes)
+        self.session = zenoh.open(config)
+        if self.access is not None:
+            a = self.access
+            self.log.info(
+                "actor identities: %d valid%s, %d revoked; shared actor identity %s",
+                len(a.valid), f" ({_few(a.valid)})" if a.valid else "", len(a.revoked),
+                "ALLOWED (any holder may speak for any actor id)" if a.shared else "refused",
+            )  # fmt: skip
+
+    def _access_path(self) -> Path:
+        assert self.credentials is not None
+        return self.credentials.ca.parent / ACCESS
+
+    def _access_stamp(self) -> tuple[int, int, int] | None:
+        """The access file's (inode, size, mtime in ns), None without one (or insecure)."""
+        if self.credentials is None:
+            return None
+        try:
+            st = os.stat(self._access_path())
+        except OSError:
+            return None
+        return st.st_ino, st.st_size, st.st_mtime_ns
+
+    def _read_access(self) -> ActorAccess:
+        assert self.credentials is not None
+        return read_access(self.credentials.ca.parent)
+
+    def serve(self) -> None:
+        """Serve; reopen with the new access control when the list of actor identities
+        changes (a list that is not valid leaves the current one in force, logged)."""
+        while not self.stopping.wait(ACCESS_POLL_S):
+            stamp = self._access_stamp()
+            if stamp == self._access_seen:
+                continue
+            self._access_seen = stamp
+            try:
+                access = self._read_access()
+            except CredentialsError as err:
+                self.log.error("%s: keeping the access control in force", err)
+                continue
+            if access == self.access:
+                continue
+            self.log.info("the actor identities changed: reopening with the new access control")
+            assert self.session is not None
+            self.session.close()
+            self.access = access
+            self._open()
 
     def on_close(self) -> None:
         self.log.info("router stopped")
+
+
+def _few(names: list[str], most: int = 8) -> str:
+    return ", ".join(names[:most]) + (f" and {len(names) - most} more" if len(names) > most else "")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -74,7 +145,10 @@ def main(argv: list[str] | None = None) -> None:
     setup_logging("router")
     creds = credentials_from_args(parser, args, ROUTER)
     listen = args.listen or ("tls" if creds else "tcp") + "/127.0.0.1:7447"
-    Router(listen, creds, args.max_message_bytes).run_forever()
+    try:
+        Router(listen, creds, args.max_message_bytes).run_forever()
+    except CredentialsError as err:
+        sys.exit(f"router: {err}")
 
 
 if __name__ == "__main__":
