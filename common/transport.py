@@ -26,6 +26,16 @@ INSECURE_WARNING = (
 )
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 2**20  # ``cluster.max_message_bytes``' default
 CONNECT_WARN_S = 10.0  # while no router answers, ``open_client`` says so this often
+# A link that is accepted but opens no session (a client that completes TLS and then says
+# nothing) holds one of the router's ``ACCEPT_PENDING`` places for ``ACCEPT_TIMEOUT_MS``;
+# while they are all held, a new client is turned away. With Zenoh's defaults (100 places,
+# 10 s), 64 idle TCP links, 8 garbage ones and 200 such TLS links kept a real client out
+# for 19 s; with these, 7 s (``tests/test_security.py``). What is left is Zenoh's own: its
+# TLS listener pauses 0.1 s after each failed handshake, and closing expired links stalls
+# it too, so the wait still grows with the links one attacker holds (README, "Security").
+# A real client opens within a round trip or two.
+ACCEPT_TIMEOUT_MS = 3000
+ACCEPT_PENDING = 1024
 
 
 def _common(max_message_bytes: int) -> dict:
@@ -92,6 +102,10 @@ def router_config(
     cfg = _common(max_message_bytes)
     cfg["mode"] = "router"
     cfg["listen"] = {"endpoints": [listen]}
+    cfg["transport"]["unicast"] = {
+        "accept_timeout": ACCEPT_TIMEOUT_MS,
+        "accept_pending": ACCEPT_PENDING,
+    }
     if creds is not None:
         cfg["transport"]["link"]["tls"] = _tls(creds, "listen")
     if access_control is not None:

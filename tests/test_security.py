@@ -1,19 +1,23 @@
 """The cluster's defences, on a real router with mutual TLS and access control and real
 learner and curriculum processes, loopback only.
 
-The attacker is a plain Zenoh client: without credentials, with another CA's, or with the
-actor identity that every actor machine holds (``actor-bundle``). What it may not do is
-refused by the router (access control) or by the services (sender checks), and counted.
+The attacker is a plain Zenoh client: without credentials, with another CA's, with an
+actor identity of its own (``actors/eve``), or with the shared actor identity
+(``actor-bundle``, which these credentials allow). What it may not do is refused by the
+router (access control) or by the services (sender checks), and counted.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -27,7 +31,7 @@ from test_cluster import CONFIG as CLUSTER_CONFIG
 from test_cluster import free_port, metric, wait_until
 
 from common.config import load_config
-from common.credentials import Credentials, make_credentials
+from common.credentials import Credentials, add_actors, make_credentials, revoke_actors
 from common.curriculum_state import CurriculumStateMsg
 from common.keys import Keys
 from common.messages import (
@@ -256,6 +260,111 @@ def test_an_actor_identity_cannot_act_as_learner_or_curriculum(
     assert b"another actor's chunk" not in stolen  # actors do not hear one another
 
 
+# ---------------------------------------------------------------------- an identity per actor
+def _identity(secure: Secure, actor: str) -> zenoh.Session:
+    """A client with the identity of actor id ``actor``."""
+    return open_client(secure.router, Credentials.load(secure.creds / "actors" / actor, "actor"))
+
+
+def _drops(secure: Secure, service: str, channel: str) -> float:
+    """All of a service's drops on ``channel``, whatever the reason."""
+    name = f"{service}_messages_dropped_total"
+    return metric(secure.ports[service], name, channel=channel)
+
+
+def _tokens(observer: zenoh.Session, keys: Keys) -> list[str]:
+    got = observer.liveliness().get(f"{keys.root}/alive/actor/**", timeout=2.0)
+    return [str(r.ok.key_expr) for r in got if r.ok is not None]
+
+
+def test_an_actor_identity_speaks_for_its_own_actor_id_only(
+    secure: Secure, observer: zenoh.Session
+) -> None:
+    k = secure.keys
+    eve = _identity(secure, "eve")
+    entities = []
+    try:
+        entities += [
+            eve.liveliness().declare_token(k.alive("actor", "eve", S1)),
+            eve.liveliness().declare_token(k.alive("actor", "bob", S1)),  # another id's
+            eve.liveliness().declare_token(f"{k.root}/alive/actor/eve/*"),  # a wildcard
+        ]
+        time.sleep(1.0)
+        tokens = _tokens(observer, k)
+        assert k.alive("actor", "eve", S1) in tokens
+        assert not any("/bob/" in t for t in tokens), tokens
+        for service in ("learner", "curriculum"):  # its own id's wildcard: the services
+            wait_until(lambda s=service: secure.drops(s, "liveliness", "wildcard_key") >= 1,
+                       20, f"the {service}'s wildcard_key drop")  # fmt: skip
+
+        # bob's keys and wildcard keys never reach a service; eve's own key does
+        rollouts, outcomes = _drops(secure, "learner", "rollout"), _drops(
+            secure, "curriculum", "outcomes")
+        bobs = encode(OUTCOMES, Outcomes(actor="bob", session=S1, outcomes=[]))
+        for key in (k.rollout("bob"), f"{k.root}/rollout/*", f"{k.root}/**"):
+            eve.put(key, _chunk(secure, "bob", S1, 0), **RELIABLE)
+        for key in (k.outcome("bob"), f"{k.root}/outcomes/*"):
+            eve.put(key, b"\x00" + bobs, **RELIABLE)
+        eve.put(k.rollout("eve"), _chunk(secure, "eve", S2, 0), **RELIABLE)  # no token: S2
+        eve.put(k.outcome("eve"), b"\x00", **RELIABLE)  # not msgpack
+        wait_until(lambda: _drops(secure, "learner", "rollout") >= rollouts + 1, 20, "eve's chunk")
+        wait_until(lambda: _drops(secure, "curriculum", "outcomes") >= outcomes + 1, 20,
+                   "eve's outcomes")  # fmt: skip
+        time.sleep(1.0)  # what the router let through has arrived by now
+        assert _drops(secure, "learner", "rollout") == rollouts + 1
+        assert _drops(secure, "curriculum", "outcomes") == outcomes + 1
+        assert metric(secure.ports["learner"], "learner_rollouts_received_total", actor="bob") == 0
+
+        # slots: bob has no live token (eve cannot declare one); eve's own lease is served
+        assert _assign(eve, k, "bob", S1) == (None, b"no_token")
+        got, err = _assign(eve, k, "eve", S1)
+        assert err is None and len(decode(got, ASSIGNMENTS, Assignments, 1 << 20)[0].slots) == 4
+    finally:
+        for e in entities:
+            e.undeclare()
+        eve.close()
+
+
+def _pool(secure: Secure) -> tuple[float, ...]:
+    """Free and leased slots and the level figures, as the curriculum's metrics show them."""
+    cp = secure.ports["curriculum"]
+    names = ("curriculum_slots_free", "curriculum_slots_leased", "curriculum_level_mean",
+             "curriculum_slots")  # fmt: skip
+    return tuple(metric(cp, n) for n in names)
+
+
+def test_a_lease_attack_leaves_the_pool_and_the_level_metric_as_they_were(
+    secure: Secure, intruder: zenoh.Session
+) -> None:
+    """The shared identity's attack: 64 made-up actor ids, each asking for far more slots
+    than an actor runs, then for all it may; a real actor is served meanwhile, and once the
+    made-up ids are gone the pool and the level figures are what they were."""
+    k, per_actor = secure.keys, secure.cfg.env.num_envs
+    before = _pool(secure)
+    tokens = [intruder.liveliness().declare_token(k.alive("actor", f"fake{i}", S1))
+              for i in range(64)]  # fmt: skip
+    bob = _identity(secure, "bob")
+    try:
+        time.sleep(1.0)
+        for i in range(64):
+            assert _assign(intruder, k, f"fake{i}", S1, 4096) == (None, b"too_many_slots")
+            got, err = _assign(intruder, k, f"fake{i}", S1, per_actor)
+            assert err is None, err
+        assert _pool(secure)[1] == before[1] + 64 * per_actor
+        assert _pool(secure)[2:] == before[2:]  # leases never used count nowhere
+        bobs = bob.liveliness().declare_token(k.alive("actor", "bob", S2))
+        time.sleep(0.5)
+        got, err = _assign(bob, k, "bob", S2, per_actor)  # a real actor is served meanwhile
+        assert err is None and len(decode(got, ASSIGNMENTS, Assignments, 1 << 20)[0].slots)
+        assert _assign(bob, k, "bob", S2, per_actor + 1) == (None, b"too_many_slots")
+        bobs.undeclare()
+    finally:
+        for t in tokens:
+            t.undeclare()
+        bob.close()
+    wait_until(lambda: _pool(secure) == before, 20, f"the pool as before ({before})")
+
+
 # ---------------------------------------------------------------------- what the services refuse
 def test_forged_replayed_and_duplicated_messages_are_refused_and_counted(
     secure: Secure, intruder: zenoh.Session
@@ -455,3 +564,115 @@ def test_published_weights_used_late_are_logged_at_most_once_a_while(
         swap(5, 2.0)
         assert "weights v5 in use 2.0" in caplog.text and "2 late swaps" in caplog.text
 
+
+
+# ---------------------------------------------------------------------- links held half-open
+HALF_OPEN_BOUND_S = 12.0  # measured: 6.7 s with the router's settings, 19.5 s with Zenoh's own
+
+
+def _hold_links(port: int, creds: Path) -> list:
+    """Links a hostile client holds open on the router's port: 64 plain TCP connections
+    that never start TLS, 8 that send garbage, and 200 with an actor certificate that
+    finish TLS and then say nothing (a session never opens)."""
+    import ssl
+
+    tls = ssl.create_default_context(cafile=str(creds / "ca.pem"))
+    tls.check_hostname = False
+    eve = creds / "actors" / "eve"
+    tls.load_cert_chain(eve / "actor.pem", eve / "actor.key")
+    held: list = []
+
+    def hold(kind: str) -> None:
+        raw = socket.create_connection(("127.0.0.1", port), timeout=5)
+        if kind == "garbage":
+            raw.sendall(b"\x16\x03\x01" + bytes(200))
+        held.append(tls.wrap_socket(raw, server_hostname="localhost") if kind == "tls" else raw)
+
+    threads = [threading.Thread(target=hold, args=(k,))
+               for k in ["tcp"] * 64 + ["garbage"] * 8 + ["tls"] * 200]  # fmt: skip
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return held
+
+
+def test_a_real_client_is_served_within_a_bound_while_links_are_held_half_open(
+    secure: Secure,
+) -> None:
+    """Each failed TLS handshake pauses Zenoh's TLS listener for 0.1 s, and links that
+    never open a session hold its places until ``ACCEPT_TIMEOUT_MS``: the stall a real
+    client sees grows with the links an attacker holds. The router's own settings
+    (``common/transport.py``) keep it within the bound for this load (a router of its
+    own, so that the others' clients do not see it)."""
+    port = free_port()
+    router = f"tls/127.0.0.1:{port}"
+    secure.spawn("router", "services.router", "--listen", router, "--credentials",
+                 str(secure.creds), log="router-half-open")  # fmt: skip
+    creds = Credentials.load(secure.creds, "observer")
+    wait_until(lambda: _served(router, creds) is not None, 30, "the router")
+    held = _hold_links(port, secure.creds)
+    try:
+        waits, end = [], time.monotonic() + 15.0  # past the TLS handshakes' 10 s timeout
+        while time.monotonic() < end:
+            waits.append(_served(router, creds) or math.inf)
+            time.sleep(0.3)
+    finally:
+        for link in held:
+            link.close()
+    print(f"a real client served in at most {max(waits):.2f} s ({len(waits)} tries)")
+    assert max(waits) < HALF_OPEN_BOUND_S, waits
+
+
+def _served(router: str, creds: Credentials) -> float | None:
+    """Seconds until a new client session is open and the router has answered it (None:
+    not within 30 s)."""
+    t0 = time.monotonic()
+    try:
+        s = open_client(router, creds, stop=lambda: time.monotonic() - t0 > 30)
+    except ConnectionError:
+        return None
+    try:
+        list(s.liveliness().get(f"cts/{RUN}/alive/**", timeout=5.0))  # a router round trip
+    finally:
+        s.close()
+    return time.monotonic() - t0
+
+
+# ---------------------------------------------------------------------- identities come and go
+def test_an_identity_added_or_revoked_takes_effect_with_every_service_up(
+    secure: Secure, observer: zenoh.Session
+) -> None:
+    """Last in the module: each change reopens the router, which every client rides out."""
+    k, lp = secure.keys, secure.ports["learner"]
+    pids = {n: secure.procs[n].pid for n in ("router", "learner", "curriculum")}
+    add_actors(secure.creds, ["carol"])
+    carol = _identity(secure, "carol")
+    try:
+        token = carol.liveliness().declare_token(k.alive("actor", "carol", S1))
+        wait_until(lambda: k.alive("actor", "carol", S1) in _tokens(observer, k), 30,
+                   "carol's token, once the router took her identity")  # fmt: skip
+        wait_until(lambda: query(observer, k.config, None, 2.0) is not None, 30, "the learner")
+        for n in range(3):  # her chunks train (one chunk fills a batch of this tiny run)
+            carol.put(k.rollout("carol"), _chunk(secure, "carol", S1, n), **RELIABLE)
+        wait_until(lambda: metric(lp, "learner_rollouts_received_total", actor="carol") >= 1,
+                   60, "carol's chunk in an update")  # fmt: skip
+
+        revoke_actors(secure.creds, ["carol"])
+        wait_until(lambda: k.alive("actor", "carol", S1) not in _tokens(observer, k), 30,
+                   "carol's token gone with her identity")  # fmt: skip
+        assert not (secure.creds / "actors" / "carol").exists()
+        wait_until(lambda: query(observer, k.config, None, 2.0) is not None, 30, "the learner")
+        used = metric(lp, "learner_rollouts_received_total", actor="carol")
+        rollouts = _drops(secure, "learner", "rollout")
+        for n in range(3, 6):
+            carol.put(k.rollout("carol"), _chunk(secure, "carol", S1, n), **RELIABLE)
+        time.sleep(3.0)
+        assert metric(lp, "learner_rollouts_received_total", actor="carol") == used
+        assert _drops(secure, "learner", "rollout") == rollouts  # refused at the router
+        token.undeclare()
+    finally:
+        carol.close()
+    assert {n: secure.procs[n].pid for n in pids} == pids
+    assert all(secure.procs[n].poll() is None for n in pids)
+    assert "reopening with the new access control" in secure.log("router")
