@@ -220,7 +220,7 @@ def test_cluster_trains_and_every_service_serves_curriculum_levels(cluster, sess
     wait_until(lambda: len(leased()) == 12, 120, "both actors to lease their slots")
     # a new slot's level is drawn from 0..trainer.max_initial_level, seeded by its id
     fresh = CurriculumState(load_config(cluster.cfg))
-    start = {a.slot: a.level for a in fresh.lease("probe", 12)}
+    start = {a.slot: a.level for probe in ("p1", "p2") for a in fresh.lease(probe, 6)}
     assert len(set(start.values())) > 1
     wait_until(lambda: cluster.iteration() >= 3, 240, "3 learner iterations")
     lp = cluster.ports["learner"]
@@ -254,6 +254,39 @@ def test_cluster_trains_and_every_service_serves_curriculum_levels(cluster, sess
             samples = scrape(port)
             levels = [lab for (n, lab), _ in samples.items() if n.endswith("curriculum_level_mean")]
             assert {dict(lab)["terrain"] for lab in levels} >= {"flat", "gap"}, name
+
+
+def test_a_shared_actor_identity_is_refused_unless_the_credentials_allow_it(
+    cluster, session, actor_session, tmp_path
+) -> None:
+    """A certificate of the cluster's CA with the shared identity's name (common name
+    ``actor``), made without ``--shared-actor``: the router grants it nothing."""
+    from common.credentials import _issue, _load_ca, _write_cert, _write_key
+
+    ca_key, ca = _load_ca(cluster.creds)
+    key, cert = _issue(ca_key, ca, "actor", ["actor"], 1)
+    _write_key(key, tmp_path / "actor.key")
+    _write_cert(cert, tmp_path / "actor.pem")
+    (tmp_path / "ca.pem").write_bytes((cluster.creds / "ca.pem").read_bytes())
+    shared = open_client(cluster.router, Credentials.load(tmp_path, "actor"))
+    try:
+        tokens = [
+            shared.liveliness().declare_token(cluster.keys.alive("actor", "shared", "1" * 16)),
+            actor_session.liveliness().declare_token(
+                cluster.keys.alive("actor", "intruder", "1" * 16)
+            ),
+        ]
+        time.sleep(1.0)
+        got = session.liveliness().get(f"{cluster.keys.root}/alive/actor/**", timeout=2.0)
+        seen = [str(r.ok.key_expr) for r in got if r.ok is not None]
+        weights = query(shared, cluster.keys.weights_latest, None, 2.0)
+        for t in tokens:
+            t.undeclare()
+    finally:
+        shared.close()
+    assert cluster.keys.alive("actor", "intruder", "1" * 16) in seen  # its own identity
+    assert not any("/shared/" in k for k in seen), seen
+    assert weights is None  # not even the weights, which any actor may ask for
 
 
 def test_malformed_messages_are_dropped_and_counted(cluster, actor_session) -> None:
