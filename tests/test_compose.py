@@ -158,7 +158,7 @@ def _build_images() -> None:
 def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cluster]:
     _docker_ready()
     tmp = tmp_path_factory.mktemp("compose")
-    make_credentials(tmp / "credentials")
+    make_credentials(tmp / "credentials", actors=[f"actor-{i}" for i in range(ACTORS)])
     prometheus_port = _free_port()
     env = {
         **os.environ,
@@ -202,6 +202,21 @@ def test_compose_up_trains_on_two_actors(cluster: Cluster) -> None:
         lambda: cluster.value("count(rate(learner_actor_env_steps_total[1m]) > 0)") == ACTORS,
         120,
     )
+
+
+def test_the_services_run_unprivileged_each_actor_on_an_identity_of_its_own(
+    cluster: Cluster,
+) -> None:
+    """Step 2: every project container's process runs as uid 10001, not root, and the two
+    actors took the two identities (their actor ids are the identities' names)."""
+    for service, index in [("router", 1), ("learner", 1), ("curriculum", 1),
+                           *(("actor", i) for i in range(1, ACTORS + 1))]:  # fmt: skip
+        pid = int(cluster.inspect(cluster.container(service, index), ".State.Pid"))
+        status = Path(f"/proc/{pid}/status").read_text()  # the engine runs on this machine
+        uids = next(ln.split()[1:] for ln in status.splitlines() if ln.startswith("Uid:"))
+        assert set(uids) == {"10001"}, (service, index, uids)
+    actors = cluster.by_label("rate(learner_actor_env_steps_total[1m]) > 0", "actor")
+    assert sorted(actors) == [f"actor-{i}" for i in range(ACTORS)], actors
 
 
 def test_the_core_plan_reaches_the_containers(cluster: Cluster) -> None:

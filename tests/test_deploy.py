@@ -56,14 +56,32 @@ def test_project_services_point_at_real_modules_and_files() -> None:
         assert "--config" not in cmd and "--run" not in cmd, f"{name}: the config is CTS_CONFIG"
         assert svc["environment"]["CTS_ROUTER"] == "tls/router:7447"
         assert svc["environment"]["CTS_CREDENTIALS"] == "/credentials"
-        role = "router" if name == "router" else name
-        host = [v.rsplit(":", 2)[0] for v in svc["volumes"] if "credentials" in v]
-        mounts = [h.rsplit("/", 1)[-1] for h in host]
-        if name == "actor":
-            assert mounts == ["actor-bundle"]
-        else:  # the CA's certificate and the role's own identity, nothing else
-            assert sorted(mounts) == sorted(["ca.pem", f"{role}.pem", f"{role}.key"]), name
+        mounts = [v.rsplit(":", 2)[0] for v in svc["volumes"] if "credentials" in v]
+        role = "actors" if name == "actor" else name  # the volume of the role's own files
+        want = [f"credentials-{role}"]
+        if name == "router":  # and the identities it grants, as the host's folder has them
+            want.append("${CTS_CREDENTIALS_DIR:-../../runs/credentials}/access")
+        assert mounts == want, name
         assert all(v.endswith(":ro") for v in svc["volumes"] if "credentials" in v), name
+        assert "user" not in svc, f"{name}: runs as the image's unprivileged user"
+
+
+def test_the_credentials_service_hands_each_role_only_its_own_files() -> None:
+    svc = SERVICES["credentials"]
+    assert svc["network_mode"] == "none" and svc["restart"] == "no"
+    hosts = [v.rsplit(":", 2)[0].rsplit("/", 1)[-1] for v in svc["volumes"] if v.endswith(":ro")]
+    roles = ("router", "learner", "curriculum")
+    assert sorted(hosts) == sorted(["ca.pem", "actors", *(f"{r}.{x}" for r in roles
+                                                           for x in ("pem", "key"))])  # fmt: skip
+    assert "ca.key" not in json.dumps(svc)
+    outs = {v.rsplit(":", 1)[0] for v in svc["volumes"] if not v.endswith(":ro")}
+    assert outs == {"runs", *(f"credentials-{r}" for r in (*roles, "actors"))}
+    script = svc["command"][-1]
+    assert "-o 10001 -g 10001 -m 0400" in script and "chown -R 10001:10001 /out/actors" in script
+    deps = SERVICES["router"]["depends_on"]["credentials"]
+    assert deps == {"condition": "service_completed_successfully"}
+    dockerfile = (ROOT / "deploy" / "compose" / "Dockerfile").read_text().splitlines()
+    assert dockerfile[-1] == "USER 10001:10001" and "--uid 10001" in "\n".join(dockerfile)
 
 
 def test_image_holds_every_package_the_project_installs() -> None:
@@ -174,12 +192,13 @@ def test_only_the_router_is_published_beyond_this_machine() -> None:
 def test_services_restart_wait_on_health_and_keep_their_data() -> None:
     from common.config import RunConfig
 
-    for name, svc in SERVICES.items():
-        assert svc.get("restart") == "unless-stopped", name
+    for name, svc in SERVICES.items():  # but the one-shot copy of the credentials
+        assert svc.get("restart") == ("no" if name == "credentials" else "unless-stopped"), name
     for name, svc in PROJECT.items():
         assert svc["healthcheck"]["test"][0] == "CMD", name
         for dep, cond in (svc.get("depends_on") or {}).items():
-            assert cond == {"condition": "service_healthy"}, f"{name} -> {dep}"
+            if dep != "credentials":
+                assert cond == {"condition": "service_healthy"}, f"{name} -> {dep}"
     # the run folder is the config's trainer.log_dir under the image's working directory
     workdir = next(
         ln.split()[1] for ln in (ROOT / "deploy/compose/Dockerfile").read_text().splitlines()
@@ -189,7 +208,8 @@ def test_services_restart_wait_on_health_and_keep_their_data() -> None:
     for name in ("learner", "curriculum"):
         assert runs in SERVICES[name]["volumes"], name
     assert "prometheus:/prometheus" in SERVICES["prometheus"]["volumes"]
-    assert set(SPEC["volumes"]) == {"runs", "prometheus"}
+    roles = ("router", "learner", "curriculum", "actors")
+    assert set(SPEC["volumes"]) == {"runs", "prometheus", *(f"credentials-{r}" for r in roles)}
 
 
 def test_the_actor_takes_its_run_name_from_the_config_it_is_given(

@@ -418,6 +418,38 @@ def test_forged_replayed_and_duplicated_messages_are_refused_and_counted(
     victim.undeclare()
 
 
+def test_per_actor_counters_move_only_for_the_chunks_used(
+    secure: Secure, intruder: zenoh.Session
+) -> None:
+    """Chunks that pass decoding but are refused later (a version the learner has not made;
+    a batch check) leave the learner's per-actor figures where they were."""
+    k, lp = secure.keys, secure.ports["learner"]
+    token = intruder.liveliness().declare_token(k.alive("actor", "counted", S1))
+    try:
+        time.sleep(0.5)
+        batch = random_batch(secure.cfg, t=8, n=6, s=2, seed=1)
+        arrays = {f: getattr(batch, f).numpy() for f in batch.__dataclass_fields__}
+        header = RolloutHeader(
+            actor="counted", session=S1, chunk=0, policy_version=10**6, num_steps=8,
+            num_envs=6, num_students=2, seconds=1.0,
+        )  # fmt: skip
+        intruder.put(k.rollout("counted"), encode(ROLLOUT, header, arrays), **RELIABLE)
+        arrays["timeouts"][:] = True
+        arrays["dones"][:] = False  # a time-out that is not an end: refused as a batch
+        version = int(metric(lp, "learner_iteration"))
+        header = header.model_copy(update={"chunk": 1, "policy_version": version})
+        intruder.put(k.rollout("counted"), encode(ROLLOUT, header, arrays), **RELIABLE)
+        wait_until(lambda: secure.drops("learner", "rollout", "future_version") >= 1, 20,
+                   "the chunk from the future")  # fmt: skip
+        wait_until(lambda: secure.drops("learner", "rollout", "invalid") >= 1, 60,
+                   "the chunk refused as a batch")  # fmt: skip
+    finally:
+        token.undeclare()
+    for name in ("learner_actor_env_steps_total", "learner_actor_collect_seconds_total",
+                 "learner_rollouts_received_total"):  # fmt: skip
+        assert metric(lp, name, actor="counted") == 0, name
+
+
 def test_huge_values_leave_the_learner_training_and_its_checkpoint_finite(
     secure: Secure, intruder: zenoh.Session
 ) -> None:

@@ -20,11 +20,18 @@ RUN test -f /wheels/lock.txt && cmp -s /wheels/lock.txt /tmp/cpu.lock \
 
 FROM ${BASE_IMAGE}
 COPY --from=dependencies /opt/venv /opt/venv
-ENV PATH=/opt/venv/bin:$PATH PYTHONPATH=/app PYTHONUNBUFFERED=1 MUJOCO_GL=disable
+ENV PATH=/opt/venv/bin:$PATH PYTHONPATH=/app PYTHONUNBUFFERED=1 MUJOCO_GL=disable \
+    NUMBA_CACHE_DIR=/tmp/numba-cache MPLCONFIGDIR=/tmp/matplotlib
 WORKDIR /app
+# The services run as this unprivileged user; compose's `credentials` service hands it its
+# role's files and the `runs` volume (numba's compiled-function cache goes to /tmp: the
+# sources are not the user's)
+RUN useradd --system --uid 10001 --user-group --no-create-home --home-dir /app cts \
+ && mkdir -p /app/runs && chown cts:cts /app/runs
 COPY pyproject.toml README.md ./
 COPY common ./common
 COPY sim ./sim
 COPY services ./services
 COPY evaluation ./evaluation
 COPY configs ./configs
+USER 10001:10001

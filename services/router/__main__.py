@@ -113,8 +113,13 @@ class Router(Service):
             self.log.info("the actor identities changed: reopening with the new access control")
             assert self.session is not None
             self.session.close()
-            self.access = access
-            self._open()
+            self.session, self.access = None, access
+            while self.session is None and not self.stopping.is_set():
+                try:
+                    self._open()
+                except zenoh.ZError as err:  # e.g. the port not yet free again
+                    self.log.error("could not reopen the router (%s): trying again", err)
+                    self.stopping.wait(ACCESS_POLL_S)
 
     def on_close(self) -> None:
         self.log.info("router stopped")
