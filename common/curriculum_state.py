@@ -7,7 +7,7 @@ its level, so the curriculum's progress survives actors coming and going. A rele
 beyond the layout goes away (it starts afresh if it is made again), and so does a free slot
 that never ran an episode, once no higher slot is leased: after leases that were never used
 (a runaway or hostile actor) the pool returns to its size. The level figures count the
-slots that ran an episode and are leased or of the layout, never such leftovers.
+leased slots and the free ones of the layout that ran, never such leftovers.
 
 Quotas: an actor leases at most ``env.num_envs`` slots (what an actor of the run runs) and
 at most ``cluster.max_actors`` actor ids hold slots at once; the pool never grows beyond
@@ -193,9 +193,9 @@ class CurriculumState:
         return s.actor is None and (s.slot >= self.pool_slots or not s.ran)
 
     def counted(self) -> list[Slot]:
-        """The slots the level figures count: those that ran an episode, leased or of the
-        layout (a lease never used counts nowhere)."""
-        return [s for s in self.slots if s.ran and not self._leftover(s)]
+        """The slots the level figures count: the leased ones, and the free ones that are
+        neither beyond the layout nor unrun (a lease never used counts only while held)."""
+        return [s for s in self.slots if not self._leftover(s)]
 
     def leased_to(self, actor: str) -> list[Slot]:
         return [s for s in self.slots if s.actor == actor]

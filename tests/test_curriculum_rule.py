@@ -180,8 +180,8 @@ def test_leases_never_used_leave_the_pool_and_the_levels_as_they_were() -> None:
     before = (len(st.slots), st.summary().mean_level, st.summary().level_counts)
     for i in range(20):  # a hostile or runaway actor: ids that lease and never run
         st.lease(f"x{i}", 64)
-    assert len(st.slots) == 8 + 20 * 64
-    assert st.summary().mean_level == before[1]  # unrun slots count nowhere
+    assert len(st.slots) == 8 + 20 * 64  # counted while leased
+    assert sum(map(sum, st.summary().level_counts.values())) == 8 + 20 * 64
     for i in range(20):
         st.release(f"x{i}")
     assert (len(st.slots), st.summary().mean_level, st.summary().level_counts) == before

@@ -351,7 +351,6 @@ def test_a_lease_attack_leaves_the_pool_and_the_level_metric_as_they_were(
             got, err = _assign(intruder, k, f"fake{i}", S1, per_actor)
             assert err is None, err
         assert _pool(secure)[1] == before[1] + 64 * per_actor
-        assert _pool(secure)[2:] == before[2:]  # leases never used count nowhere
         bobs = bob.liveliness().declare_token(k.alive("actor", "bob", S2))
         time.sleep(0.5)
         got, err = _assign(bob, k, "bob", S2, per_actor)  # a real actor is served meanwhile
@@ -421,9 +420,12 @@ def test_forged_replayed_and_duplicated_messages_are_refused_and_counted(
 def test_per_actor_counters_move_only_for_the_chunks_used(
     secure: Secure, intruder: zenoh.Session
 ) -> None:
-    """Chunks that pass decoding but are refused later (a version the learner has not made;
-    a batch check) leave the learner's per-actor figures where they were."""
+    """Chunks refused (a bool byte that is neither 0 nor 1; a version the learner has not
+    made; a batch check after decoding) leave the learner's per-actor figures where they
+    were, and none of them trains."""
     k, lp = secure.keys, secure.ports["learner"]
+    reasons = ("bad_array", "future_version", "invalid")
+    before = {r: secure.drops("learner", "rollout", r) for r in reasons}
     token = intruder.liveliness().declare_token(k.alive("actor", "counted", S1))
     try:
         time.sleep(0.5)
@@ -434,15 +436,21 @@ def test_per_actor_counters_move_only_for_the_chunks_used(
             num_envs=6, num_students=2, seconds=1.0,
         )  # fmt: skip
         intruder.put(k.rollout("counted"), encode(ROLLOUT, header, arrays), **RELIABLE)
+        version = int(metric(lp, "learner_iteration"))
+        undefined = {**arrays, "dones": arrays["dones"].copy()}
+        undefined["dones"].view(np.uint8)[0, 0] = 2
+        header = header.model_copy(update={"chunk": 1, "policy_version": version})
+        intruder.put(k.rollout("counted"), encode(ROLLOUT, header, undefined), **RELIABLE)
+        wait_until(lambda: secure.drops("learner", "rollout", "bad_array") > before["bad_array"],
+                   20, "the undefined bool's drop")  # fmt: skip
         arrays["timeouts"][:] = True
         arrays["dones"][:] = False  # a time-out that is not an end: refused as a batch
         version = int(metric(lp, "learner_iteration"))
-        header = header.model_copy(update={"chunk": 1, "policy_version": version})
+        header = header.model_copy(update={"chunk": 2, "policy_version": version})
         intruder.put(k.rollout("counted"), encode(ROLLOUT, header, arrays), **RELIABLE)
-        wait_until(lambda: secure.drops("learner", "rollout", "future_version") >= 1, 20,
-                   "the chunk from the future")  # fmt: skip
-        wait_until(lambda: secure.drops("learner", "rollout", "invalid") >= 1, 60,
-                   "the chunk refused as a batch")  # fmt: skip
+        for reason in reasons[1:]:  # the chunk from the future; the one refused as a batch
+            wait_until(lambda r=reason: secure.drops("learner", "rollout", r) > before[r], 60,
+                       f"the {reason} drop")  # fmt: skip
     finally:
         token.undeclare()
     for name in ("learner_actor_env_steps_total", "learner_actor_collect_seconds_total",

@@ -46,8 +46,12 @@ services:
           install -o 10001 -g 10001 -m 0400 /host/$$role.key /out/$$role/
         done
         install -d -o 10001 -g 10001 /out/router/access
-        rm -rf /out/actors/*
-        cp -R /host/actors/. /out/actors/
+        # identities new on the host are added, revoked ones removed, the others left as
+        # they are: a running actor holds its own locked (a new copy would free it)
+        for dir in /out/actors/*/; do
+          [ -d "/host/actors/$$(basename "$$dir")" ] || rm -rf "$$dir"
+        done
+        cp -Rn /host/actors/. /out/actors/
         chown -R 10001:10001 /out/actors
         chmod -R go-rwx /out/actors
         chown -R 10001:10001 /runs  # also a volume that an earlier, root, version wrote

@@ -30,7 +30,13 @@ import time
 from pathlib import Path
 
 from common.config import load_config, make_config
-from common.credentials import Credentials, ensure_actors, has_credentials, make_credentials
+from common.credentials import (
+    Credentials,
+    CredentialsError,
+    ensure_actors,
+    has_credentials,
+    make_credentials,
+)
 from common.keys import Keys
 from common.messages import CURRICULUM_SUMMARY, PROGRESS, CurriculumSummary, Progress
 from common.transport import open_client
@@ -291,6 +297,10 @@ def main(argv: list[str] | None = None) -> None:
     if args.iterations is not None and args.iterations < 1:
         parser.error(f"--iterations must be at least 1, got {args.iterations}")
     cluster = Cluster(args)
+    try:
+        cluster.security()  # the run's credentials, before anything starts
+    except CredentialsError as err:
+        parser.error(f"credentials: {err}")
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: cluster.stop.set())
     try:
