@@ -161,7 +161,8 @@ def run_cluster(
     with tempfile.TemporaryDirectory() as tmp:
         security = ["--insecure"]
         if secure:
-            security = ["--credentials", str(make_credentials(Path(tmp) / "credentials"))]
+            creds = make_credentials(Path(tmp) / "credentials", actors=["bench"])
+            security = ["--credentials", str(creds)]
         common = ["--config", str(config), "--run-dir", tmp, "--router", router, *security]
         cmds = [
             ["services.router", "--listen", router, *security],

@@ -98,7 +98,8 @@ def run_compose(config: str, actors: int, warmup_s: float, window_s: float, debi
 
         env = dict(
             os.environ, COMPOSE_PROJECT_NAME=f"cts-moe-bench-{os.getpid()}", CTS_CONFIG=config,
-            CTS_CREDENTIALS_DIR=str(make_credentials(Path(tmp) / "credentials")),
+            CTS_CREDENTIALS_DIR=str(make_credentials(
+                Path(tmp) / "credentials", actors=[f"actor-{i}" for i in range(actors)])),
             CTS_ROUTER_PORT=str(free_port()),
             GRAFANA_ADMIN_PASSWORD=secrets.token_hex(16),
         )  # fmt: skip

@@ -68,18 +68,20 @@ def transport(secure: bool, messages: dict[str, bytes], creds_dir: Path) -> dict
     """Latency and throughput between two clients through one router, no shared memory."""
     import zenoh
 
-    from common.credentials import Credentials
+    from common.credentials import Credentials, read_access
     from common.transport import RELIABLE, client_config, router_config
     from services.router.access_control import access_control
 
     endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_port()}"
-    creds = (lambda role: Credentials.load(creds_dir, role)) if secure else (lambda role: None)
+    def creds(role: str) -> Credentials | None:  # the actor's: the identity of id "bench"
+        folder = creds_dir / "actors" / "bench" if role == "actor" else creds_dir
+        return Credentials.load(folder, role) if secure else None
 
     def no_shm(config: zenoh.Config) -> zenoh.Config:
         config.insert_json5("transport/shared_memory/enabled", "false")
         return config
 
-    acl = access_control() if secure else None
+    acl = access_control(read_access(creds_dir)) if secure else None
     router = zenoh.open(no_shm(router_config(endpoint, creds("router"), acl, 2**27)))
     time.sleep(0.3)
     sender = zenoh.open(no_shm(client_config(endpoint, creds("actor"), 2**27)))
@@ -144,7 +146,7 @@ def main() -> None:
     plan = core_plan(sorted(os.sched_getaffinity(0)), 1, handoff=False)
     results: dict[bool, dict[str, list]] = {True: {}, False: {}}
     with tempfile.TemporaryDirectory() as tmp:
-        creds_dir = make_credentials(Path(tmp) / "credentials")
+        creds_dir = make_credentials(Path(tmp) / "credentials", actors=["bench"])
         bench_cfg = Path(tmp) / "bench.yaml"
         bench_cfg.write_text(yaml.safe_dump(data))
         for r in range(args.rounds):

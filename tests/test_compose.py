@@ -31,7 +31,7 @@ from typing import Any
 import pytest
 from waiting import wait_for
 
-from common.config import TRAIN_TASKS, load_config
+from common.config import NUM_LEVELS, TRAIN_TASKS, load_config
 from common.credentials import make_credentials
 from services.cluster.cores import compose_override, core_plan, cpuset
 
@@ -436,7 +436,11 @@ def test_down_and_up_continue_at_the_same_iteration_and_levels(cluster: Cluster)
     fresh_slots = cluster.fresh(slots_q, up_at, of="curriculum_slots_free")
     wait_for("the curriculum scraped after up", lambda: cluster.query(fresh_slots), 120)
     assert cluster.by_label(fresh_slots, "terrain", "level") == slots
-    assert re.search(rf"restored {sum(slots.values()):.0f} slots\b", cluster.logs("curriculum"))
+    said = r"restored slots per level \(0/1/\.\.\.\): (.*)"
+    restored = re.findall(said, cluster.logs("curriculum"))
+    for terrain in TRAIN_TASKS:  # the levels the service says it restored are the ones shown
+        counts = "/".join(f"{slots.get((terrain, str(lv)), 0):.0f}" for lv in range(NUM_LEVELS))
+        assert f"{terrain} {counts}" in restored[-1], (terrain, restored)
     fresh_levels = cluster.fresh("curriculum_level_mean", up_at, of="curriculum_slots_free")
     assert cluster.by_label(fresh_levels, "terrain") == pytest.approx(levels)
     cluster.compose("up", "-d", "--scale", f"actor={ACTORS}", *SERVICES)
