@@ -215,8 +215,9 @@ def test_the_services_run_unprivileged_each_actor_on_an_identity_of_its_own(
         status = Path(f"/proc/{pid}/status").read_text()  # the engine runs on this machine
         uids = next(ln.split()[1:] for ln in status.splitlines() if ln.startswith("Uid:"))
         assert set(uids) == {"10001"}, (service, index, uids)
-    actors = cluster.by_label("rate(learner_actor_env_steps_total[1m]) > 0", "actor")
-    assert sorted(actors) == [f"actor-{i}" for i in range(ACTORS)], actors
+    want = [f"actor-{i}" for i in range(ACTORS)]
+    wait_for(f"chunks from the actors {want}", lambda: sorted(cluster.by_label(
+        "rate(learner_actor_env_steps_total[1m]) > 0", "actor")) == want, 300)  # fmt: skip
 
 
 def test_the_core_plan_reaches_the_containers(cluster: Cluster) -> None:
