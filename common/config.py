@@ -461,12 +461,13 @@ class ClusterConfig(_Model):
         description="the curriculum's slot pool never grows beyond this (the wire limits of "
         "a curriculum state message hold up to 65536 slots)",
     )
-    pool_slots: int = Field(
-        4096,
+    pool_slots: int | None = Field(
+        None,
         ge=1,
         le=1 << 16,
-        description="the pool's configured layout: a released slot below it keeps its level "
-        "for the next actor, one beyond it goes away (common/curriculum_state.py)",
+        description="the pool's configured layout (None: all of max_slots): a released slot "
+        "below it keeps its level for the next actor, one beyond it starts afresh "
+        "(common/curriculum_state.py)",
     )
     max_actors: int = Field(
         1024, ge=1, le=4096, description="actor ids that may hold slots at once"
@@ -501,7 +502,7 @@ class ClusterConfig(_Model):
 
     @model_validator(mode="after")
     def _layout_fits_pool(self) -> ClusterConfig:
-        if self.pool_slots > self.max_slots:
+        if self.pool_slots is not None and self.pool_slots > self.max_slots:
             raise ValueError(f"pool_slots {self.pool_slots} exceeds max_slots {self.max_slots}")
         return self
 

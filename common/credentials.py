@@ -29,6 +29,7 @@ only. Keys are ECDSA P-256 (``cryptography``), written owner-readable only.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
 import fcntl
 import ipaddress
@@ -38,6 +39,7 @@ import re
 import shutil
 import socket
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -113,6 +115,8 @@ def read_access(folder: str | Path) -> ActorAccess:
     try:
         data = json.loads(path.read_text())
         access = ActorAccess(list(data["issued"]), list(data["revoked"]), bool(data["shared"]))
+    except OSError as err:
+        raise CredentialsError(f"{path}: cannot be read ({err})") from None
     except (ValueError, KeyError, TypeError) as err:
         raise CredentialsError(f"{path}: not a list of actor identities ({err!r})") from None
     bad = [n for n in (*access.issued, *access.revoked) if not _is_actor_name(n)]
@@ -122,9 +126,27 @@ def read_access(folder: str | Path) -> ActorAccess:
 
 
 def _write_access(folder: Path, access: ActorAccess) -> None:
+    """Replace the access list atomically (a reader sees the old one or the new one),
+    readable by all: it holds names, no secret, and the router may run as another user."""
     data = {"issued": access.issued, "revoked": access.revoked, "shared": access.shared}
     text = (json.dumps(data, indent=1) + "\n").encode()
-    write_atomic(folder / ACCESS, lambda f: f.write(text))  # a reader sees old or new
+
+    def write(f) -> None:
+        f.write(text)
+        os.fchmod(f.fileno(), 0o644)
+
+    write_atomic(folder / ACCESS, write)
+
+
+@contextlib.contextmanager
+def _access_locked(folder: Path) -> Iterator[None]:
+    """Hold the credentials folder's lock while its access list is read and rewritten, so
+    that two changes at once (two jobs issuing identities, an add beside a revoke) cannot
+    undo each other."""
+    (folder / ACCESS).parent.mkdir(parents=True, exist_ok=True)
+    with open(folder / ACCESS.parent / ".lock", "ab") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        yield
 
 
 def _is_actor_name(name: object) -> bool:
@@ -167,7 +189,7 @@ def actor_identity(folder: str | Path, actor: str | None) -> ActorIdentity:
     Raises ``CredentialsError`` naming what is missing or does not match."""
     folder = Path(folder)
     pool = folder / ACTORS if (folder / ACTORS).is_dir() else folder
-    names = sorted(p.parent.name for p in pool.glob("*/actor.pem"))
+    names = sorted(p.parent.name for p in pool.glob("*/actor.pem") if p.parent.name != ACTOR_BUNDLE)
     if names and (actor is None or actor in names):
         for name in [actor] if actor else names:
             hold = _claim(pool / name / "actor.pem")
@@ -339,6 +361,11 @@ def add_actors(folder: str | Path, names: list[str], days: int = VALID_DAYS) -> 
     returns their folders. Refuses ids already issued (revoked ones included: a revoked
     certificate names its id for as long as it is valid) with ``CredentialsError``."""
     folder = Path(folder)
+    with _access_locked(folder):
+        return _add_actors(folder, names, days)
+
+
+def _add_actors(folder: Path, names: list[str], days: int) -> list[Path]:
     access = read_access(folder)
     bad = [n for n in names if not _is_actor_name(n)]
     taken = [n for n in names if n in access.issued]
@@ -367,26 +394,29 @@ def ensure_actors(folder: str | Path, names: list[str], days: int = VALID_DAYS) 
     """Issue the identities of ``names`` that the folder lacks (``add_actors``, one write of
     the access list for all); returns the ids issued now. A revoked id raises
     ``CredentialsError``."""
-    access = read_access(folder)
-    revoked = [n for n in names if n in access.revoked]
-    if revoked:
-        raise CredentialsError(f"actor ids {revoked} were revoked: name the actors otherwise")
-    missing = [n for n in names if n not in access.issued]
-    if missing:
-        add_actors(folder, missing, days)
-    return missing
+    folder = Path(folder)
+    with _access_locked(folder):
+        access = read_access(folder)
+        revoked = [n for n in names if n in access.revoked]
+        if revoked:
+            raise CredentialsError(f"actor ids {revoked} were revoked: name the actors otherwise")
+        missing = [n for n in names if n not in access.issued]
+        if missing:
+            _add_actors(folder, missing, days)
+        return missing
 
 
 def revoke_actors(folder: str | Path, names: list[str]) -> None:
     """Revoke the identities of ``names``: the router denies them everything from its next
     reload (seconds), and their files are deleted. The ids stay taken."""
     folder = Path(folder)
-    access = read_access(folder)
-    unknown = [n for n in names if n not in access.issued]
-    if unknown:
-        raise CredentialsError(f"no actor identity was issued for {unknown}")
-    access.revoked += [n for n in names if n not in access.revoked]
-    _write_access(folder, access)
+    with _access_locked(folder):
+        access = read_access(folder)
+        unknown = [n for n in names if n not in access.issued]
+        if unknown:
+            raise CredentialsError(f"no actor identity was issued for {unknown}")
+        access.revoked += [n for n in names if n not in access.revoked]
+        _write_access(folder, access)
     for name in names:
         shutil.rmtree(folder / ACTORS / name, ignore_errors=True)
 

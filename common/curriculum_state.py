@@ -2,12 +2,13 @@
 
 A *slot* is one env of one actor, named by a global id the curriculum owns. It carries an
 assignment (task, level, group) and, while an actor uses it, that actor's lease. A released
-slot of the configured layout (ids below ``cluster.pool_slots``) goes back to the pool with
-its level, so the curriculum's progress survives actors coming and going. A released slot
-beyond the layout goes away (it starts afresh if it is made again), and so does a free slot
-that never ran an episode, once no higher slot is leased: after leases that were never used
-(a runaway or hostile actor) the pool returns to its size. The level figures count the
-leased slots and the free ones of the layout that ran, never such leftovers.
+slot of the configured layout (ids below ``cluster.pool_slots``, default all of
+``max_slots``) goes back to the pool with its level, so the curriculum's progress survives
+actors coming and going. A released slot beyond the layout starts afresh, and free slots at
+the end of the pool that are beyond the layout or never ran an episode go away: after
+leases that were never used (a runaway or hostile actor) the pool returns to its size. The
+level figures and the free-slot count leave such leftovers out: they count the leased
+slots and the free ones of the layout that ran.
 
 Quotas: an actor leases at most ``env.num_envs`` slots (what an actor of the run runs) and
 at most ``cluster.max_actors`` actor ids hold slots at once; the pool never grows beyond
@@ -154,7 +155,7 @@ class CurriculumState:
         self.max_initial_level = cfg.trainer.max_initial_level
         self.seed = cfg.seed
         self.max_slots = cfg.cluster.max_slots if max_slots is None else max_slots
-        self.pool_slots = cfg.cluster.pool_slots
+        self.pool_slots = cfg.cluster.pool_slots or self.max_slots
         self.max_actors = cfg.cluster.max_actors
         self.max_per_actor = cfg.env.num_envs
         self.slots: list[Slot] = []
@@ -325,13 +326,14 @@ class CurriculumState:
             tc = self.counters.get(t, TaskCounters())
             rate[name] = tc.successes / tc.episodes if tc.episodes else 0.0
             episodes[name] = tc.episodes
-        leased = sum(s.actor is not None for s in self.slots)
+        counted = self.counted()
+        leased = sum(s.actor is not None for s in counted)
         return CurriculumSummary(
             mean_level=mean,
             level_counts={TRAIN_TASKS[t]: c for t, c in counts.items()},
             success_rate=rate,
             episodes=episodes,
-            free_slots=len(self.slots) - leased,
+            free_slots=len(counted) - leased,  # the level figures' slots: leftovers aside
             leased_slots=leased,
         )
 

@@ -36,6 +36,7 @@ CONNECT_WARN_S = 10.0  # while no router answers, ``open_client`` says so this o
 # A real client opens within a round trip or two.
 ACCEPT_TIMEOUT_MS = 3000
 ACCEPT_PENDING = 1024
+MAX_SESSIONS = 4096 + 64  # clients at once: the most actors of a run, and its services
 
 
 def _common(max_message_bytes: int) -> dict:
@@ -105,6 +106,7 @@ def router_config(
     cfg["transport"]["unicast"] = {
         "accept_timeout": ACCEPT_TIMEOUT_MS,
         "accept_pending": ACCEPT_PENDING,
+        "max_sessions": MAX_SESSIONS,
     }
     if creds is not None:
         cfg["transport"]["link"]["tls"] = _tls(creds, "listen")

@@ -109,7 +109,7 @@ WIRE_LIMITS: Mapping[str, WireLimits] = MappingProxyType({
     ASSIGNMENTS: WireLimits(1 << 20, 16 * _SLOT_ASSIGNMENTS, 6, _SLOT_ASSIGNMENTS, 64, _NAME, 0),
     # the run's config as plain data: ~1000 elements, 8 deep, paths as strings
     CONFIG: WireLimits(1 << 20, 1 << 16, 16, 256, 256, 4096, 0),
-    # one SlotState map (13 elements) per slot, an actor list
+    # one SlotState map (15 elements) per slot, an actor list
     CURRICULUM_STATE: WireLimits(1 << 25, 16 * _SLOTS, 6, _SLOTS, 256, _NAME, 0),
     CURRICULUM_SUMMARY: WireLimits(1 << 16, 4096, 6, 256, 256, _NAME, 0),
     # per-task rewards, the actors of the batch

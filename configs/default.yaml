@@ -184,7 +184,7 @@ cluster:
   chunks_ahead: 1  # per actor, beyond its share of a batch (services/actor/pacing.py)
   learner_queue_bytes: 1073741824  # rollout bytes that may wait for the learner
   max_slots: 8192  # the curriculum's slot pool never grows beyond this
-  pool_slots: 4096  # its layout: released slots beyond it go away, levels with them
+  pool_slots: null  # its layout (null: all of max_slots); a released slot beyond it starts afresh
   max_actors: 1024  # actor ids holding slots at once (each leases <= env.num_envs)
   # bounds of a rollout chunk's values where the env bounds nothing itself
   max_abs_reward: 10000.0

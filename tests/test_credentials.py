@@ -108,12 +108,18 @@ def test_the_shared_identity_is_made_only_on_request_and_needs_an_actor_id(
     main(["list", str(creds)])
     out = capsys.readouterr().out
     assert "actor-0\trevoked" in out and "x\tvalid" in out and "shared actor identity: valid" in out
+    with pytest.raises(CredentialsError, match="holds no actor identity"):
+        actor_identity(tmp_path / "legacy-less", None)
+    alone = make_credentials(tmp_path / "shared-only", shared_actor=True)
+    with pytest.raises(CredentialsError, match="needs an actor id"):  # never a pool member
+        actor_identity(alone, None)
     legacy = make_credentials(tmp_path / "legacy", shared_actor=True)
     (legacy / ACCESS).unlink()  # a folder made before per-actor identities
     assert read_access(legacy).shared
 
 
-def test_the_access_control_grants_each_identity_its_own_keys_only(creds: Path) -> None:
+def test_the_access_control_grants_each_identity_its_own_keys_only(tmp_path: Path) -> None:
+    creds = make_credentials(tmp_path / "c", actors=["a", "b"])
     acl = access_control(read_access(creds))
     subjects = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
     assert subjects == {"learner": ["learner"], "curriculum": ["curriculum"],

@@ -307,12 +307,17 @@ def test_an_actor_identity_speaks_for_its_own_actor_id_only(
             eve.put(key, b"\x00" + bobs, **RELIABLE)
         eve.put(k.rollout("eve"), _chunk(secure, "eve", S2, 0), **RELIABLE)  # no token: S2
         eve.put(k.outcome("eve"), b"\x00", **RELIABLE)  # not msgpack
-        wait_until(lambda: _drops(secure, "learner", "rollout") >= rollouts + 1, 20, "eve's chunk")
-        wait_until(lambda: _drops(secure, "curriculum", "outcomes") >= outcomes + 1, 20,
+        # her own id under any run: the router's rule lets it through, the services do not
+        eve.put("cts/*/rollout/eve", _chunk(secure, "eve", S1, 1), **RELIABLE)
+        eve.put("cts/*/outcomes/eve", bobs, **RELIABLE)
+        wait_until(lambda: _drops(secure, "learner", "rollout") >= rollouts + 2, 20, "eve's chunks")
+        wait_until(lambda: _drops(secure, "curriculum", "outcomes") >= outcomes + 2, 20,
                    "eve's outcomes")  # fmt: skip
         time.sleep(1.0)  # what the router let through has arrived by now
-        assert _drops(secure, "learner", "rollout") == rollouts + 1
-        assert _drops(secure, "curriculum", "outcomes") == outcomes + 1
+        assert _drops(secure, "learner", "rollout") == rollouts + 2
+        assert _drops(secure, "curriculum", "outcomes") == outcomes + 2
+        assert secure.drops("learner", "rollout", "wildcard_key") == 1
+        assert secure.drops("curriculum", "outcomes", "wildcard_key") == 1
         assert metric(secure.ports["learner"], "learner_rollouts_received_total", actor="bob") == 0
 
         # slots: bob has no live token (eve cannot declare one); eve's own lease is served

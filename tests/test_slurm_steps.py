@@ -75,6 +75,7 @@ def test_each_step_runs_its_service_with_the_jobs_router_and_its_cores(monkeypat
     actor = slurm.step_command("actor", 3, INFO, run, 9105)
     assert actor[actor.index("--id") + 1] == "12-3" and actor[actor.index("--threads") + 1] == "6"
     assert actor[actor.index("--router") + 1] == "tls/10.0.0.1:7447"
+    assert actor[actor.index("--credentials") + 1] == "/runs/r/credentials/actors/12-3"  # its own
     learner = slurm.step_command("learner", 0, INFO, run, 9100)
     assert learner[learner.index("--config") + 1] == "/c.yaml"
     assert learner[learner.index("--iterations") + 1] == "40"
@@ -85,6 +86,27 @@ def test_each_step_runs_its_service_with_the_jobs_router_and_its_cores(monkeypat
     curriculum = slurm.step_command("curriculum", 0, {**INFO, "insecure": True}, run, 9101)
     assert "--insecure" in curriculum and "--credentials" not in curriculum
     assert "--threads" not in curriculum
+
+
+def test_a_job_issues_its_actors_identities_once_and_in_one_write(
+    tmp_path: Path, monkeypatch
+) -> None:
+    from common.credentials import ACCESS, actor_identity, read_access
+
+    make_credentials(tmp_path / "credentials")
+    (tmp_path / "slurm").mkdir()
+    (tmp_path / "slurm" / "cluster.json").write_text(json.dumps(INFO))
+    monkeypatch.setenv("CTS_RUN_DIR", str(tmp_path))
+    monkeypatch.setenv("SLURM_JOB_ID", "12")
+    assert slurm.identities(3) == ["12-0", "12-1", "12-2"]
+    stamp = (tmp_path / "credentials" / ACCESS).stat().st_mtime_ns
+    assert slurm.identities(3) == []  # a requeued job: the same ids, nothing to issue
+    assert (tmp_path / "credentials" / ACCESS).stat().st_mtime_ns == stamp  # no reload
+    assert read_access(tmp_path / "credentials").valid == ["12-0", "12-1", "12-2"]
+    folder = tmp_path / "credentials" / "actors" / "12-1"
+    assert actor_identity(folder, "12-1").actor == "12-1"
+    monkeypatch.setenv("SLURM_JOB_ID", "13")
+    assert slurm.identities(1) == ["13-0"]  # an actors.sbatch job's
 
 
 def test_a_step_outside_a_job_says_what_is_missing(tmp_path: Path) -> None:

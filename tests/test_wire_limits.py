@@ -340,7 +340,8 @@ def _outcomes() -> bytes:
 
 def _state() -> CurriculumState:
     """A pool of 65536 slots (``cluster.max_slots`` at its most), 16 actors holding 4096 each."""
-    state = CurriculumState(make_config({"cluster": {"max_slots": 1 << 16}}))
+    cfg = make_config({"cluster": {"max_slots": 1 << 16}, "env": {"num_envs": 4096}})
+    state = CurriculumState(cfg)
     for name in NAMES[:16]:
         state.lease(name, 4096)
     for name in NAMES[:8]:

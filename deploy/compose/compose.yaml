@@ -46,12 +46,23 @@ services:
           install -o 10001 -g 10001 -m 0400 /host/$$role.key /out/$$role/
         done
         install -d -o 10001 -g 10001 /out/router/access
-        # identities new on the host are added, revoked ones removed, the others left as
-        # they are: a running actor holds its own locked (a new copy would free it)
+        # identities new on the host (or remade, with a new CA) are copied, revoked ones
+        # removed, the others left as they are: a running actor holds its own locked, and
+        # a new copy would free it
         for dir in /out/actors/*/; do
-          [ -d "/host/actors/$$(basename "$$dir")" ] || rm -rf "$$dir"
+          if [ -d "$$dir" ] && [ ! -d "/host/actors/$$(basename "$$dir")" ]; then
+            rm -rf "$$dir"
+          fi
         done
-        cp -Rn /host/actors/. /out/actors/
+        for dir in /host/actors/*/; do
+          [ -d "$$dir" ] || continue
+          out="/out/actors/$$(basename "$$dir")"
+          if ! cmp -s "$$dir/actor.pem" "$$out/actor.pem" || ! cmp -s /host/ca.pem "$$out/ca.pem"
+          then
+            rm -rf "$$out"
+            cp -R "$$dir" "$$out"
+          fi
+        done
         chown -R 10001:10001 /out/actors
         chmod -R go-rwx /out/actors
         chown -R 10001:10001 /runs  # also a volume that an earlier, root, version wrote

@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> None:
     add_security_flags(parser)
     args = parser.parse_args(argv)
     setup_logging("actor")
-    creds, hold, actor = None, None, args.id
+    creds, actor = None, args.id
     if args.insecure:
         actor = actor or f"{socket.gethostname()}-{os.getpid()}".replace(".", "-")[-64:]
     elif not args.credentials:
@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None) -> None:
             identity = actor_identity(args.credentials, args.id)
         except CredentialsError as err:
             parser.error(str(err))
-        creds, hold, actor = identity.credentials, identity.hold, identity.actor
+        creds, actor = identity.credentials, identity.actor  # held while main runs
     try:
         args.run = run_name(args.run)
     except (ConfigError, OSError) as err:
@@ -96,9 +96,7 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
     router = args.router or default_router(creds, RunConfig().cluster.router)
     service = ActorService(actor, args.run, router, args.metrics_port, credentials=creds)
-    status = service.run_forever()
-    del hold  # the claim on the identity ends with the process
-    sys.exit(status)
+    sys.exit(service.run_forever())
 
 
 if __name__ == "__main__":

@@ -54,8 +54,8 @@ class Router(Service):
         self.max_message_bytes = max_message_bytes
 
     def start(self) -> None:
+        self._access_seen = self._access_stamp()  # first: a change after it is seen later
         self.access = self._read_access() if self.credentials is not None else None
-        self._access_seen = self._access_stamp()
         self._open()
         if self.credentials is None:
             self.log.warning(INSECURE_WARNING)
