@@ -131,6 +131,7 @@ def test_lease_creates_then_reuses_free_slots_with_levels() -> None:
     assert [s.slot for s in a] == list(range(8))
     b = st.lease("b1", 4)
     assert [s.slot for s in b] == [8, 9, 10, 11]
+    _run(st, "a1")  # slots that ran an episode: the free ones the figures count
     st.slots[3].level = 4
     assert st.release("a1") == list(range(8))
     assert st.summary().free_slots == 8 and st.summary().leased_slots == 4
