@@ -28,12 +28,11 @@ DEFAULT_MAX_MESSAGE_BYTES = 64 * 2**20  # ``cluster.max_message_bytes``' default
 CONNECT_WARN_S = 10.0  # while no router answers, ``open_client`` says so this often
 # A link that is accepted but opens no session (a client that completes TLS and then says
 # nothing) holds one of the router's ``ACCEPT_PENDING`` places for ``ACCEPT_TIMEOUT_MS``;
-# while they are all held, a new client is turned away. With Zenoh's defaults (100 places,
-# 10 s), 64 idle TCP links, 8 garbage ones and 200 such TLS links kept a real client out
-# for 19 s; with these, 7 s (``tests/test_security.py``). What is left is Zenoh's own: its
-# TLS listener pauses 0.1 s after each failed handshake, and closing expired links stalls
-# it too, so the wait still grows with the links one attacker holds (README, "Security").
-# A real client opens within a round trip or two.
+# while they are all held, a new client is turned away. With 200 such links a real client
+# waited up to 12.8 s with Zenoh's defaults (100 places, 10 s), 5.3 s with these
+# (``benchmarks/bench_half_open.py``). What is left is Zenoh's own: its TLS listener pauses
+# 0.1 s after each failed handshake (a link that never starts TLS, garbage), whatever the
+# settings, so 200 such links delay a new client by about 20 s (README, "Actor identities").
 ACCEPT_TIMEOUT_MS = 3000
 ACCEPT_PENDING = 1024
 MAX_SESSIONS = 4096 + 64  # clients at once: the most actors of a run, and its services

@@ -612,13 +612,22 @@ def test_published_weights_used_late_are_logged_at_most_once_a_while(
 
 
 # ---------------------------------------------------------------------- links held half-open
-HALF_OPEN_BOUND_S = 12.0  # measured: 6.7 s with the router's settings, 19.5 s with Zenoh's own
+# What a real client may wait for the router, s, while links are held half-open. Insiders:
+# links that finish TLS with an actor certificate and then say nothing (measured 5.3 s with
+# the router's settings, 12.8 s with Zenoh's own: ``bench_half_open.py``). Outsiders: TCP
+# links that never start TLS and garbage, which cost 0.1 s each when their handshake fails
+# (Zenoh's TLS listener pauses that long after each), whatever the settings: the report's
+# 64 idle and 8 garbage links, measured 6.9 s; the bound allows 3 s more than their 7.2 s.
+HALF_OPEN = {
+    "insiders": ({"tls": 200}, 9.0),
+    "outsiders": ({"tcp": 64, "garbage": 8}, 0.1 * 72 + 3.0),
+}
 
 
-def _hold_links(port: int, creds: Path) -> list:
-    """Links a hostile client holds open on the router's port: 64 plain TCP connections
-    that never start TLS, 8 that send garbage, and 200 with an actor certificate that
-    finish TLS and then say nothing (a session never opens)."""
+def _hold_links(port: int, creds: Path, links: dict[str, int]) -> list:
+    """Open and hold ``links`` on the router's port, by kind: plain TCP that never starts
+    TLS (``tcp``), garbage (``garbage``), or TLS finished with an actor certificate and
+    then silence, so that no session ever opens (``tls``)."""
     import ssl
 
     tls = ssl.create_default_context(cafile=str(creds / "ca.pem"))
@@ -633,8 +642,8 @@ def _hold_links(port: int, creds: Path) -> list:
             raw.sendall(b"\x16\x03\x01" + bytes(200))
         held.append(tls.wrap_socket(raw, server_hostname="localhost") if kind == "tls" else raw)
 
-    threads = [threading.Thread(target=hold, args=(k,))
-               for k in ["tcp"] * 64 + ["garbage"] * 8 + ["tls"] * 200]  # fmt: skip
+    threads = [threading.Thread(target=hold, args=(k,)) for k, n in links.items()
+               for _ in range(n)]  # fmt: skip
     for t in threads:
         t.start()
     for t in threads:
@@ -642,31 +651,32 @@ def _hold_links(port: int, creds: Path) -> list:
     return held
 
 
+@pytest.mark.parametrize("who", sorted(HALF_OPEN))
 def test_a_real_client_is_served_within_a_bound_while_links_are_held_half_open(
-    secure: Secure,
+    secure: Secure, who: str
 ) -> None:
-    """Each failed TLS handshake pauses Zenoh's TLS listener for 0.1 s, and links that
-    never open a session hold its places until ``ACCEPT_TIMEOUT_MS``: the stall a real
-    client sees grows with the links an attacker holds. The router's own settings
-    (``common/transport.py``) keep it within the bound for this load (a router of its
-    own, so that the others' clients do not see it)."""
+    """A router of its own (so that the other tests' clients do not see the stall), links
+    held for 15 s (past the TLS handshakes' 10 s timeout and the router's 3 s accept
+    timeout), a new real client every 0.3 s meanwhile."""
+    links, bound_s = HALF_OPEN[who]
     port = free_port()
     router = f"tls/127.0.0.1:{port}"
     secure.spawn("router", "services.router", "--listen", router, "--credentials",
-                 str(secure.creds), log="router-half-open")  # fmt: skip
+                 str(secure.creds), log=f"router-{who}")  # fmt: skip
     creds = Credentials.load(secure.creds, "observer")
     wait_until(lambda: _served(router, creds) is not None, 30, "the router")
-    held = _hold_links(port, secure.creds)
+    held = _hold_links(port, secure.creds, links)
     try:
-        waits, end = [], time.monotonic() + 15.0  # past the TLS handshakes' 10 s timeout
+        waits, end = [], time.monotonic() + 15.0
         while time.monotonic() < end:
             waits.append(_served(router, creds) or math.inf)
             time.sleep(0.3)
     finally:
         for link in held:
             link.close()
-    print(f"a real client served in at most {max(waits):.2f} s ({len(waits)} tries)")
-    assert max(waits) < HALF_OPEN_BOUND_S, waits
+        secure.procs[f"router-{who}"].terminate()
+    print(f"{who}: a real client served in at most {max(waits):.2f} s ({len(waits)} tries)")
+    assert max(waits) < bound_s, waits
 
 
 def _served(router: str, creds: Credentials) -> float | None:
