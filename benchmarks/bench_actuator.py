@@ -77,6 +77,7 @@ def step_response(passive, joint: int, step: float, seconds: float) -> np.ndarra
 
 def summary(x: np.ndarray, step: float, dt: float) -> dict[str, float]:
     """Times (ms) to 63 % and 90 % of the step, overshoot and the share reached at the end."""
+
     def first(frac: float) -> float:
         hit = np.flatnonzero(x >= frac * step)
         return float((hit[0] + 1) * dt) if hit.size else float("nan")

@@ -140,9 +140,7 @@ def run_in_process(cfg, iterations: int) -> tuple[float, float, float]:
     return rate, collect / iterations, (wall - collect) / iterations
 
 
-def run_cluster(
-    config: Path, iterations: int, plan: CorePlan, secure: bool = True
-) -> dict:
+def run_cluster(config: Path, iterations: int, plan: CorePlan, secure: bool = True) -> dict:
     """One cluster run with ``plan``'s threads and cores, as the launcher runs it;
     ``secure``: mutual TLS and access control (the default), else ``--insecure`` plain
     TCP."""
@@ -253,9 +251,8 @@ def run_cluster(
         "weights_delay": [x for x in delays if x == x],
         "update_s": statistics.median(x for x in updates if x == x),
         # the actor's seconds per chunk (its last chunk's env-steps/s, sampled)
-        "collect_s": chunk_steps / statistics.median(
-            [x for x in collect_rates if x > 0] or [math.nan]
-        ),
+        "collect_s": chunk_steps
+        / statistics.median([x for x in collect_rates if x > 0] or [math.nan]),
         "while_updating": sampler.while_busy("learner", 0.75 * threads[0]),
         "late_weights": late,
     }
@@ -323,9 +320,11 @@ def main() -> None:
     # the slower of the two, so the in-process iteration over that bounds the ratio
     bound = [(chunk / b) / max(r["update_s"], r["collect_s"])
              for r, b in zip(runs["overlapped"], base, strict=True)]  # fmt: skip
-    print(f"overlapped bound: in-process iteration s / max(learner update s, actor collect s) "
-          f"= {statistics.median(bound):.2f} ({min(bound):.2f}-{max(bound):.2f}); actor "
-          f"collect s {statistics.median(r['collect_s'] for r in runs['overlapped']):.2f}")
+    print(
+        f"overlapped bound: in-process iteration s / max(learner update s, actor collect s) "
+        f"= {statistics.median(bound):.2f} ({min(bound):.2f}-{max(bound):.2f}); actor "
+        f"collect s {statistics.median(r['collect_s'] for r in runs['overlapped']):.2f}"
+    )
     # hand-off: one serial chain per iteration, the actor's collection, then the learner's
     # update, and what is left of the iteration is the hand-off (chunk and weights on the
     # wire, decoding, checks, batch assembly, swapping the weights in)

@@ -232,10 +232,25 @@ class RslSide:
         self.obs = _random_obs(n, self.gen)
         groups = {"actor": list(_obs_dims()), "critic": list(_obs_dims())}
         dist = {"class_name": "GaussianDistribution", "init_std": RunConfig().policy.init_std}
-        actor = MLPModel(self.obs, groups, "actor", NUM_ACTIONS, hidden_dims=self.actor_hidden,
-                         activation="elu", obs_normalization=True, distribution_cfg=dist)
-        critic = MLPModel(self.obs, groups, "critic", 1, hidden_dims=self.critic_hidden,
-                          activation="elu", obs_normalization=True)
+        actor = MLPModel(
+            self.obs,
+            groups,
+            "actor",
+            NUM_ACTIONS,
+            hidden_dims=self.actor_hidden,
+            activation="elu",
+            obs_normalization=True,
+            distribution_cfg=dist,
+        )
+        critic = MLPModel(
+            self.obs,
+            groups,
+            "critic",
+            1,
+            hidden_dims=self.critic_hidden,
+            activation="elu",
+            obs_normalization=True,
+        )
         storage = RolloutStorage("rl", n, t, self.obs, [NUM_ACTIONS], "cpu")
         self.ppo = PPO(
             actor, critic, storage, num_learning_epochs=alg.num_epochs,
@@ -332,8 +347,10 @@ def main() -> None:
     ratios = [a["s"] / b["s"] for a, b in zip(r_rsl, r_ours, strict=True)]
     ratio = _median_run(r_rsl)["s"] / _median_run(r_ours)["s"]
     verdict = "met" if ratio >= 1.0 else "not met"
-    print(f"ours / rsl-rl samples/s: {ratio:.2f} (goal >= 1.0: {verdict}); per round: "
-          + " ".join(f"{x:.2f}" for x in ratios))
+    print(
+        f"ours / rsl-rl samples/s: {ratio:.2f} (goal >= 1.0: {verdict}); per round: "
+        + " ".join(f"{x:.2f}" for x in ratios)
+    )
     m = _median_run(r_ours)
     rest = m["s"] - m["ppo_s"] - m["distill_s"]
     print(

@@ -235,8 +235,9 @@ def read_csv(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def time_to_walk(rows: list[dict], run_dir: Path, config: Path, out: Path, episodes: int,
-                 every_min: float = 5.0) -> str:
+def time_to_walk(
+    rows: list[dict], run_dir: Path, config: Path, out: Path, episodes: int, every_min: float = 5.0
+) -> str:
     """Flat eta (levels 0-1, student path) of the checkpoint nearest to every ``every_min``
     minutes of the run, as a Markdown table, and the first time it is at most 0.20."""
     ckpts = {int(p.stem.split("_")[1]): p for p in (run_dir / "checkpoints").glob("model_*.pt")}
@@ -297,8 +298,13 @@ def main() -> None:
     parser.add_argument("--interval", type=float, default=30.0, help="s between samples")
     parser.add_argument("--window", type=float, default=5.0, help="min, success-rate window")
     parser.add_argument("--eval-episodes", type=int, default=3, help="0: no evaluation")
-    parser.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
-                        help="one config field (YAML value), e.g. cluster.chunks_ahead=2")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="PATH=VALUE",
+        help="one config field (YAML value), e.g. cluster.chunks_ahead=2",
+    )
     parser.add_argument("--init", type=Path, help="checkpoint the learner starts from")
     parser.add_argument("--port", type=int, default=17447, help="router port")
     parser.add_argument("--metrics-base", type=int, default=19100)
@@ -344,8 +350,10 @@ def main() -> None:
         cluster = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
     rec = Recorder(args.metrics_base, args.actors, args.window * 60)
     t0 = time.monotonic()
-    print(f"learning run: {args.config.name}, {args.actors} actors, {args.minutes:g} min, "
-          f"load average before {load:.2f}; samples every {args.interval:g} s into {out}")
+    print(
+        f"learning run: {args.config.name}, {args.actors} actors, {args.minutes:g} min, "
+        f"load average before {load:.2f}; samples every {args.interval:g} s into {out}"
+    )
     try:
         while (wall := time.monotonic() - t0) < args.minutes * 60:
             if cluster.poll() is not None:

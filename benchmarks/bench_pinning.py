@@ -104,9 +104,11 @@ def main() -> None:
         print(f"round {r + 1} ({', '.join(order)}): pinned {rates['pinned'][-1]:,.0f}, "
               f"unpinned {rates['unpinned'][-1]:,.0f} env-steps/s", flush=True)  # fmt: skip
     ratios = [a / b for a, b in zip(rates["pinned"], rates["unpinned"], strict=True)]
-    print(f"pinned {statistics.median(rates['pinned']):,.0f}, unpinned "
-          f"{statistics.median(rates['unpinned']):,.0f} env-steps/s (medians); pinned / "
-          f"unpinned {statistics.median(ratios):.2f} ({min(ratios):.2f}-{max(ratios):.2f})")
+    print(
+        f"pinned {statistics.median(rates['pinned']):,.0f}, unpinned "
+        f"{statistics.median(rates['unpinned']):,.0f} env-steps/s (medians); pinned / "
+        f"unpinned {statistics.median(ratios):.2f} ({min(ratios):.2f}-{max(ratios):.2f})"
+    )
 
 
 if __name__ == "__main__":

@@ -73,6 +73,7 @@ def transport(secure: bool, messages: dict[str, bytes], creds_dir: Path) -> dict
     from services.router.access_control import access_control
 
     endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_port()}"
+
     def creds(role: str) -> Credentials | None:  # the actor's: the identity of id "bench"
         folder = creds_dir / "actors" / "bench" if role == "actor" else creds_dir
         return Credentials.load(folder, role) if secure else None

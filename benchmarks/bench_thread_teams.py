@@ -74,6 +74,7 @@ def main() -> None:
         res = child(args.mode, args.steps, args.envs, args.repeats)
         print(json.dumps(res))
         os._exit(0)  # the parked handler thread must not hold the process
+
     def run(mode: str) -> dict:
         out = subprocess.run(
             [sys.executable, __file__, "--mode", mode, "--envs", str(args.envs),

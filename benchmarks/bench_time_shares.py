@@ -88,8 +88,7 @@ BUCKETS: list[tuple[str, str, str, bool]] = [
     ("services.learner.service", "LearnerService.next_batch", "batch assembly", False),
 ]  # fmt: skip
 # blocking calls: a stack ending in one is idle, unless a bucket above names what it waits for
-WAITS = {"Event.wait", "Condition.wait", "Thread.join", "Queue.get", "Popen.wait",
-         "Popen._wait"}
+WAITS = {"Event.wait", "Condition.wait", "Thread.join", "Queue.get", "Popen.wait", "Popen._wait"}
 ORDER = ["physics", "depth rendering", "policy forward", "observation and reward",
          "rollout assembly", "taking in weights", "encoding and publishing",
          "waiting for weights or slots", "batch assembly", "update", "reporting", "checkpoint",
@@ -297,9 +296,11 @@ def main() -> None:
               "load_before": load, "env_steps_per_s": {**rates, "with / without": ratio},
               "seconds": run["wall"], "rate": args.rate, "shares": shares}  # fmt: skip
     (out / "shares.json").write_text(json.dumps(result, indent=1))
-    print(f"{args.config.name} {' '.join(args.set)}, {args.actors} actors, load average "
-          f"before {load:.2f}; env-steps/s without py-spy {rates['without'][0]:.0f} and "
-          f"{rates['without'][1]:.0f}, with it {rates['with']:.0f} ({ratio:.2f})")
+    print(
+        f"{args.config.name} {' '.join(args.set)}, {args.actors} actors, load average "
+        f"before {load:.2f}; env-steps/s without py-spy {rates['without'][0]:.0f} and "
+        f"{rates['without'][1]:.0f}, with it {rates['with']:.0f} ({ratio:.2f})"
+    )
     print(table(shares, run["wall"]))
 
 

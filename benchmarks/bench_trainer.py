@@ -137,8 +137,10 @@ def main() -> None:
     collect = statistics.median(t["collect"] / t["wall"] for t in res["trainer"])
     update = statistics.median(t["update"] / t["wall"] for t in res["trainer"])
     per_it = statistics.median(t["wall"] for t in res["trainer"]) / args.iterations
-    print(f"trainer time (medians): collect {collect:.0%} (env + policy inference), update "
-          f"{update:.0%}, {per_it:.2f} s per iteration")
+    print(
+        f"trainer time (medians): collect {collect:.0%} (env + policy inference), update "
+        f"{update:.0%}, {per_it:.2f} s per iteration"
+    )
 
 
 if __name__ == "__main__":

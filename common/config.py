@@ -36,7 +36,6 @@ TERRAINS: tuple[str, ...] = TRAIN_TASKS + EVAL_TERRAINS
 TEACHER, STUDENT = 0, 1
 
 
-
 class ConfigError(ValueError):
     """A configuration value is invalid; the message names the field path."""
 
@@ -289,8 +288,7 @@ class RewardConfig(_Model):
             unknown = set(term.params) - set(known.params)
             if unknown:
                 raise ValueError(
-                    f"term {name!r} takes parameters {sorted(known.params)}, "
-                    f"got {sorted(unknown)}"
+                    f"term {name!r} takes parameters {sorted(known.params)}, got {sorted(unknown)}"
                 )
             for param, value in term.params.items():
                 try:

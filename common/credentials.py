@@ -161,9 +161,9 @@ def actor_name(cert_path: str | Path) -> str | None:
     cn = str(names[0].value) if names else ""
     if cn == "actor":
         return None
-    if not (cn.startswith(ACTOR_CN) and _is_actor_name(cn[len(ACTOR_CN):])):
+    if not (cn.startswith(ACTOR_CN) and _is_actor_name(cn[len(ACTOR_CN) :])):
         raise CredentialsError(f"{cert_path}: common name {cn!r} is not an actor identity")
-    return cn[len(ACTOR_CN):]
+    return cn[len(ACTOR_CN) :]
 
 
 @dataclass
@@ -203,7 +203,8 @@ def actor_identity(folder: str | Path, actor: str | None) -> ActorIdentity:
         )  # fmt: skip
     if not (folder / "actor.pem").is_file():
         raise CredentialsError(
-            f"{folder} holds no actor identity" + (f" for actor {actor!r}" if actor else "")
+            f"{folder} holds no actor identity"
+            + (f" for actor {actor!r}" if actor else "")
             + " (make one with: python -m common.credentials add-actor DIR NAME)"
         )
     creds = Credentials.load(folder, "actor")

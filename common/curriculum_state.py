@@ -380,8 +380,7 @@ class CurriculumState:
         limit = cfg.cluster.max_slots if max_slots is None else max_slots
         state = cls(cfg, max_slots=max(limit, len(msg.slots)))
         state.slots = [
-            Slot(s.slot, s.task, s.level, s.group, s.actor, s.last_actor, s.ran)
-            for s in msg.slots
+            Slot(s.slot, s.task, s.level, s.group, s.actor, s.last_actor, s.ran) for s in msg.slots
         ]
         state.counters = {TRAIN_TASKS.index(k): v.model_copy() for k, v in msg.counters.items()}
         state.ignored = dict(msg.ignored)

@@ -580,8 +580,7 @@ class Go1VecEnv:
 
     def _resample_commands(self) -> None:
         due = np.flatnonzero(
-            (self.episode_step % self._resample_steps == 0) & (self.episode_step > 0)
-            & ~self._held
+            (self.episode_step % self._resample_steps == 0) & (self.episode_step > 0) & ~self._held
         )
         if due.size:
             self.commands[due], self.heading[due] = sample_commands(

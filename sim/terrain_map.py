@@ -109,7 +109,10 @@ def box_xml(
 
 
 def ramp_xml(
-    ramp: tuple[float, float, float, float], ox: float, oy: float, span: tuple[float, float],
+    ramp: tuple[float, float, float, float],
+    ox: float,
+    oy: float,
+    span: tuple[float, float],
     rgba: str,
 ) -> str:
     """Rotated box whose top face is the ramp plane over tile-local y in ``span``; thick

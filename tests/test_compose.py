@@ -134,7 +134,6 @@ class Cluster:
         return self.value(self.fresh("max(learner_iteration)", since))
 
 
-
 def _docker_ready() -> None:
     for tool in ("docker", "debootstrap", "chromium"):
         if shutil.which(tool) is None:

@@ -129,8 +129,12 @@ def test_the_access_control_grants_each_identity_its_own_keys_only(tmp_path: Pat
     policy = next(p for p in acl["policies"] if p["id"] == "actor.a")
     puts = [k for i in policy["rules"] for k in rules[i]["key_exprs"]
             if rules[i]["flows"] == ["ingress"] and rules[i]["messages"] == ["put"]]  # fmt: skip
-    tokens = [k for i in policy["rules"] for k in rules[i]["key_exprs"]
-              if rules[i]["messages"] == ["liveliness_token"] and rules[i]["flows"] == ["ingress"]]
+    tokens = [
+        k
+        for i in policy["rules"]
+        for k in rules[i]["key_exprs"]
+        if rules[i]["messages"] == ["liveliness_token"] and rules[i]["flows"] == ["ingress"]
+    ]
     assert puts == ["cts/*/rollout/a", "cts/*/outcomes/a"]
     assert tokens == ["cts/*/alive/actor/a/*"]
     everything = json.dumps(acl)

@@ -169,7 +169,7 @@ def test_dashboard_panels_have_units_ranges_and_the_run_variable() -> None:
     level = next(p for p in board["panels"] if "curriculum_level_mean" in p["targets"][0]["expr"])
     assert level["fieldConfig"]["defaults"]["max"] == NUM_LEVELS - 1
     assert "curriculum_slots" in level["targets"][0]["expr"]  # a terrain without slots: none
-    success = [p for p in board["panels"] if "outcome=\"success\"" in p["targets"][0]["expr"]]
+    success = [p for p in board["panels"] if 'outcome="success"' in p["targets"][0]["expr"]]
     assert any("rate(curriculum_episodes_total" in p["targets"][0]["expr"] for p in success)
     drops = next(p for p in board["panels"] if "messages_dropped" in p["targets"][0]["expr"])
     assert drops["targets"][0]["expr"].endswith("or vector(0)")  # 0, not "No data"
@@ -201,7 +201,8 @@ def test_services_restart_wait_on_health_and_keep_their_data() -> None:
                 assert cond == {"condition": "service_healthy"}, f"{name} -> {dep}"
     # the run folder is the config's trainer.log_dir under the image's working directory
     workdir = next(
-        ln.split()[1] for ln in (ROOT / "deploy/compose/Dockerfile").read_text().splitlines()
+        ln.split()[1]
+        for ln in (ROOT / "deploy/compose/Dockerfile").read_text().splitlines()
         if ln.startswith("WORKDIR ")
     )
     runs = f"runs:{workdir}/{RunConfig().trainer.log_dir}"
@@ -212,9 +213,7 @@ def test_services_restart_wait_on_health_and_keep_their_data() -> None:
     assert set(SPEC["volumes"]) == {"runs", "prometheus", *(f"credentials-{r}" for r in roles)}
 
 
-def test_the_actor_takes_its_run_name_from_the_config_it_is_given(
-    tmp_path, monkeypatch
-) -> None:
+def test_the_actor_takes_its_run_name_from_the_config_it_is_given(tmp_path, monkeypatch) -> None:
     from services.actor.__main__ import run_name
 
     cfg = tmp_path / "run.yaml"

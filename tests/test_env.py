@@ -471,8 +471,13 @@ def test_the_waypoint_term_rewards_a_straight_walk_from_the_spawn(seed: int) -> 
     vx, pos, values = 0.6, env.spawn_xy.copy(), []
     while not env.waypoints.goal_reached[0]:
         env.waypoints.update(pos)
-        s = make_state(1, commands=[[vx, 0.0, 0.0]], lin_vel_world=[[vx, 0.0, 0.0]],
-                       base_pos=[[pos[0, 0], pos[0, 1], 0.3]], waypoint=env.waypoints.target())
+        s = make_state(
+            1,
+            commands=[[vx, 0.0, 0.0]],
+            lin_vel_world=[[vx, 0.0, 0.0]],
+            base_pos=[[pos[0, 0], pos[0, 1], 0.3]],
+            waypoint=env.waypoints.target(),
+        )
         values.append(float(call("waypoint", s)[0]))
         pos[0, 0] += vx * env.policy_dt
         assert len(values) < 2000, "the walk never reached the goal"

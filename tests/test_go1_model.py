@@ -54,7 +54,9 @@ def test_joints_carry_the_configs_passive_terms(damping, friction, armature) -> 
     robot = RobotConfig(joint_damping=damping, joint_friction=friction, joint_armature=armature)
     default = RobotConfig()
     if (damping, friction, armature) == (
-        default.joint_damping, default.joint_friction, default.joint_armature
+        default.joint_damping,
+        default.joint_friction,
+        default.joint_armature,
     ):
         robot = None  # scene_xml's default is the config's
     m = mujoco.MjModel.from_xml_string(go1.scene_xml(FLOOR, 2, robot=robot))

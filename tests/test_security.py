@@ -246,8 +246,11 @@ def test_an_actor_identity_cannot_act_as_learner_or_curriculum(
             got, _ = query_reply(other, k.assign, b"x", 2.0)
         finally:
             other.close()
-        tokens = [str(r.ok.key_expr) for r in observer.liveliness().get(f"{k.root}/alive/**",
-                                                                          timeout=2.0) if r.ok]
+        tokens = [
+            str(r.ok.key_expr)
+            for r in observer.liveliness().get(f"{k.root}/alive/**", timeout=2.0)
+            if r.ok
+        ]
         time.sleep(1.0)
     finally:
         for e in (*subs, *queryables, fake_learner, fake_curriculum, spy):
@@ -298,8 +301,10 @@ def test_an_actor_identity_speaks_for_its_own_actor_id_only(
                        20, f"the {service}'s wildcard_key drop")  # fmt: skip
 
         # bob's keys and wildcard keys never reach a service; eve's own key does
-        rollouts, outcomes = _drops(secure, "learner", "rollout"), _drops(
-            secure, "curriculum", "outcomes")
+        rollouts, outcomes = (
+            _drops(secure, "learner", "rollout"),
+            _drops(secure, "curriculum", "outcomes"),
+        )
         bobs = encode(OUTCOMES, Outcomes(actor="bob", session=S1, outcomes=[]))
         for key in (k.rollout("bob"), f"{k.root}/rollout/*", f"{k.root}/**"):
             eve.put(key, _chunk(secure, "bob", S1, 0), **RELIABLE)
@@ -508,8 +513,11 @@ def test_bombs_leave_every_service_answering_with_bounded_memory(
         grown = secure.rss_mib(name) - before
         print(f"{name}: resident memory {before:.0f} MiB, grew by {grown:.0f} MiB")
         assert grown < RSS_BOUND_MIB, f"{name}: resident memory grew by {grown:.0f} MiB"
-    assert all(p.poll() is None for n, p in secure.procs.items() if n in ("router", "learner",
-                                                                          "curriculum"))
+    assert all(
+        p.poll() is None
+        for n, p in secure.procs.items()
+        if n in ("router", "learner", "curriculum")
+    )
 
 
 # ---------------------------------------------------------------------- one of each
@@ -579,9 +587,7 @@ def test_an_actor_takes_weights_only_from_a_live_learner_and_never_older() -> No
     assert drops[("weights", "unknown_learner")] == 2 and drops[("weights", "old_version")] == 1
 
 
-def test_published_weights_used_late_are_logged_at_most_once_a_while(
-    caplog, monkeypatch
-) -> None:
+def test_published_weights_used_late_are_logged_at_most_once_a_while(caplog, monkeypatch) -> None:
     from services.learner.service import weights_message
 
     actor, learner = _bare_actor()
@@ -608,7 +614,6 @@ def test_published_weights_used_late_are_logged_at_most_once_a_while(
         actor._late_logged_at -= actor.drops.interval  # the interval has passed
         swap(5, 2.0)
         assert "weights v5 in use 2.0" in caplog.text and "2 late swaps" in caplog.text
-
 
 
 # ---------------------------------------------------------------------- links held half-open

@@ -44,7 +44,6 @@ CONFIG = ROOT / "configs" / "compact_cpu.yaml"
 ACTORS = 2
 
 
-
 def scrape(url: str) -> dict[tuple[str, str], float]:
     """(metric name, its labels as text) -> value, from one metrics endpoint ({} when down)."""
     try:
@@ -252,9 +251,7 @@ def test_prometheus_finds_every_service_through_the_discovery_files(job: Job, tm
     try:
         want = {"learner": 1.0, "curriculum": 1.0, "actor-0": 1.0, "actor-1": 1.0}
         wait_for("Prometheus scraping all four services", lambda: up() == want, 120, every=2)
-        [sample] = json.loads(get("/api/v1/query?query=curriculum_slots_leased"))["data"][
-            "result"
-        ]
+        [sample] = json.loads(get("/api/v1/query?query=curriculum_slots_leased"))["data"]["result"]
         assert sample["metric"]["job"] == "curriculum" and sample["metric"]["slurm_job"] == job.id
         cells = wait_for("the console page with all six terrains", console_rows, 120, every=5)
         for terrain, (slots, level, success, _) in cells.items():

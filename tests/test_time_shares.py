@@ -90,7 +90,8 @@ def test_real_samples_of_a_stepping_env_are_mostly_physics(tmp_path: Path) -> No
     """py-spy (the dev extra) samples a process that steps a small env; its raw output parses
     into per-thread buckets, and the env's stepping shows up as physics and env code."""
     script = tmp_path / "step.py"
-    script.write_text(textwrap.dedent(f"""
+    script.write_text(
+        textwrap.dedent(f"""
         import sys, time
         sys.path.insert(0, {str(ROOT)!r})
         import numpy as np
@@ -103,7 +104,8 @@ def test_real_samples_of_a_stepping_env_are_mostly_physics(tmp_path: Path) -> No
         end = time.monotonic() + 6
         while time.monotonic() < end:
             env.step(np.zeros((8, 12), np.float32))
-    """))
+    """)
+    )
     proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "ready"

@@ -31,8 +31,23 @@ def test_the_walk_is_written_as_a_gif_of_rendered_frames(tmp_path: Path) -> None
     # first imported, which in this test process happened long before
     ckpt, config = _setup(tmp_path)
     out = tmp_path / "walk.gif"
-    args = ["--checkpoint", str(ckpt), "--config", str(config), "--terrain", "ascend",
-            "--level", "1", "--seconds", "0.3", "--size", "96", "64", "--out", str(out)]
+    args = [
+        "--checkpoint",
+        str(ckpt),
+        "--config",
+        str(config),
+        "--terrain",
+        "ascend",
+        "--level",
+        "1",
+        "--seconds",
+        "0.3",
+        "--size",
+        "96",
+        "64",
+        "--out",
+        str(out),
+    ]
     env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
     done = subprocess.run([sys.executable, "-m", "evaluation.video", *args], env=env,
                           cwd=ROOT, capture_output=True, text=True, timeout=180)  # fmt: skip

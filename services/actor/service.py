@@ -412,8 +412,7 @@ class ActorService(Service):
         _, level, _ = self.env.next_assignment()
         ours = {int(s): int(level[e]) for e, s in enumerate(self.pending_slot) if s >= 0}
         slots = [
-            a.model_copy(update={"level": ours[a.slot]}) if a.slot in ours else a
-            for a in msg.slots
+            a.model_copy(update={"level": ours[a.slot]}) if a.slot in ours else a for a in msg.slots
         ]
         self._assign(np.arange(self.env.num_envs), slots)
         log.info(

@@ -88,7 +88,6 @@ class BadBatchError(ValueError):
     was undone."""
 
 
-
 @dataclass
 class UpdateStats:
     """What one update did (means over its mini-batches)."""

@@ -400,7 +400,10 @@ class LearnerService(Service):
                 return None
             if time.monotonic() - last_publish > REPUBLISH_S:  # e.g. actors that missed it
                 payload = weights_message(
-                    self.alg.policy, self.session_id, self.iteration, self._share,
+                    self.alg.policy,
+                    self.session_id,
+                    self.iteration,
+                    self._share,
                     self.chunks_done(),
                 )  # with what is in flight now: chunks may have been dropped since
                 with self._weights_lock:

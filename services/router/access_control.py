@@ -128,6 +128,7 @@ def access_control(access: ActorAccess) -> dict:
 def own_rows(actor: str) -> list[tuple[str, list[str], list[str]]]:
     """The actor rows for the identity of ``actor``: its own id in place of the wildcard
     in the ``OWN`` keys of its ingress rows."""
+
     def own(key: str) -> str:
         return key.replace("/*", f"/{actor}", 1) if key in OWN else key
 
