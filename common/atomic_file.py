@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import json
 import os
 import secrets
 from collections.abc import Callable
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 
 class WriteError(OSError):
@@ -94,3 +95,17 @@ def _replace(tmp: Path, path: Path, previous: Path | None) -> None:
             with contextlib.suppress(OSError):
                 os.replace(previous, path)
         raise
+
+
+def previous_path(path: str | Path) -> Path:
+    """Where ``save_json_atomic`` keeps the file it replaced: ``<name>.prev``."""
+    path = Path(path)
+    return path.with_name(f"{path.name}.prev")
+
+
+def save_json_atomic(data: Any, path: str | Path) -> None:
+    """Write ``data`` as JSON to ``path`` atomically and durably (``write_atomic``: a reader
+    sees the old file or the new one, never a partial one), the file it replaces kept as
+    ``previous_path(path)``. Raises ``WriteError`` (an ``OSError``), the old files intact."""
+    text = json.dumps(data, indent=1).encode()
+    write_atomic(path, lambda f: f.write(text), keep_previous=previous_path(path))

@@ -24,6 +24,7 @@ from pydantic import (
     model_validator,
 )
 
+from common.keys import ID_PATTERN
 from sim.reward_terms import REWARD_TERMS
 from sim.terrains import NUM_LEVELS, TERRAIN_SPECS
 
@@ -517,7 +518,7 @@ class ClusterConfig(_Model):
 
 
 class RunConfig(_Model):
-    name: str = Field("cts-moe", pattern=r"^[A-Za-z0-9_\-]+$")
+    name: str = Field("cts-moe", pattern=ID_PATTERN)
     seed: int = 0
     student_fraction: float = Field(0.15, ge=0, le=1, description="share of student-group envs")
     env: EnvConfig = EnvConfig()

@@ -49,6 +49,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from common.atomic_file import write_atomic
+from common.keys import ID_PATTERN
 
 SERVICE_ROLES = ("learner", "curriculum", "observer")  # one client identity each
 ROLES = (*SERVICE_ROLES, "actor")  # "actor": the shared actor identity (--shared-actor)
@@ -57,7 +58,7 @@ ACTOR_BUNDLE = "actor-bundle"  # the shared actor identity, as a machine needs i
 ACTORS = "actors"  # one folder per actor identity
 ACCESS = Path("access") / "actors.json"  # the router's list of actor identities
 ACTOR_CN = "actor."  # an actor identity's common name: actor.<actor id>
-_ACTOR_NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")  # an actor id (``common.keys``)
+_ACTOR_NAME = re.compile(ID_PATTERN)
 DEFAULT_HOSTS = ("localhost", "127.0.0.1", "router")  # "router": compose's service name
 VALID_DAYS = 365
 

@@ -53,9 +53,10 @@ from typing import Annotated, Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from common.atomic_file import write_atomic
+from common.atomic_file import previous_path, save_json_atomic
 from common.config import NUM_LEVELS, STUDENT, TEACHER, TRAIN_TASKS, RunConfig
 from common.curriculum_rule import is_allowed
+from common.keys import ID_PATTERN
 from common.messages import CurriculumSummary, Outcome, Outcomes, SlotAssignment
 
 log = logging.getLogger(__name__)
@@ -63,7 +64,7 @@ log = logging.getLogger(__name__)
 STATE_FORMAT = 1
 MAX_STATE_BYTES = 256 << 20  # a larger state file is refused unread
 
-_ActorName = Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]+$")]
+_ActorName = Annotated[str, Field(pattern=ID_PATTERN)]
 
 # reasons an outcome is ignored (counted in ``CurriculumState.ignored``)
 UNKNOWN_SLOT, NOT_LEASED, STALE, CONTRADICTORY, FORBIDDEN = (
@@ -435,20 +436,6 @@ class CurriculumState:
             notes.append(f"restored {slots} slots (leases of {actors} actors) from {candidate}")
             return state, "; ".join(notes)
         return cls(cfg), "; ".join(notes or [f"no state file at {path}"]) + ": starting fresh"
-
-
-def previous_path(path: str | Path) -> Path:
-    """Where ``save_json_atomic`` keeps the file it replaced: ``<name>.prev``."""
-    path = Path(path)
-    return path.with_name(f"{path.name}.prev")
-
-
-def save_json_atomic(data: Any, path: str | Path) -> None:
-    """Write ``data`` as JSON to ``path`` atomically and durably (``write_atomic``: a reader
-    sees the old file or the new one, never a partial one), the file it replaces kept as
-    ``previous_path(path)``. Raises ``WriteError`` (an ``OSError``), the old files intact."""
-    text = json.dumps(data, indent=1).encode()
-    write_atomic(path, lambda f: f.write(text), keep_previous=previous_path(path))
 
 
 def _read_capped(path: Path) -> bytes:

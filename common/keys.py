@@ -23,8 +23,9 @@ from __future__ import annotations
 
 import re
 
-_NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
-SESSION_ID = r"^[0-9a-f]{16}$"
+ID_PATTERN = r"^[A-Za-z0-9_\-]{1,64}$"  # run names and actor ids, everywhere
+SESSION_PATTERN = r"^[0-9a-f]{16}$"  # a service's session id (``Service.session_id``)
+_NAME = re.compile(ID_PATTERN)
 
 
 class Keys:
@@ -62,8 +63,8 @@ class Keys:
         return actor, session
 
     @staticmethod
-    def last_chunk(key: str) -> str:
-        """The last path element of a key (an actor id)."""
+    def last_segment(key: str) -> str:
+        """The last segment of a key (an actor id, a session id)."""
         return str(key).rsplit("/", 1)[-1]
 
 

@@ -11,6 +11,7 @@ from typing import Annotated
 from pydantic import BaseModel, ConfigDict, Field
 
 from common.config import NUM_LEVELS, TRAIN_TASKS
+from common.keys import ID_PATTERN, SESSION_PATTERN
 
 ROLLOUT, WEIGHTS, OUTCOMES, ASSIGN_REQUEST, ASSIGNMENTS = (
     "rollout", "weights", "outcomes", "assign_request", "assignments",
@@ -20,8 +21,6 @@ CONFIG, CURRICULUM_STATE, CURRICULUM_SUMMARY, PROGRESS = (
 )  # fmt: skip
 
 ActorId = str
-_ID = r"^[A-Za-z0-9_\-]{1,64}$"
-_SESSION = r"^[0-9a-f]{16}$"  # a service's session id (``common/keys.py``)
 
 
 class _Msg(BaseModel):
@@ -36,8 +35,8 @@ class EpisodeSummary(_Msg):
 
 
 class RolloutHeader(_Msg):
-    actor: ActorId = Field(pattern=_ID)
-    session: str = Field(pattern=_SESSION, description="the actor's session id")
+    actor: ActorId = Field(pattern=ID_PATTERN)
+    session: str = Field(pattern=SESSION_PATTERN, description="the actor's session id")
     chunk: int = Field(ge=0, description="the actor session's chunk counter, from 0")
     policy_version: int = Field(ge=0, description="oldest weights version in the chunk")
     num_steps: int = Field(ge=1)
@@ -55,12 +54,12 @@ class ConfigReply(_Msg):
 
 class WeightsHeader(_Msg):
     version: int = Field(ge=0, description="policy version = learner iteration")
-    learner_session: str = Field(pattern=_SESSION, description="the learner's session id")
+    learner_session: str = Field(pattern=SESSION_PATTERN, description="the learner's session id")
     published_at: float = Field(0.0, description="sender's wall clock at publishing, s")
     chunks_per_actor: int = Field(
         0, ge=0, description="an actor's share of a batch, in chunks (0: no limit)"
     )
-    chunks_done: dict[Annotated[str, Field(pattern=_ID)], int] = Field(
+    chunks_done: dict[Annotated[str, Field(pattern=ID_PATTERN)], int] = Field(
         default_factory=dict,
         description="per actor, its last chunk received less those still queued: the "
         "chunks it sent after that number are in flight (not yet used or dropped)",
@@ -89,15 +88,15 @@ class SlotAssignment(_Msg):
 
 
 class AssignRequest(_Msg):
-    actor: ActorId = Field(pattern=_ID)
-    session: str = Field(pattern=_SESSION, description="the actor's session id")
+    actor: ActorId = Field(pattern=ID_PATTERN)
+    session: str = Field(pattern=SESSION_PATTERN, description="the actor's session id")
     num_slots: int = Field(ge=1, le=4096)
 
 
 class Assignments(_Msg):
     """Slots leased to an actor, with their levels: the reply to ``AssignRequest``."""
 
-    actor: ActorId = Field(pattern=_ID)
+    actor: ActorId = Field(pattern=ID_PATTERN)
     slots: list[SlotAssignment]
 
 
@@ -117,8 +116,8 @@ class Outcome(_Msg):
 
 
 class Outcomes(_Msg):
-    actor: ActorId = Field(pattern=_ID)
-    session: str = Field(pattern=_SESSION, description="the actor's session id")
+    actor: ActorId = Field(pattern=ID_PATTERN)
+    session: str = Field(pattern=SESSION_PATTERN, description="the actor's session id")
     outcomes: list[Outcome]
 
 

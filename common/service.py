@@ -124,7 +124,7 @@ class Service:
             )
 
         def on_token(sample: zenoh.Sample) -> None:
-            other = Keys.last_chunk(str(sample.key_expr))
+            other = Keys.last_segment(str(sample.key_expr))
             if sample.kind == zenoh.SampleKind.PUT and other != self.session_id:
                 self.yield_to(other, what)
 

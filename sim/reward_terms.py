@@ -50,7 +50,7 @@ class RewardState:
     last_last_actions: np.ndarray  # [N, 12] a_{t-2}
     episode_step: np.ndarray  # [N] int, policy steps since reset (0 on the first step)
     base_height: np.ndarray  # [N] base height above the terrain under it, m
-    body_contact_force: np.ndarray  # [N, 9] |F| on trunk + 4 thighs + 4 calves, N
+    body_contact_force: np.ndarray  # [N, 13] |F| on trunk, 4 hips, 4 thighs, 4 calves, N
     foot_force: np.ndarray  # [N, 4, 3] world-frame contact force on each foot, N
     terminated: np.ndarray  # [N] bool, failure (not timeout)
     default_pose: np.ndarray  # [12] rad

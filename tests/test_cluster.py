@@ -18,7 +18,7 @@ import subprocess
 import sys
 import time
 import urllib.request
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import msgpack
@@ -26,6 +26,7 @@ import numpy as np
 import pytest
 from batches import random_batch
 from prometheus_client.parser import text_string_to_metric_families
+from waiting import wait_until
 
 from common.config import load_config
 from common.credentials import Credentials, make_credentials
@@ -87,15 +88,6 @@ def metric(port: int, name: str, **labels: str) -> float:
     except OSError:
         return float("nan")
     return sum(v for (n, lab), v in samples.items() if n == name and want <= set(lab))
-
-
-def wait_until(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return
-        time.sleep(0.5)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 ACTORS = ("a1", "a2", "a3")  # each has an identity of its own

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from waiting import wait_for
+from waiting import wait_until
 
 from common.config import NUM_LEVELS, TRAIN_TASKS, load_config
 from common.credentials import make_credentials
@@ -49,10 +49,16 @@ PLAN = core_plan(
     sorted(os.sched_getaffinity(0)), ACTORS, load_config(ROOT / CONFIG).cluster.max_policy_lag == 0
 )
 CHROMIUM_FLAGS = [
-    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
     "--hide-scrollbars",
-]  # fmt: skip
+]
 
 
 def _free_port() -> int:
@@ -74,10 +80,20 @@ class Cluster:
         self.cfg = load_config(ROOT / CONFIG)
 
     def compose(self, *args: str, timeout: float = 600) -> str:
-        cmd = ["docker", "compose", "-f", "compose.yaml", "-f", "compose.debian.yaml", "-f",
-               str(self.cores), *args]  # fmt: skip
-        p = subprocess.run(cmd, cwd=COMPOSE_DIR, env=self.env, capture_output=True, text=True,
-                           timeout=timeout)  # fmt: skip
+        cmd = [
+            "docker",
+            "compose",
+            "-f",
+            "compose.yaml",
+            "-f",
+            "compose.debian.yaml",
+            "-f",
+            str(self.cores),
+            *args,
+        ]
+        p = subprocess.run(
+            cmd, cwd=COMPOSE_DIR, env=self.env, capture_output=True, text=True, timeout=timeout
+        )
         assert p.returncode == 0, f"{' '.join(cmd)} failed:\n{p.stdout}\n{p.stderr}"
         return p.stdout
 
@@ -92,15 +108,20 @@ class Cluster:
             "com.docker.compose.container-number": str(index),
         }
         filters = [f"--filter=label={k}={v}" for k, v in labels.items()]
-        p = subprocess.run(["docker", "ps", "-aq", *filters], capture_output=True, text=True,
-                           check=True)  # fmt: skip
+        p = subprocess.run(
+            ["docker", "ps", "-aq", *filters], capture_output=True, text=True, check=True
+        )
         ids = p.stdout.split()
         assert len(ids) == 1, f"{service} {index}: containers {ids}"
         return ids[0]
 
     def inspect(self, container: str, field: str) -> str:
-        p = subprocess.run(["docker", "inspect", "-f", "{{" + field + "}}", container],
-                           capture_output=True, text=True, check=True)  # fmt: skip
+        p = subprocess.run(
+            ["docker", "inspect", "-f", "{{" + field + "}}", container],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
         return p.stdout.strip()
 
     def query(self, expr: str) -> list[dict[str, Any]]:
@@ -148,8 +169,9 @@ def _build_images() -> None:
     """Step 1: the Debian base image (once per machine), the wheelhouse, the images."""
     have_base = subprocess.run(["docker", "image", "inspect", BASE_IMAGE], capture_output=True)
     if have_base.returncode != 0:
-        subprocess.run([str(ROOT / "deploy/images/build-debian-base"), BASE_IMAGE], check=True,
-                       timeout=1200)  # fmt: skip
+        subprocess.run(
+            [str(ROOT / "deploy/images/build-debian-base"), BASE_IMAGE], check=True, timeout=1200
+        )
     subprocess.run([str(ROOT / "deploy/images/build-wheelhouse")], check=True, timeout=1200)
 
 
@@ -191,15 +213,16 @@ def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cluster]:
 
 def test_compose_up_trains_on_two_actors(cluster: Cluster) -> None:
     """Step 2: iterations appear, both actors are scraped and both feed the learner."""
-    wait_for("the learner reaching iteration 5", lambda: (cluster.iteration() or 0) >= 5, 420)
-    wait_for(
+    wait_until(lambda: (cluster.iteration() or 0) >= 5, 420, "the learner reaching iteration 5")
+    wait_until(
+        lambda: cluster.value('count(up{job="actor"} == 1)') == ACTORS,
+        120,
         f"{ACTORS} actors scraped by Prometheus",
-        lambda: cluster.value('count(up{job="actor"} == 1)') == ACTORS, 120,
-    )  # fmt: skip
-    wait_for(
-        f"{ACTORS} actors sending chunks to the learner",
+    )
+    wait_until(
         lambda: cluster.value("count(rate(learner_actor_env_steps_total[1m]) > 0)") == ACTORS,
         120,
+        f"{ACTORS} actors sending chunks to the learner",
     )
 
 
@@ -208,15 +231,24 @@ def test_the_services_run_unprivileged_each_actor_on_an_identity_of_its_own(
 ) -> None:
     """Step 2: every project container's process runs as uid 10001, not root, and the two
     actors took the two identities (their actor ids are the identities' names)."""
-    for service, index in [("router", 1), ("learner", 1), ("curriculum", 1),
-                           *(("actor", i) for i in range(1, ACTORS + 1))]:  # fmt: skip
+    for service, index in [
+        ("router", 1),
+        ("learner", 1),
+        ("curriculum", 1),
+        *(("actor", i) for i in range(1, ACTORS + 1)),
+    ]:
         pid = int(cluster.inspect(cluster.container(service, index), ".State.Pid"))
         status = Path(f"/proc/{pid}/status").read_text()  # the engine runs on this machine
         uids = next(ln.split()[1:] for ln in status.splitlines() if ln.startswith("Uid:"))
         assert set(uids) == {"10001"}, (service, index, uids)
     want = [f"actor-{i}" for i in range(ACTORS)]
-    wait_for(f"chunks from the actors {want}", lambda: sorted(cluster.by_label(
-        "rate(learner_actor_env_steps_total[1m]) > 0", "actor")) == want, 300)  # fmt: skip
+    wait_until(
+        lambda: (
+            sorted(cluster.by_label("rate(learner_actor_env_steps_total[1m]) > 0", "actor")) == want
+        ),
+        300,
+        f"chunks from the actors {want}",
+    )
 
 
 def test_the_core_plan_reaches_the_containers(cluster: Cluster) -> None:
@@ -300,8 +332,12 @@ def test_every_dashboard_expression_returns_data(cluster: Cluster) -> None:
 def _chromium(*args: str) -> str:
     profile = Path(os.environ.get("TMPDIR", "/tmp")) / f"cts-chromium-{secrets.token_hex(4)}"
     try:
-        p = subprocess.run(["chromium", *CHROMIUM_FLAGS, f"--user-data-dir={profile}", *args],
-                           capture_output=True, text=True, timeout=120)  # fmt: skip
+        p = subprocess.run(
+            ["chromium", *CHROMIUM_FLAGS, f"--user-data-dir={profile}", *args],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
     finally:
         shutil.rmtree(profile, ignore_errors=True)
     assert p.returncode == 0, p.stderr[-2000:]
@@ -326,8 +362,13 @@ def test_console_page_shows_all_six_terrains_with_data(cluster: Cluster) -> None
 
     def six_with_data() -> bool:
         rows.clear()
-        rows.update(re.findall(r'<tr class="terrain" data-terrain="(\w+)">(.*?)</tr>',
-                               _chromium("--dump-dom", page), re.S))  # fmt: skip
+        rows.update(
+            re.findall(
+                r'<tr class="terrain" data-terrain="(\w+)">(.*?)</tr>',
+                _chromium("--dump-dom", page),
+                re.S,
+            )
+        )
         return set(rows) == set(TRAIN_TASKS) and all(
             len(re.findall(r'<td class="num">\s*[0-9.]+\s*</td>', row)) == 4
             for row in rows.values()
@@ -347,15 +388,19 @@ def test_console_page_shows_all_six_terrains_with_data(cluster: Cluster) -> None
     _assert_not_blank(console_png)
 
     graph = f"{cluster.prometheus}/graph?" + urllib.parse.urlencode(
-        {"g0.expr": f'curriculum_level_mean{{run="{cluster.cfg.name}"}}', "g0.tab": "0",
-         "g0.range_input": "15m"}
-    )  # fmt: skip
+        {
+            "g0.expr": f'curriculum_level_mean{{run="{cluster.cfg.name}"}}',
+            "g0.tab": "0",
+            "g0.range_input": "15m",
+        }
+    )
     graph_dom = _chromium("--virtual-time-budget=15000", "--dump-dom", graph)
     for terrain in TRAIN_TASKS:
         assert f'terrain="{terrain}"' in graph_dom, f"graph page: no series for {terrain}"
     graph_png = cluster.artifacts / "prometheus_graph.png"
-    _chromium("--window-size=1200,900", "--virtual-time-budget=15000",
-              f"--screenshot={graph_png}", graph)  # fmt: skip
+    _chromium(
+        "--window-size=1200,900", "--virtual-time-budget=15000", f"--screenshot={graph_png}", graph
+    )
     _assert_not_blank(graph_png)
 
 
@@ -368,34 +413,43 @@ def test_a_killed_actor_and_a_crashed_learner_are_recovered(cluster: Cluster) ->
     per_actor = cluster.cfg.env.num_envs
     actor = cluster.container("actor", 1)
     subprocess.run(["docker", "kill", actor], check=True, capture_output=True)
-    wait_for(
+    wait_until(
+        lambda: cluster.value("curriculum_slots_leased") == (ACTORS - 1) * per_actor,
+        120,
         "the killed actor's slots back in the pool",
-        lambda: cluster.value("curriculum_slots_leased") == (ACTORS - 1) * per_actor, 120,
-    )  # fmt: skip
+    )
     before = cluster.iteration() or 0
-    wait_for("training on the remaining actor", lambda: (cluster.iteration() or 0) >= before + 3,
-             180)  # fmt: skip
+    wait_until(
+        lambda: (cluster.iteration() or 0) >= before + 3, 180, "training on the remaining actor"
+    )
     cluster.compose("start", "actor")
-    wait_for(
+    wait_until(
+        lambda: cluster.value("curriculum_slots_leased") == ACTORS * per_actor,
+        240,
         "the actor started again holding slots",
-        lambda: cluster.value("curriculum_slots_leased") == ACTORS * per_actor, 240,
-    )  # fmt: skip
+    )
 
     save = cluster.cfg.trainer.save_interval
-    wait_for(f"a checkpoint (iteration > {save})",
-             lambda: (cluster.iteration() or 0) > save + 2, 600)  # fmt: skip
+    wait_until(
+        lambda: (cluster.iteration() or 0) > save + 2, 600, f"a checkpoint (iteration > {save})"
+    )
     learner = cluster.container("learner")
     pid = int(cluster.inspect(learner, ".State.Pid"))
     # the engine runs here, so the container's process is one of this machine's
     assert b"services.learner" in Path(f"/proc/{pid}/cmdline").read_bytes(), pid
     os.kill(pid, signal.SIGKILL)
-    wait_for("the learner's container restarted by its policy",
-             lambda: int(cluster.inspect(learner, ".RestartCount")) >= 1, 120)  # fmt: skip
-    resumed = wait_for(
+    wait_until(
+        lambda: int(cluster.inspect(learner, ".RestartCount")) >= 1,
+        120,
+        "the learner's container restarted by its policy",
+    )
+    resumed = wait_until(
+        lambda: re.findall(
+            r"resumed from \S+model_(\d+)\.pt at iteration (\d+)", cluster.logs("learner")
+        ),
+        180,
         "the learner resuming from its checkpoint",
-        lambda: re.findall(r"resumed from \S+model_(\d+)\.pt at iteration (\d+)",
-                           cluster.logs("learner")), 180,
-    )  # fmt: skip
+    )
     ckpt, at = (int(v) for v in resumed[-1])
     # the newest checkpoint before the crash: the last multiple of save_interval the dead
     # learner reached (or the one before it, if it died while writing that one)
@@ -405,10 +459,11 @@ def test_a_killed_actor_and_a_crashed_learner_are_recovered(cluster: Cluster) ->
     newest = reached // save * save
     assert ckpt == at and at >= save and at in (newest, newest - save), (resumed, reached)
     restarted = time.time()
-    wait_for(
+    wait_until(
+        lambda: (cluster.iteration(since=restarted) or 0) >= at + 3,
+        300,
         "the restarted learner training past its checkpoint",
-        lambda: (cluster.iteration(since=restarted) or 0) >= at + 3, 300,
-    )  # fmt: skip
+    )
 
 
 def test_down_and_up_continue_at_the_same_iteration_and_levels(cluster: Cluster) -> None:
@@ -425,16 +480,16 @@ def test_down_and_up_continue_at_the_same_iteration_and_levels(cluster: Cluster)
         levels = cluster.by_label("curriculum_level_mean", "terrain")
         return (b[0], b[1], levels) if a == b and b[0] and b[1] else None
 
-    iteration, slots, levels = wait_for("the cluster holding still", still, 120, every=0)
+    iteration, slots, levels = wait_until(still, 120, "the cluster holding still", every=0)
     cluster.compose("down", timeout=300)
     assert not cluster.query("up"), "Prometheus still answers after down"
     up_at = time.time()
     cluster.compose("up", "-d", "router", "learner", "curriculum", "prometheus")
-    again = wait_for("the learner scraped after up", lambda: cluster.iteration(since=up_at), 300)
+    again = wait_until(lambda: cluster.iteration(since=up_at), 300, "the learner scraped after up")
     assert again == iteration
     assert re.search(rf"resumed from \S+ at iteration {iteration:.0f}\b", cluster.logs("learner"))
     fresh_slots = cluster.fresh(slots_q, up_at, of="curriculum_slots_free")
-    wait_for("the curriculum scraped after up", lambda: cluster.query(fresh_slots), 120)
+    wait_until(lambda: cluster.query(fresh_slots), 120, "the curriculum scraped after up")
     assert cluster.by_label(fresh_slots, "terrain", "level") == slots
     said = r"restored slots per level \(0/1/\.\.\.\): (.*)"
     restored = re.findall(said, cluster.logs("curriculum"))
@@ -444,5 +499,8 @@ def test_down_and_up_continue_at_the_same_iteration_and_levels(cluster: Cluster)
     fresh_levels = cluster.fresh("curriculum_level_mean", up_at, of="curriculum_slots_free")
     assert cluster.by_label(fresh_levels, "terrain") == pytest.approx(levels)
     cluster.compose("up", "-d", "--scale", f"actor={ACTORS}", *SERVICES)
-    wait_for("training going on after up",
-             lambda: (cluster.iteration(since=up_at) or 0) >= iteration + 3, 420)  # fmt: skip
+    wait_until(
+        lambda: (cluster.iteration(since=up_at) or 0) >= iteration + 3,
+        420,
+        "training going on after up",
+    )

@@ -23,6 +23,7 @@ from pathlib import Path
 import msgpack
 import pytest
 import zenoh
+from waiting import wait_until
 
 from common.curriculum_state import CurriculumStateMsg
 from common.keys import Keys
@@ -51,17 +52,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _until(pred: Callable[[], object], timeout: float, what: str) -> object:
-    end = time.monotonic() + timeout
-    while True:
-        got = pred()
-        if got:
-            return got
-        if time.monotonic() > end:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.05)
 
 
 class Service:
@@ -158,7 +148,7 @@ class Cluster:
                 return True
             return False
 
-        _until(check, timeout, what)
+        wait_until(check, timeout, what)
         return found[0]
 
     def wait_ready(self) -> None:
@@ -170,7 +160,7 @@ class Cluster:
         has seen the token)."""
         self.hold_token(actor)
         req = AssignRequest(actor=actor, session=session_of(actor), num_slots=n)
-        got = _until(
+        got = wait_until(
             lambda: query(self.client, self.keys.assign, encode(ASSIGN_REQUEST, req), 1.0),
             5.0,
             f"an answer to {actor}'s assign request",
@@ -251,7 +241,7 @@ def test_leases_outcomes_liveliness_and_restart(cluster: Cluster) -> None:
     assert _levels(a2.slots) == levels
     a3 = c.assign("a3", 2)
     assert [s.slot for s in a3.slots] == [8, 9]
-    summary = _until(
+    summary = wait_until(
         lambda: (got := _summary(c)) is not None and got.leased_slots == 10 and got,
         6.0,
         "a summary with 10 leased slots",
@@ -364,7 +354,7 @@ def test_bad_messages_are_dropped_and_counted(cluster: Cluster) -> None:
         )
         return text if ok else None
 
-    text = _until(all_counted, 5.0, "the drop counters")
+    text = wait_until(all_counted, 5.0, "the drop counters")
     for terrain in ("flat", "ascend", "descend", "gap", "climb_up", "climb_down"):
         assert _metric(text, "curriculum_level_mean", run=RUN, terrain=terrain) == 0.0
     assert _metric(text, "curriculum_slots_leased", run=RUN) == 4.0

@@ -28,7 +28,8 @@ import pytest
 import zenoh
 from batches import random_batch
 from test_cluster import CONFIG as CLUSTER_CONFIG
-from test_cluster import free_port, metric, wait_until
+from test_cluster import free_port, metric
+from waiting import wait_until
 
 from common.config import load_config
 from common.credentials import Credentials, add_actors, make_credentials, revoke_actors

@@ -26,7 +26,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from waiting import wait_for
+from waiting import wait_until
 
 from common.config import TRAIN_TASKS, load_config
 from common.credentials import router_hosts
@@ -80,10 +80,19 @@ class Job:
 
     def submit(self, script: str, *flags: str) -> str:
         p = subprocess.run(
-            ["sbatch", "--parsable", f"--output={self.run_dir}/slurm-%j.out", *flags,
-             str(SLURM_DIR / script)],
-            env=self.env, cwd=ROOT, capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
+            [
+                "sbatch",
+                "--parsable",
+                f"--output={self.run_dir}/slurm-%j.out",
+                *flags,
+                str(SLURM_DIR / script),
+            ],
+            env=self.env,
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert p.returncode == 0, f"sbatch {script} failed: {p.stderr}"
         return p.stdout.strip().split(";")[0]
 
@@ -171,8 +180,11 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def job(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Job]:
-    missing = [t for t in ("slurmctld", "slurmd", "munged", "sbatch", "prometheus")
-               if shutil.which(t) is None]  # fmt: skip
+    missing = [
+        t
+        for t in ("slurmctld", "slurmd", "munged", "sbatch", "prometheus")
+        if shutil.which(t) is None
+    ]
     if missing:
         pytest.fail(f"not installed: {', '.join(missing)}: run the test with scripts/test-slurm")
     tmp = tmp_path_factory.mktemp("slurm")
@@ -198,17 +210,17 @@ def test_the_job_trains_on_two_actors(job: Job) -> None:
     learner."""
     t0 = time.monotonic()
     job.id = job.submit("train.sbatch", "--ntasks=3", "--cpus-per-task=1")
-    wait_for("the job running", lambda: job.state(job.id) == "RUNNING", 60)
+    wait_until(lambda: job.state(job.id) == "RUNNING", 60, "the job running")
     path = job.run_dir / "slurm" / "cluster.json"
-    wait_for("the job's cluster.json", path.exists, 60)
+    wait_until(path.exists, 60, "the job's cluster.json")
     cluster = json.loads(path.read_text())
     assert cluster["router"].startswith("tls/127.0.0.2:"), cluster  # the node's NodeAddr
     assert "127.0.0.2" in router_hosts(job.run_dir / "credentials")
     assert cluster["job"] == job.id and cluster["run"] == job.cfg.name
-    wait_for("iteration 3", lambda: job.iteration() >= 3, 300)
+    wait_until(lambda: job.iteration() >= 3, 300, "iteration 3")
     first = time.monotonic() - t0
     ids = {f"{job.id}-{i}" for i in range(ACTORS)}
-    wait_for("both actors feeding the learner", lambda: ids <= set(job.received()), 120)
+    wait_until(lambda: ids <= set(job.received()), 120, "both actors feeding the learner")
     assert set(job.targets()) == {"learner", "curriculum", "actor-0", "actor-1"}
     assert job.leased() == ACTORS * per_actor(job)
     print(f"sbatch to iteration 3: {first:.0f} s")
@@ -222,11 +234,17 @@ def test_prometheus_finds_every_service_through_the_discovery_files(job: Job, tm
     port = _free_port()
     consoles = ROOT / "deploy" / "compose" / "prometheus" / "consoles"
     prom = subprocess.Popen(
-        ["prometheus", f"--config.file={job.run_dir / 'slurm' / 'prometheus.yml'}",
-         f"--storage.tsdb.path={tmp_path / 'tsdb'}", f"--web.listen-address=127.0.0.1:{port}",
-         f"--web.console.templates={consoles}", f"--web.console.libraries={consoles}"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
+        [
+            "prometheus",
+            f"--config.file={job.run_dir / 'slurm' / 'prometheus.yml'}",
+            f"--storage.tsdb.path={tmp_path / 'tsdb'}",
+            f"--web.listen-address=127.0.0.1:{port}",
+            f"--web.console.templates={consoles}",
+            f"--web.console.libraries={consoles}",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     base = f"http://127.0.0.1:{port}"
 
     def get(path: str) -> str:
@@ -250,14 +268,15 @@ def test_prometheus_finds_every_service_through_the_discovery_files(job: Job, tm
 
     try:
         want = {"learner": 1.0, "curriculum": 1.0, "actor-0": 1.0, "actor-1": 1.0}
-        wait_for("Prometheus scraping all four services", lambda: up() == want, 120, every=2)
+        wait_until(lambda: up() == want, 120, "Prometheus scraping all four services", every=2)
         [sample] = json.loads(get("/api/v1/query?query=curriculum_slots_leased"))["data"]["result"]
         assert sample["metric"]["job"] == "curriculum" and sample["metric"]["slurm_job"] == job.id
-        cells = wait_for("the console page with all six terrains", console_rows, 120, every=5)
+        cells = wait_until(console_rows, 120, "the console page with all six terrains", every=5)
         for terrain, (slots, level, success, _) in cells.items():
             assert float(slots) > 0 and 0 <= float(level) <= 5 and 0 <= float(success) <= 1, (
-                terrain, cells[terrain],
-            )  # fmt: skip
+                terrain,
+                cells[terrain],
+            )
     finally:
         prom.terminate()
         prom.wait(30)
@@ -269,14 +288,22 @@ def test_a_killed_actor_step_is_started_again(job: Job) -> None:
     victim = f"{job.id}-1"
     at = job.iteration()
     os.kill(job.service_pid(rf"services\.actor .*--id {victim}\b"), signal.SIGKILL)
-    wait_for("the killed actor's slots back in the pool",
-             lambda: re.search(rf"actor {victim} is gone: {per_actor(job)} slots back",
-                               job.log("curriculum")), 60)  # fmt: skip
-    wait_for("the job saying it starts the actor again",
-             lambda: "actor 1: its step exited with code" in job.out(job.id), 60)  # fmt: skip
-    wait_for("the actor back, holding slots",
-             lambda: job.leased() == ACTORS * per_actor(job), 180)  # fmt: skip
-    wait_for("training going on", lambda: job.iteration() >= at + 3, 180)
+    wait_until(
+        lambda: re.search(
+            rf"actor {victim} is gone: {per_actor(job)} slots back", job.log("curriculum")
+        ),
+        60,
+        "the killed actor's slots back in the pool",
+    )
+    wait_until(
+        lambda: "actor 1: its step exited with code" in job.out(job.id),
+        60,
+        "the job saying it starts the actor again",
+    )
+    wait_until(
+        lambda: job.leased() == ACTORS * per_actor(job), 180, "the actor back, holding slots"
+    )
+    wait_until(lambda: job.iteration() >= at + 3, 180, "training going on")
 
 
 def test_a_second_job_of_actors_joins_and_its_slots_return(job: Job) -> None:
@@ -284,18 +311,18 @@ def test_a_second_job_of_actors_joins_and_its_slots_return(job: Job) -> None:
     cancelled, its slots go back to the pool and none of its processes is left."""
     extra = job.submit("actors.sbatch", "--ntasks=1", "--cpus-per-task=1")
     name = f"{extra}-0"
-    wait_for("the second job's actor feeding the learner",
-             lambda: job.received().get(name, 0) > 0, 240)  # fmt: skip
+    wait_until(
+        lambda: job.received().get(name, 0) > 0, 240, "the second job's actor feeding the learner"
+    )
     assert job.leased() == (ACTORS + 1) * per_actor(job)
     job.slurm.run("scancel", extra)
-    wait_for("the second job gone", lambda: job.state(extra) in ("", "CANCELLED"), 90)
-    wait_for("its slots back in the pool",
-             lambda: job.leased() == ACTORS * per_actor(job), 90)  # fmt: skip
+    wait_until(lambda: job.state(extra) in ("", "CANCELLED"), 90, "the second job gone")
+    wait_until(lambda: job.leased() == ACTORS * per_actor(job), 90, "its slots back in the pool")
     assert re.search(rf"actor {name} is gone", job.log("curriculum"))
     assert not list((job.run_dir / "slurm" / "targets").glob(f"{extra}-*.json"))
-    wait_for("no process of the second job left", lambda: not job.pids(extra), 60)
+    wait_until(lambda: not job.pids(extra), 60, "no process of the second job left")
     at = job.iteration()
-    wait_for("training going on", lambda: job.iteration() >= at + 2, 120)
+    wait_until(lambda: job.iteration() >= at + 2, 120, "training going on")
 
 
 def _newest_iteration(job: Job) -> int:
@@ -311,8 +338,11 @@ def test_a_requeued_job_resumes_at_its_checkpoint_with_the_same_levels(job: Job)
     state_file = job.run_dir / job.cfg.cluster.curriculum_state
     held_at = time.time()
     job.slurm.run("scontrol", "requeuehold", job.id)
-    wait_for("the job held, its steps gone",
-             lambda: job.state(job.id) == "PENDING" and not job.pids(), 120)  # fmt: skip
+    wait_until(
+        lambda: job.state(job.id) == "PENDING" and not job.pids(),
+        120,
+        "the job held, its steps gone",
+    )
     stopped = re.findall(r"learner stopped at iteration (\d+)", job.log("learner")[learner_log:])
     assert stopped, job.log("learner")[-2000:]
     iteration = int(stopped[-1])
@@ -322,14 +352,23 @@ def test_a_requeued_job_resumes_at_its_checkpoint_with_the_same_levels(job: Job)
     learner_log, curriculum_log = len(job.log("learner")), len(job.log("curriculum"))
     job.slurm.run("scontrol", "release", job.id)
     router = json.loads((job.run_dir / "slurm" / "cluster.json").read_text())["router"]
-    wait_for("the job running again", lambda: job.state(job.id) == "RUNNING", 120)
-    wait_for("the learner resumed at the checkpoint's iteration",
-             lambda: re.search(rf"resumed from \S+ at iteration {iteration}\b",
-                               job.log("learner")[learner_log:]), 180)  # fmt: skip
-    wait_for("the curriculum restored with the same levels",
-             lambda: f"restored slots per level (0/1/...): {levels}\n"
-             in job.log("curriculum")[curriculum_log:], 120)  # fmt: skip
-    wait_for("training going on", lambda: job.iteration() >= iteration + 2, 240)
+    wait_until(lambda: job.state(job.id) == "RUNNING", 120, "the job running again")
+    wait_until(
+        lambda: re.search(
+            rf"resumed from \S+ at iteration {iteration}\b", job.log("learner")[learner_log:]
+        ),
+        180,
+        "the learner resumed at the checkpoint's iteration",
+    )
+    wait_until(
+        lambda: (
+            f"restored slots per level (0/1/...): {levels}\n"
+            in job.log("curriculum")[curriculum_log:]
+        ),
+        120,
+        "the curriculum restored with the same levels",
+    )
+    wait_until(lambda: job.iteration() >= iteration + 2, 240, "training going on")
     # the router's port was free again: the same address, for actors of other jobs
     assert json.loads((job.run_dir / "slurm" / "cluster.json").read_text())["router"] == router
 
@@ -342,8 +381,7 @@ def test_the_time_limit_warning_stops_in_order_and_requeues(job: Job) -> None:
     learner_log, curriculum_log = len(job.log("learner")), len(job.log("curriculum"))
     out = len(job.out(job.id))
     job.slurm.run("scancel", "--batch", "--signal=USR1", job.id)
-    wait_for("the job requeueing itself",
-             lambda: "requeueing it" in job.out(job.id)[out:], 180)  # fmt: skip
+    wait_until(lambda: "requeueing it" in job.out(job.id)[out:], 180, "the job requeueing itself")
     log = job.log("learner")[learner_log:]
     stopped = re.findall(r"learner stopped at iteration (\d+)", log)
     assert stopped, log[-2000:]
@@ -357,35 +395,44 @@ def test_the_time_limit_warning_stops_in_order_and_requeues(job: Job) -> None:
     assert stop > 0, curriculum[-2000:]
     for i in range(ACTORS):
         assert 0 <= curriculum.find(f"actor {job.id}-{i} is gone") < stop, curriculum[-2000:]
-    wait_for("the learner resumed at that iteration",
-             lambda: re.search(rf"resumed from \S+ at iteration {iteration}\b",
-                               job.log("learner")[learner_log:]), 240)  # fmt: skip
-    wait_for("training going on", lambda: job.iteration() >= iteration + 2, 240)
+    wait_until(
+        lambda: re.search(
+            rf"resumed from \S+ at iteration {iteration}\b", job.log("learner")[learner_log:]
+        ),
+        240,
+        "the learner resumed at that iteration",
+    )
+    wait_until(lambda: job.iteration() >= iteration + 2, 240, "training going on")
 
 
 def test_a_dead_learner_ends_the_job_and_a_requeue_resumes_it(job: Job) -> None:
     """Step 7: kill the learner's process: the job ends with a message naming the learner
     and how to resume; requeued, it resumes from the last checkpoint."""
     os.kill(job.service_pid(r"services\.learner "), signal.SIGKILL)
-    wait_for("the job ended", lambda: job.state(job.id) in ("FAILED", "COMPLETED", ""), 120)
+    wait_until(lambda: job.state(job.id) in ("FAILED", "COMPLETED", ""), 120, "the job ended")
     assert job.state(job.id) == "FAILED"
-    assert re.search(r"the learner step exited with code \d+, so the job ends",
-                     job.out(job.id)), job.out(job.id)[-2000:]  # fmt: skip
+    assert re.search(r"the learner step exited with code \d+, so the job ends", job.out(job.id)), (
+        job.out(job.id)[-2000:]
+    )
     assert f"scontrol requeue {job.id}" in job.out(job.id)
-    wait_for("every step gone", lambda: not job.pids(), 60)
+    wait_until(lambda: not job.pids(), 60, "every step gone")
     iteration = _newest_iteration(job)
     learner_log = len(job.log("learner"))
     job.slurm.run("scontrol", "requeue", job.id)
-    wait_for("the learner resumed from the newest checkpoint",
-             lambda: re.search(rf"resumed from \S+ at iteration {iteration}\b",
-                               job.log("learner")[learner_log:]), 240)  # fmt: skip
-    wait_for("training going on", lambda: job.iteration() >= iteration + 2, 240)
+    wait_until(
+        lambda: re.search(
+            rf"resumed from \S+ at iteration {iteration}\b", job.log("learner")[learner_log:]
+        ),
+        240,
+        "the learner resumed from the newest checkpoint",
+    )
+    wait_until(lambda: job.iteration() >= iteration + 2, 240, "training going on")
 
 
 def test_scancel_stops_every_process(job: Job) -> None:
     """Step 8: ``scancel``: the job ends, every process of it stops, and its discovery files
     are gone."""
     job.slurm.run("scancel", job.id)
-    wait_for("the job gone", lambda: job.state(job.id) in ("", "CANCELLED"), 120)
-    wait_for("every step process gone", lambda: not job.pids(), 60)
+    wait_until(lambda: job.state(job.id) in ("", "CANCELLED"), 120, "the job gone")
+    wait_until(lambda: not job.pids(), 60, "every step process gone")
     assert not list((job.run_dir / "slurm" / "targets").glob(f"{job.id}-*.json"))

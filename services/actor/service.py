@@ -213,7 +213,7 @@ class ActorService(Service):
         )  # fmt: skip
         for reply in s.liveliness().get(k.learners_alive, timeout=2.0):
             if reply.ok is not None:
-                self._learners.add(Keys.last_chunk(str(reply.ok.key_expr)))
+                self._learners.add(Keys.last_segment(str(reply.ok.key_expr)))
         self.announce(self.actor, self.session_id)
         self._first_weights()
         seed = cfg.seed + zlib.crc32(self.actor.encode())
@@ -303,7 +303,7 @@ class ActorService(Service):
     def _on_learner(self, sample: zenoh.Sample) -> None:
         """A (re)started learner: ask for its weights after this chunk, whatever their
         version (it may have resumed from a checkpoint behind ours)."""
-        session = Keys.last_chunk(str(sample.key_expr))
+        session = Keys.last_segment(str(sample.key_expr))
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self._learners.add(session)
@@ -312,7 +312,7 @@ class ActorService(Service):
                 self._learners.discard(session)
 
     def _on_curriculum(self, sample: zenoh.Sample) -> None:
-        session = Keys.last_chunk(str(sample.key_expr))
+        session = Keys.last_segment(str(sample.key_expr))
         with self._lock:
             was_alive = bool(self._curricula)
             if sample.kind == zenoh.SampleKind.PUT:

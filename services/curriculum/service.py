@@ -56,14 +56,10 @@ from pydantic import BaseModel
 
 from common import transport
 from common.actor_sessions import ActorSessions
+from common.atomic_file import save_json_atomic
 from common.config import TRAIN_TASKS, RunConfig, config_differences
 from common.credentials import Credentials
-from common.curriculum_state import (
-    CurriculumState,
-    LeaseError,
-    TaskCounters,
-    save_json_atomic,
-)
+from common.curriculum_state import CurriculumState, LeaseError, TaskCounters
 from common.keys import Keys, is_wildcard
 from common.messages import (
     ASSIGN_REQUEST,
@@ -248,7 +244,7 @@ class CurriculumService(Service):
         if is_wildcard(sample.key_expr):
             self.drops.drop("outcomes", "wildcard_key", str(sample.key_expr)[:200])
             return
-        sender = Keys.last_chunk(str(sample.key_expr))
+        sender = Keys.last_segment(str(sample.key_expr))
         if sender != msg.actor:
             self.drops.drop("outcomes", "actor_mismatch", f"key {sender!r}, header {msg.actor!r}")
             return

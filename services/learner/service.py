@@ -300,7 +300,7 @@ class LearnerService(Service):
         number it sent before (``duplicate``)."""
         if is_wildcard(key):
             return "wildcard_key"
-        if Keys.last_chunk(key) != h.actor:
+        if Keys.last_segment(key) != h.actor:
             return "actor_mismatch"
         if refused := self._sessions.refused(h.actor, h.session):
             return refused
