@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+from pathlib import Path
 
 from common.credentials import Credentials, CredentialsError
 
@@ -13,6 +14,54 @@ from common.credentials import Credentials, CredentialsError
 def env_default(name: str, fallback: str | None = None) -> str | None:
     """The value of environment variable ``CTS_<NAME>``, else ``fallback``."""
     return os.environ.get(f"CTS_{name.upper()}", fallback)
+
+
+def port_number(text: str) -> int:
+    """An argparse type: a TCP port, 0 to 65535 (0: none)."""
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"port {port} outside 0..65535")
+    return port
+
+
+def add_run_flags(parser: argparse.ArgumentParser) -> None:
+    """``--config FILE`` (env CTS_CONFIG) and ``--run-dir DIR`` (env CTS_RUN_DIR)."""
+    parser.add_argument(
+        "--config",
+        type=Path,
+        default=env_default("config"),
+        help="YAML overrides (env CTS_CONFIG; default: the paper's run)",
+    )
+    parser.add_argument(
+        "--run-dir",
+        type=Path,
+        default=env_default("run_dir"),
+        help="the run folder (env CTS_RUN_DIR; default <trainer.log_dir>/<name>)",
+    )
+
+
+def add_metrics_port_flag(parser: argparse.ArgumentParser, default: str) -> None:
+    """``--metrics-port N`` (env CTS_METRICS_PORT; 0: no endpoint); ``default`` says what
+    applies without either."""
+    parser.add_argument(
+        "--metrics-port",
+        type=port_number,
+        default=env_default("metrics_port"),
+        help=f"Prometheus port (env CTS_METRICS_PORT; 0: none; default {default})",
+    )
+
+
+def add_threads_flag(parser: argparse.ArgumentParser, what: str, default: str) -> None:
+    """``--threads N`` (env CTS_THREADS): torch threads for ``what``."""
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=int(env_default("threads", "0")),
+        help=f"torch threads for {what} (env CTS_THREADS; default {default})",
+    )
 
 
 def add_router_flag(parser: argparse.ArgumentParser) -> None:

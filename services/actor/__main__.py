@@ -17,8 +17,10 @@ import sys
 import torch
 
 from common.cli import (
+    add_metrics_port_flag,
     add_router_flag,
     add_security_flags,
+    add_threads_flag,
     default_router,
     env_default,
     setup_logging,
@@ -55,18 +57,8 @@ def main(argv: list[str] | None = None) -> None:
         help="actor id: 1 to 64 letters, digits, '_' or '-' (env CTS_ACTOR_ID; default: the "
         "identity's, or <host>-<pid> with --insecure)",
     )
-    parser.add_argument(
-        "--metrics-port",
-        type=int,
-        default=int(env_default("metrics_port", "0")),
-        help="Prometheus port (env CTS_METRICS_PORT; 0: none)",
-    )
-    parser.add_argument(
-        "--threads",
-        type=int,
-        default=int(env_default("threads", "1")),
-        help="torch threads for inference (env CTS_THREADS; default 1)",
-    )
+    add_metrics_port_flag(parser, "0")
+    add_threads_flag(parser, "inference", "1")
     add_router_flag(parser)
     add_security_flags(parser)
     args = parser.parse_args(argv)
@@ -93,9 +85,9 @@ def main(argv: list[str] | None = None) -> None:
         Keys(args.run).rollout(actor)
     except ValueError as err:
         parser.error(f"--id/--run: {err}")
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads or 1)
     router = args.router or default_router(creds, RunConfig().cluster.router)
-    service = ActorService(actor, args.run, router, args.metrics_port, credentials=creds)
+    service = ActorService(actor, args.run, router, args.metrics_port or 0, credentials=creds)
     sys.exit(service.run_forever())
 
 

@@ -10,8 +10,11 @@ from pathlib import Path
 import torch
 
 from common.cli import (
+    add_metrics_port_flag,
     add_router_flag,
+    add_run_flags,
     add_security_flags,
+    add_threads_flag,
     credentials_from_args,
     default_router,
     env_default,
@@ -23,30 +26,9 @@ from services.learner.service import LearnerService
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument(
-        "--config",
-        type=Path,
-        default=env_default("config"),
-        help="YAML overrides (env CTS_CONFIG; default: the paper's run)",
-    )
-    parser.add_argument(
-        "--run-dir",
-        type=Path,
-        default=env_default("run_dir"),
-        help="checkpoints go here (env CTS_RUN_DIR; default runs/<name>)",
-    )
-    parser.add_argument(
-        "--metrics-port",
-        type=int,
-        default=env_default("metrics_port"),
-        help="Prometheus port (env CTS_METRICS_PORT; default from config)",
-    )
-    parser.add_argument(
-        "--threads",
-        type=int,
-        default=int(env_default("threads", "0")),
-        help="torch threads for the update (env CTS_THREADS; default: trainer.torch_threads)",
-    )
+    add_run_flags(parser)
+    add_metrics_port_flag(parser, "cluster.metrics_port_learner")
+    add_threads_flag(parser, "the update", "trainer.torch_threads")
     parser.add_argument(
         "--iterations",
         type=int,
@@ -82,9 +64,8 @@ def main(argv: list[str] | None = None) -> None:
         trainer = cfg.trainer.model_copy(update={"device": args.device})
         cfg = cfg.model_copy(update={"trainer": trainer})
     run_dir = args.run_dir or Path(cfg.trainer.log_dir) / cfg.name
-    port = None if args.metrics_port is None else int(args.metrics_port)
     router = args.router or default_router(creds, cfg.cluster.router)
-    service = LearnerService(cfg, run_dir, router, port, int(args.threads), creds)
+    service = LearnerService(cfg, run_dir, router, args.metrics_port, args.threads, creds)
     sys.exit(service.run_forever())
 
 
