@@ -35,7 +35,7 @@ student samples z_t is detached, so that psi_t is shaped by the teacher group's 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import torch
@@ -88,23 +88,35 @@ class BadBatchError(ValueError):
     was undone."""
 
 
+STEP = {"step_mean": True}  # UpdateStats field metadata: see the class
+LOSS = {"loss": True}
+
+
 @dataclass
 class UpdateStats:
-    """What one update did (means over its mini-batches)."""
+    """What one update did (means over its mini-batches). Fields marked ``STEP`` are a
+    PPO step's outputs, averaged over the steps taken; ``LOSS`` marks the losses that the
+    report shows under ``learner_loss{loss=<name>}``."""
 
-    surrogate_teacher: float = 0.0
-    surrogate_student: float = 0.0
-    value_loss: float = 0.0
-    entropy: float = 0.0
-    router_entropy: float = 0.0
-    balance_loss: float = 0.0
-    logit_loss: float = 0.0
-    kl: float = 0.0
-    distill_loss: float = 0.0
+    surrogate_teacher: float = field(default=0.0, metadata=STEP | LOSS)
+    surrogate_student: float = field(default=0.0, metadata=STEP | LOSS)
+    value_loss: float = field(default=0.0, metadata=STEP | LOSS)
+    entropy: float = field(default=0.0, metadata=STEP | LOSS)
+    router_entropy: float = field(default=0.0, metadata=STEP)
+    balance_loss: float = field(default=0.0, metadata=STEP | LOSS)
+    logit_loss: float = field(default=0.0, metadata=STEP | LOSS)
+    kl: float = field(default=0.0, metadata=STEP)
+    distill_loss: float = field(default=0.0, metadata=LOSS)
     learning_rate: float = 0.0
     skipped_steps: int = 0  # optimiser steps skipped for a non-finite loss or gradient
     value_loss_per_task: list[float] = field(default_factory=list)
     expert_usage_per_task: list[list[float]] = field(default_factory=list)  # [task][expert]
+
+
+def stats_marked(mark: dict[str, bool]) -> tuple[str, ...]:
+    """The names of the ``UpdateStats`` fields that carry ``mark``, in field order."""
+    key = next(iter(mark))
+    return tuple(f.name for f in fields(UpdateStats) if f.metadata.get(key))
 
 
 def router_losses(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -259,19 +271,13 @@ class CTSPPO:
                 if out is None:
                     s.skipped_steps += 1
                     continue
-                for name in (
-                    "surrogate_teacher", "surrogate_student", "value_loss", "entropy",
-                    "router_entropy", "balance_loss", "logit_loss", "kl",
-                ):  # fmt: skip
+                for name in stats_marked(STEP):
                     setattr(s, name, getattr(s, name) + out[name])
                 usage.index_add_(0, mb["task"], out["probs"])
                 usage_n += torch.bincount(mb["task"], minlength=NUM_TASKS)
                 vl_task += out["value_loss_per_task"]
         done = max(steps - s.skipped_steps, 1)
-        for name in (
-            "surrogate_teacher", "surrogate_student", "value_loss", "entropy",
-            "router_entropy", "balance_loss", "logit_loss", "kl",
-        ):  # fmt: skip
+        for name in stats_marked(STEP):
             setattr(s, name, getattr(s, name) / done)
         s.value_loss_per_task = (vl_task / done).tolist()
         s.expert_usage_per_task = (usage / usage_n.clamp(min=1).unsqueeze(1)).tolist()

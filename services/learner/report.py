@@ -19,7 +19,7 @@ from common.config import TRAIN_TASKS
 from common.messages import EpisodeSummary
 from common.rollout import RolloutBatch
 from common.service import Service
-from services.learner.cts_ppo import UpdateStats
+from services.learner.cts_ppo import LOSS, UpdateStats, stats_marked
 
 # metric -> (description, label names)
 METRICS: dict[str, tuple[str, tuple[str, ...]]] = {
@@ -38,10 +38,7 @@ METRICS: dict[str, tuple[str, tuple[str, ...]]] = {
     "samples_per_second": ("Env-steps learned per second", ()),
     "curriculum_level_mean": ("Mean curriculum level", ("terrain",)),
 }
-LOSSES = (
-    "surrogate_teacher", "surrogate_student", "value_loss", "entropy", "distill_loss",
-    "balance_loss", "logit_loss",
-)  # fmt: skip
+LOSSES = stats_marked(LOSS)  # the loss fields of UpdateStats
 
 
 @dataclass(frozen=True)
