@@ -8,6 +8,8 @@ PROPRIO_DIM = 45  # o^p: command (3), ang vel (3), gravity (3), q - q0 (12), qdo
 HEIGHTMAP_DIM = 187  # h: 17 x 11 scan points
 PRIVILEGED_DIM = 56  # e: lin vel (3), contacts (4), torques, joint acc, mass (1), Kp, Kd
 NUM_ACTIONS = 12
+ACTION_CLIP = 100.0  # the env clips actions to +-this (action units)
+RUNAWAY_SPEED = 1e3  # the env resets a robot with any |qvel| above this (m/s, rad/s)
 
 
 def obs_shapes(cfg: EnvConfig) -> dict[str, tuple[int, ...]]:

@@ -25,7 +25,7 @@ import torch
 
 from common.config import EnvConfig, RunConfig
 from common.models.cts_policy import NUM_TASKS
-from common.obs_spec import NUM_ACTIONS, obs_shapes
+from common.obs_spec import ACTION_CLIP, NUM_ACTIONS, RUNAWAY_SPEED, obs_shapes
 from common.wire import ArraySpec
 from sim import go1
 from sim.observations import proprio_noise_scale
@@ -33,10 +33,8 @@ from sim.rewards import RewardManager
 
 _TORCH = {"float32": torch.float32, "int64": torch.int64, "bool": torch.bool}
 
-# What ``sim.env`` and the policy guarantee, mirrored here so that the learner need not
-# import MuJoCo (tests check these against ``sim.env`` and ``CTSPolicy``):
-ACTION_CLIP = 100.0  # the env clips actions to +-this (action units)
-RUNAWAY_SPEED = 1e3  # the env resets a robot with any |qvel| above this (m/s, rad/s)
+# What the policy guarantees, mirrored here so that the learner need not build one (a test
+# checks it against ``CTSPolicy``); the env's own are ``common.obs_spec``'s:
 ACTION_STD_RANGE = (1e-6, 1e6)  # the action distribution clamps its std to this
 _SLACK = 1e-4  # relative and absolute, for float32 rounding at a derived bound
 

@@ -20,7 +20,7 @@ import mujoco
 import numpy as np
 
 from common.config import NUM_LEVELS, STUDENT, TERRAINS, EnvConfig
-from common.obs_spec import PROPRIO_DIM
+from common.obs_spec import ACTION_CLIP, PROPRIO_DIM, RUNAWAY_SPEED
 from sim import go1
 from sim import observations as obs_terms
 from sim.actuator import DelayedPDActuator
@@ -33,8 +33,6 @@ from sim.terrain_map import TerrainMap, build_terrain_map
 from sim.terrains import TERRAIN_SPECS
 
 _log = logging.getLogger(__name__)
-ACTION_CLIP = 100.0
-RUNAWAY_SPEED = 1e3  # |qvel| above this counts as a physics blow-up
 
 
 def _mujoco_warning(message: str) -> None:

@@ -44,10 +44,9 @@ from common.messages import (
     WeightsHeader,
 )
 from common.models.cts_policy import NUM_TASKS, CTSPolicy
+from common.obs_spec import ACTION_CLIP, RUNAWAY_SPEED
 from common.rollout import (
-    ACTION_CLIP,
     ACTION_STD_RANGE,
-    RUNAWAY_SPEED,
     rollout_bounds,
     rollout_dims,
     rollout_specs,
@@ -575,10 +574,7 @@ def test_the_bounds_follow_the_env_config() -> None:
     assert rollout_bounds(looser)["privileged"][1] >= 1e8
 
 
-def test_the_guarantees_read_without_the_simulator_match_the_env_and_the_policy() -> None:
-    import sim.env
-
-    assert (ACTION_CLIP, RUNAWAY_SPEED) == (sim.env.ACTION_CLIP, sim.env.RUNAWAY_SPEED)
+def test_the_policy_s_guarantee_read_without_a_policy_matches_the_policy() -> None:
     cfg = RunConfig()
     assert list(ACTION_STD_RANGE) == CTSPolicy(cfg.policy, cfg.env).distribution.std_range
     specs = rollout_specs(cfg)
