@@ -1,4 +1,5 @@
-"""The learner service without a router: pacing, chunk checks, the curriculum levels it keeps."""
+"""The learner service without a router: pacing, chunk checks, the curriculum levels it
+keeps; its inbox (``services/learner/inbox.py``) without Zenoh at all."""
 
 from __future__ import annotations
 
@@ -7,7 +8,8 @@ import pytest
 from batches import small_config
 
 from common.messages import RolloutHeader
-from services.learner.service import Chunk, LearnerService
+from services.learner.inbox import Chunk, RolloutInbox
+from services.learner.service import LearnerService
 
 
 def chunk(actor: str, envs: int, steps: int) -> Chunk:
@@ -116,30 +118,31 @@ def test_chunks_done_counts_queued_and_unarrived_chunks_as_in_flight_and_dropped
         )  # fmt: skip
         learner._arrive(Chunk(header, arrays))
 
-    assert learner.chunks_done() == {}  # nothing received: the actor counts nothing
+    done = learner.inbox.chunks_done
+    assert done() == {}  # nothing received: the actor counts nothing
     for n in range(3):
         arrive(n)
-    assert learner.chunks_done() == {"a": -1}  # chunks 0-2 all queued: all in flight
+    assert done() == {"a": -1}  # chunks 0-2 all queued: all in flight
     chunks, _ = learner.next_batch(timeout_s=0.1)  # one chunk is a batch
     assert [c.header.chunk for c in chunks] == [0]
-    assert learner.chunks_done() == {"a": 0}
+    assert done() == {"a": 0}
     arrive(3, version=5)  # made by weights newer than the learner's: dropped on arrival
     assert learner.drops.counts() == {("rollout", "future_version"): 1}
-    assert learner.chunks_done() == {"a": 1}  # 2 queued, 3 dropped: 2 in flight of 0..3
+    assert done() == {"a": 1}  # 2 queued, 3 dropped: 2 in flight of 0..3
     learner.next_batch(timeout_s=0.1)
     learner.next_batch(timeout_s=0.1)
-    assert learner.chunks_done() == {"a": 3}  # the actor has nothing in flight
+    assert done() == {"a": 3}  # the actor has nothing in flight
     arrive(0)  # the actor restarted: its numbers begin again
-    assert learner.chunks_done() == {"a": -1}
-    learner.forget_actor("a")  # its liveliness token went away, one chunk still queued
-    assert learner.chunks_done() == {}
+    assert done() == {"a": -1}
+    learner.inbox.forget("a")  # its liveliness token went away, one chunk still queued
+    assert done() == {}
     chunks, _ = learner.next_batch(timeout_s=0.1)  # the queued chunk is still learned from
     assert [c.header.chunk for c in chunks] == [0]
-    assert learner.chunks_done() == {} and learner._queued_of == {}
+    assert done() == {} and learner.inbox.queued_of() == {}
     arrive(1)  # a chunk it sent before it went, arriving late
-    assert learner.chunks_done() == {}
+    assert done() == {}
     learner.next_batch(timeout_s=0.1)
-    assert learner._queued_of == {}
+    assert learner.inbox.queued_of() == {}
 
 
 def test_a_share_fills_the_batch_when_actors_send_chunks_of_different_sizes(tmp_path) -> None:
@@ -206,8 +209,7 @@ def test_a_second_session_of_an_id_takes_over_its_pacing_when_the_first_goes(tmp
 
     def refused(session: str, number: int) -> str | None:
         header = chunk("a", 6, 8).header.model_copy(update={"session": session, "chunk": number})
-        with learner._queue_lock:
-            return learner._sender_refused(keys.rollout("a"), header)
+        return learner.inbox.refused(keys.rollout("a"), header)
 
     token(old, zenoh.SampleKind.PUT)
     token(new, zenoh.SampleKind.PUT)
@@ -215,6 +217,24 @@ def test_a_second_session_of_an_id_takes_over_its_pacing_when_the_first_goes(tmp
     token(old, zenoh.SampleKind.DELETE)
     assert refused(new, 0) is None
     learner._arrive(chunk("a", 6, 8))
-    assert "a" in learner.chunks_done() and "a" not in learner._gone
+    assert "a" in learner.inbox.chunks_done() and not learner.inbox.is_gone("a")
     token(new, zenoh.SampleKind.DELETE)
-    assert refused(new, 1) == "no_token" and "a" in learner._gone
+    assert refused(new, 1) == "no_token" and learner.inbox.is_gone("a")
+
+
+def test_the_inbox_holds_what_its_limits_allow_and_refuses_the_rest() -> None:
+    """Without Zenoh and without a learner: admission by env-steps and bytes, a reason of
+    the caller's, and what a take gives back."""
+    inbox = RolloutInbox(max_env_steps=100, max_bytes=10_000)
+    big = chunk("a", 6, 8)  # 48 env-steps
+    big.nbytes = 4_000
+    assert inbox.admit(big) is None and inbox.admit(big) is None  # 96 env-steps, 8 kB
+    assert inbox.admit(big) == "queue_full"  # 144 > 100 env-steps
+    assert inbox.admit(chunk("b", 6, 8), refused="stale") == "stale"
+    assert (inbox.queued_steps, inbox.queued_bytes) == (96, 8_000)
+    assert inbox.queued_of() == {"a": 2} and set(inbox.chunks_done()) == {"a", "b"}
+    assert inbox.take(0.1) is big and inbox.take(0.1) is big
+    assert inbox.take(0.01) is None and (inbox.queued_steps, inbox.queued_bytes) == (0, 0)
+    wide = chunk("c", 100, 1)
+    wide.nbytes = 20_000  # within the env-steps, beyond the bytes
+    assert inbox.admit(wide) == "queue_full"

@@ -36,10 +36,8 @@ from __future__ import annotations
 
 import logging
 import math
-import queue
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -48,7 +46,6 @@ import zenoh
 from prometheus_client import Histogram
 from torch.utils.tensorboard import SummaryWriter
 
-from common.actor_sessions import ActorSessions
 from common.atomic_file import WriteError
 from common.config import NUM_LEVELS, TRAIN_TASKS, RunConfig
 from common.credentials import Credentials
@@ -82,6 +79,7 @@ from services.learner.checkpoint import (
     save_checkpoint,
 )
 from services.learner.cts_ppo import CTSPPO, BadBatchError, UpdateStats
+from services.learner.inbox import Chunk, RolloutInbox
 from services.learner.report import (
     PrometheusReport,
     iteration_scalars,
@@ -93,15 +91,6 @@ from services.learner.report import (
 log = logging.getLogger("learner")
 REPUBLISH_S = 5.0  # while waiting for a batch, the current weights go out again this often
 TENSORBOARD_FLUSH_S = 10.0
-
-
-@dataclass
-class Chunk:
-    """A rollout chunk as decoded on a Zenoh thread: its header and numpy arrays."""
-
-    header: RolloutHeader
-    arrays: dict[str, np.ndarray]
-    nbytes: int = 0  # the message's size
 
 
 def weights_message(
@@ -221,17 +210,9 @@ class LearnerService(Service):
             counter.labels(cfg.name)
         default_port = cfg.cluster.metrics_port_learner
         self.metrics_port = default_port if metrics_port is None else metrics_port
-        self.chunks: queue.Queue[Chunk] = queue.Queue()
         # at most this many env-steps wait: more would be older than the allowed lag anyway
-        lag = cfg.cluster.max_policy_lag
-        self._queue_limit = (lag + 2) * cfg.cluster.learner_batch_env_steps
-        self._queued_steps = 0
-        self._queued_bytes = 0
-        self._queue_lock = threading.Lock()
-        self._received: dict[str, int] = {}  # actor -> number of its last chunk received
-        self._queued_of: dict[str, int] = {}  # actor -> its chunks waiting in the queue
-        self._gone: set[str] = set()  # actors whose token went away, until it is back
-        self._sessions = ActorSessions()  # which process speaks for each actor id
+        limit = (cfg.cluster.max_policy_lag + 2) * cfg.cluster.learner_batch_env_steps
+        self.inbox = RolloutInbox(limit, cfg.cluster.learner_queue_bytes)
         self._share = 0  # chunks per actor asked for in the last weights
         self._weights = weights_message(self.alg.policy, self.session_id, self.iteration)
         self._weights_lock = threading.Lock()
@@ -281,45 +262,11 @@ class LearnerService(Service):
             self.drops.drop("liveliness", "wildcard_key", str(sample.key_expr)[:200])
             return
         actor, session = Keys.actor_token(str(sample.key_expr))
-        with self._queue_lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                n = self._sessions.appeared(actor, session)
-                self._gone.discard(actor)
-                if n > 1:
-                    log.warning("actor id %s is used by %d processes: only the first "
-                                "one's chunks are taken", actor, n)  # fmt: skip
-                return
-            first, others = self._sessions.went(actor, session)
-        if first:  # the id's chunks came from this session; another one may take over
-            self.forget_actor(actor, gone=not others)
-
-    def _sender_refused(self, key: str, h: RolloutHeader) -> str | None:
-        """Why a chunk is not the actor's it claims to be (queue lock held): another actor's
-        key or a wildcard one (``wildcard_key``, ``actor_mismatch``), no live token of its
-        session (``no_token``), a session that is not the id's first (``id_in_use``), or a
-        number it sent before (``duplicate``)."""
-        if is_wildcard(key):
-            return "wildcard_key"
-        if Keys.last_segment(key) != h.actor:
-            return "actor_mismatch"
-        if refused := self._sessions.refused(h.actor, h.session):
-            return refused
-        if h.chunk <= self._sessions.last(h.actor, h.session):
-            return "duplicate"
-        self._sessions.took(h.actor, h.session, h.chunk)
-        return None
-
-    def forget_actor(self, actor: str, gone: bool = True) -> None:
-        """An actor is gone: its chunk count leaves the weights messages, and (``gone``) a
-        chunk of it that arrives late does not bring it back until its token shows again
-        (its chunks are used as usual). ``gone=False``: another live session of the id takes
-        over, and its chunks count from its own numbers."""
-        with self._queue_lock:
-            if gone:
-                self._gone.add(actor)
-            self._received.pop(actor, None)
-            if not self._queued_of.get(actor):
-                self._queued_of.pop(actor, None)
+        if sample.kind != zenoh.SampleKind.PUT:
+            self.inbox.token_went(actor, session)
+        elif (n := self.inbox.token_appeared(actor, session)) > 1:
+            log.warning("actor id %s is used by %d processes: only the first "
+                        "one's chunks are taken", actor, n)  # fmt: skip
 
     def _on_rollout(self, sample: zenoh.Sample) -> None:
         try:
@@ -327,8 +274,7 @@ class LearnerService(Service):
         except DecodeError as err:
             self.drops.drop("rollout", err.reason, err.detail)
             return
-        with self._queue_lock:
-            refused = self._sender_refused(str(sample.key_expr), chunk.header)
+        refused = self.inbox.refused(str(sample.key_expr), chunk.header)
         h = chunk.header
         if refused:
             self.drops.drop("rollout", refused, f"{h.actor} session {h.session} chunk {h.chunk}")
@@ -338,27 +284,13 @@ class LearnerService(Service):
     def _arrive(self, chunk: Chunk) -> None:
         """A decoded chunk: queued, or dropped (too old, too new, queue full) and counted."""
         h = chunk.header
-        reason = self._lag_reason(h.policy_version)
-        steps = h.num_steps * h.num_envs
-        with self._queue_lock:
-            if h.actor not in self._gone:
-                self._received[h.actor] = h.chunk
-            full = not reason and (
-                self._queued_steps + steps > self._queue_limit
-                or self._queued_bytes + chunk.nbytes > self.cfg.cluster.learner_queue_bytes
-            )
-            if not (reason or full):
-                self._queued_steps += steps
-                self._queued_bytes += chunk.nbytes
-                self._queued_of[h.actor] = self._queued_of.get(h.actor, 0) + 1
-        if reason:
+        reason = self.inbox.admit(chunk, self._lag_reason(h.policy_version))
+        if reason == "queue_full":  # actors outpace the learner: it would go stale here
+            detail = f"{self.inbox.queued_steps} env-steps, {self.inbox.queued_bytes} bytes queued"
+            self.drops.drop("rollout", reason, detail)
+        elif reason:
             detail = f"version {h.policy_version}, learner {self.iteration}"
             self.drops.drop("rollout", reason, detail)
-        elif full:  # actors outpace the learner: what would queue here would go stale
-            detail = f"{self._queued_steps} env-steps, {self._queued_bytes} bytes queued"
-            self.drops.drop("rollout", "queue_full", detail)
-        else:
-            self.chunks.put(chunk)
 
     def _on_summary(self, sample: zenoh.Sample) -> None:
         self._take_summary(sample.payload.to_bytes())
@@ -399,28 +331,11 @@ class LearnerService(Service):
             if self.stopping.is_set():
                 return None
             if time.monotonic() - last_publish > REPUBLISH_S:  # e.g. actors that missed it
-                payload = weights_message(
-                    self.alg.policy,
-                    self.session_id,
-                    self.iteration,
-                    self._share,
-                    self.chunks_done(),
-                )  # with what is in flight now: chunks may have been dropped since
-                with self._weights_lock:
-                    self._weights = payload
-                self._pub_weights.put(payload)
+                self._publish_weights()  # with what is in flight now: some may have dropped
                 last_publish = time.monotonic()
-            try:
-                chunk = self.chunks.get(timeout=timeout_s)
-            except queue.Empty:
+            chunk = self.inbox.take(timeout_s)
+            if chunk is None:
                 continue
-            with self._queue_lock:
-                self._queued_steps -= chunk.header.num_steps * chunk.header.num_envs
-                self._queued_bytes -= chunk.nbytes
-                actor = chunk.header.actor
-                self._queued_of[actor] -= 1  # used or dropped below
-                if not self._queued_of[actor] and actor not in self._received:
-                    del self._queued_of[actor]  # a forgotten actor's last queued chunk
             reason = self._lag_reason(chunk.header.policy_version)
             if reason:  # went stale while queued
                 self.drops.drop("rollout", reason, "while queued")
@@ -451,12 +366,7 @@ class LearnerService(Service):
         update_s = time.perf_counter() - t0
         self.iteration += 1
         self._share = self._chunks_per_actor(chunks)
-        payload = weights_message(
-            self.alg.policy, self.session_id, self.iteration, self._share, self.chunks_done()
-        )
-        with self._weights_lock:
-            self._weights = payload
-        self._pub_weights.put(payload)
+        self._publish_weights()
         self._record(chunks, batch, stats, update_s, time.perf_counter() - t_wait)
         if self.iteration % self.cfg.trainer.save_interval == 0:
             self.save()
@@ -520,13 +430,17 @@ class LearnerService(Service):
         one_each = sum(sum(v) / len(v) for v in per_actor.values())  # env-steps, one chunk each
         return math.ceil(self.cfg.cluster.learner_batch_env_steps / one_each)
 
-    def chunks_done(self) -> dict[str, int]:
-        """Per actor, the chunk number up to which the learner is done with its chunks, as
-        the actors' pacing counts them (``services/actor/pacing.py``): its last chunk
-        received less those still queued, so that every chunk still to arrive or waiting in
-        the queue counts as in flight, and a dropped one does not."""
-        with self._queue_lock:
-            return {a: n - self._queued_of.get(a, 0) for a, n in self._received.items()}
+    def _publish_weights(self) -> None:
+        """Publish the policy's weights at this iteration, with each actor's share and the
+        chunks the learner is done with (``RolloutInbox.chunks_done``); also what a query
+        of the latest weights gets."""
+        payload = weights_message(
+            self.alg.policy, self.session_id, self.iteration, self._share,
+            self.inbox.chunks_done(),
+        )  # fmt: skip
+        with self._weights_lock:
+            self._weights = payload
+        self._pub_weights.put(payload)
 
     def save(self) -> Path | None:
         """Write a checkpoint; on failure (a full disk, a non-finite state) log and count
