@@ -109,3 +109,32 @@ def test_a_window_beyond_the_allowed_lag_is_refused() -> None:
     with pytest.raises(ValueError, match="chunks_ahead 5 exceeds max_policy_lag 4"):
         ClusterConfig(max_policy_lag=4, chunks_ahead=5)
     assert ClusterConfig(max_policy_lag=0, chunks_ahead=5).chunks_ahead == 5  # hand-off: unused
+
+
+def test_an_actor_keeps_its_own_levels_of_the_slots_it_already_runs() -> None:
+    """``ActorService``'s slot reply, decoded and merged without Zenoh: a slot this actor
+    already runs keeps the level it drew, whichever env the reply gives it; a reply with
+    a slot count other than the envs' is refused."""
+    from types import SimpleNamespace
+
+    import numpy as np
+    import pytest
+    from batches import small_config
+
+    from common.messages import ASSIGNMENTS, Assignments, SlotAssignment
+    from common.wire import DecodeError, encode
+    from services.actor.service import ActorService
+
+    cfg = small_config()
+    actor = ActorService("a1", cfg.name, "tcp/127.0.0.1:1")
+    levels = np.array([4, 2, 0])
+    actor.cfg = cfg
+    actor.env = SimpleNamespace(num_envs=3, next_assignment=lambda: (None, levels, None))
+    actor.pending_slot = np.array([7, 9, -1])  # envs 0 and 1 run slots 7 and 9
+    leased = [SlotAssignment(slot=s, task=0, level=1, group=0) for s in (9, 7, 12)]
+    payload = encode(ASSIGNMENTS, Assignments(actor="a1", slots=leased))
+    merged = actor._keep_our_levels(actor._decode_slots(payload))
+    assert [(a.slot, a.level) for a in merged] == [(9, 2), (7, 4), (12, 1)]
+    short = encode(ASSIGNMENTS, Assignments(actor="a1", slots=leased[:2]))
+    with pytest.raises(DecodeError, match="2 slots for 3 envs"):
+        actor._decode_slots(short)

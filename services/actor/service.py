@@ -372,10 +372,36 @@ class ActorService(Service):
     # ------------------------------------------------------------------ curriculum
     def _request_slots(self, timeout_s: float) -> None:
         """Lease one global slot per env; on success the slots apply at each env's next
-        reset, except that a slot the actor already runs keeps the level the actor drew for
-        it, whichever env gets it (the actor's is newer than a restarted service's). Without
-        an answer the actor keeps what it runs. Raises ``AlreadyRunningError`` when the
-        service says a live actor already uses this id."""
+        reset (with the levels of ``_keep_our_levels``). Without an answer the actor keeps
+        what it runs. Raises ``AlreadyRunningError`` when the service says a live actor
+        already uses this id."""
+        got, err = self._ask_for_slots(timeout_s)
+        if err is not None:
+            self.drops.drop("assignments", "refused", err.decode(errors="replace")[:100])
+        if got is None:
+            self.metrics.curriculum_up.labels(*self.metrics.labels).set(0)
+            return
+        try:
+            leased = self._decode_slots(got)
+        except DecodeError as err:
+            self.drops.drop("assignments", err.reason, err.detail)
+            return
+        slots = self._keep_our_levels(leased)
+        self._assign(np.arange(self.env.num_envs), slots)
+        log.info(
+            "actor %s: leased slots (slot:level) %s",
+            self.actor,
+            " ".join(f"{a.slot}:{a.level}" for a in slots),
+        )
+        with self._lock:
+            self._need_slots = False
+        self.metrics.curriculum_up.labels(*self.metrics.labels).set(1)
+
+    def _ask_for_slots(self, timeout_s: float) -> tuple[bytes | None, bytes | None]:
+        """The curriculum service's answer to our request: (reply, error reply). Asks again
+        while our token has not reached the service (``no_token``, ``SLOT_TRIES`` times)
+        and while the id is in use for at most ``ID_IN_USE_WAIT_S`` (a process of this id
+        that just died), then raises ``AlreadyRunningError``."""
         req = AssignRequest(actor=self.actor, session=self.session_id, num_slots=self.env.num_envs)
         payload = encode(ASSIGN_REQUEST, req)
         attempt, in_use_since = 0, None
@@ -393,36 +419,24 @@ class ActorService(Service):
                 time.sleep(1.0)
                 continue
             if err != b"no_token" or attempt >= SLOT_TRIES:
-                break
+                return got, err
             time.sleep(0.5)  # our token has not reached the service yet
-        if err is not None:
-            self.drops.drop("assignments", "refused", err.decode(errors="replace")[:100])
-        if got is None:
-            self.metrics.curriculum_up.labels(*self.metrics.labels).set(0)
-            return
-        try:
-            msg, _ = decode(got, ASSIGNMENTS, Assignments, self.cfg.cluster.max_message_bytes)
-            if len(msg.slots) != self.env.num_envs:
-                raise DecodeError(
-                    "assignments", f"{len(msg.slots)} slots for {self.env.num_envs} envs"
-                )
-        except DecodeError as err:
-            self.drops.drop("assignments", err.reason, err.detail)
-            return
+
+    def _decode_slots(self, payload: bytes) -> list[SlotAssignment]:
+        """The slots of an assignments reply, one per env; raises ``DecodeError``."""
+        msg, _ = decode(payload, ASSIGNMENTS, Assignments, self.cfg.cluster.max_message_bytes)
+        if len(msg.slots) != self.env.num_envs:
+            raise DecodeError("assignments", f"{len(msg.slots)} slots for {self.env.num_envs} envs")
+        return msg.slots
+
+    def _keep_our_levels(self, leased: list[SlotAssignment]) -> list[SlotAssignment]:
+        """``leased`` with the level this actor drew for each slot it already runs, whichever
+        env gets it: the actor's is newer than a restarted service's."""
         _, level, _ = self.env.next_assignment()
         ours = {int(s): int(level[e]) for e, s in enumerate(self.pending_slot) if s >= 0}
-        slots = [
-            a.model_copy(update={"level": ours[a.slot]}) if a.slot in ours else a for a in msg.slots
+        return [
+            a.model_copy(update={"level": ours[a.slot]}) if a.slot in ours else a for a in leased
         ]
-        self._assign(np.arange(self.env.num_envs), slots)
-        log.info(
-            "actor %s: leased slots (slot:level) %s",
-            self.actor,
-            " ".join(f"{a.slot}:{a.level}" for a in slots),
-        )
-        with self._lock:
-            self._need_slots = False
-        self.metrics.curriculum_up.labels(*self.metrics.labels).set(1)
 
     def _assign(self, envs: np.ndarray, slots: list[SlotAssignment]) -> None:
         self.env.assign(
