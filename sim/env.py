@@ -21,7 +21,7 @@ import numpy as np
 
 from common.config import NUM_LEVELS, STUDENT, TERRAINS, EnvConfig
 from common.obs_spec import ACTION_CLIP, PROPRIO_DIM, RUNAWAY_SPEED
-from sim import go1
+from sim import domain_rand, go1
 from sim import observations as obs_terms
 from sim.actuator import DelayedPDActuator
 from sim.commands import WaypointTracker, heading_yaw_rate, is_point_task, sample_commands
@@ -29,6 +29,7 @@ from sim.depth_camera import DepthCamera
 from sim.math_utils import quat_to_rot, to_body, yaw_of, yaw_quat
 from sim.reward_terms import RewardState
 from sim.rewards import RewardManager
+from sim.terminations import END_CAUSES, NO_FAILURE, failure_causes
 from sim.terrain_map import TerrainMap, build_terrain_map
 from sim.terrains import TERRAIN_SPECS
 
@@ -58,10 +59,6 @@ def _per_id(name: str, a: np.ndarray | int, n: int) -> np.ndarray:
     if arr.size != n:
         raise ValueError(f"{name} has {arr.size} values for {n} env ids")
     return arr
-
-
-# what ended an episode (``EpisodeOutcome.ended_by``), in the order a step checks them
-END_CAUSES = ("blow_up", "trunk_contact", "leg_contact", "tilt", "fall", "timeout")
 
 
 @dataclass
@@ -248,7 +245,7 @@ class Go1VecEnv:
         self.depth = np.zeros((n, d.height, d.width), np.float32)
         self._blown = np.zeros(n, bool)
         self._end = np.zeros(n, bool)  # end_episodes: time out at the next step
-        self._cause = np.full(n, len(END_CAUSES) - 1, np.int8)  # index into END_CAUSES
+        self._cause = np.full(n, NO_FAILURE, np.int8)  # index into END_CAUSES
         self._leg_contact = np.zeros(n, bool)  # a hip or thigh touched, this episode
 
     # ------------------------------------------------------------------ views
@@ -380,26 +377,20 @@ class Go1VecEnv:
         self.history[ids] = 0.0
 
     def _randomize(self, ids: np.ndarray) -> None:
-        """Per-env physical parameters: nominal, or sampled when domain randomisation is on."""
-        dr, rob, m, rng, k = self.cfg.domain_rand, self.cfg.robot, self.model, self.rng, ids.size
-        if not dr.enabled:
-            self.actuator.kp[ids] = rob.kp
-            self.actuator.kd[ids] = rob.kd
-            self.actuator.strength[ids] = 1.0
-            self.actuator.latency[ids] = rob.latency_steps
-            return
-        for i, f in zip(ids.tolist(), rng.uniform(*dr.friction, k), strict=True):
-            m.geom_friction[self.robot_geoms[i], 0] = f
-        added = rng.uniform(*dr.added_mass, k)
-        m.body_mass[self.trunk_ids[ids]] = self._base_mass[ids] + added
-        self.robot_mass[ids] = go1.TOTAL_MASS + added
-        m.body_ipos[self.trunk_ids[ids]] = self._base_ipos[ids] + rng.uniform(
-            *dr.com_offset, (k, 3)
-        )
-        self.actuator.kp[ids] = rob.kp * rng.uniform(*dr.kp_scale, (k, 12))
-        self.actuator.kd[ids] = rob.kd * rng.uniform(*dr.kd_scale, (k, 12))
-        self.actuator.strength[ids] = rng.uniform(*dr.motor_strength, (k, 12))
-        self.actuator.latency[ids] = rng.integers(dr.latency_steps[0], dr.latency_steps[1] + 1, k)
+        """Per-env physical parameters: nominal, or drawn when domain randomisation is on
+        (``sim/domain_rand.py``)."""
+        p = domain_rand.draw(self.cfg.domain_rand, self.cfg.robot, self.rng, ids.size)
+        m = self.model
+        if p.friction is not None:
+            for i, f in zip(ids.tolist(), p.friction, strict=True):
+                m.geom_friction[self.robot_geoms[i], 0] = f
+            m.body_mass[self.trunk_ids[ids]] = self._base_mass[ids] + p.added_mass
+            self.robot_mass[ids] = go1.TOTAL_MASS + p.added_mass
+            m.body_ipos[self.trunk_ids[ids]] = self._base_ipos[ids] + p.com_offset
+        self.actuator.kp[ids] = p.kp
+        self.actuator.kd[ids] = p.kd
+        self.actuator.strength[ids] = p.strength
+        self.actuator.latency[ids] = p.latency
 
     # ------------------------------------------------------------------ step
     def step(self, actions: np.ndarray) -> StepResult:
@@ -523,23 +514,15 @@ class Go1VecEnv:
         self.foot_force[bad], self.body_force[bad] = 0.0, 0.0
 
     def _terminations(self, q: np.ndarray, gravity: np.ndarray) -> np.ndarray:
-        """Failure ends [N] bool; records each env's cause (``END_CAUSES``, the first that
-        holds) and whether a hip or thigh touched. Trunk contact always ends an episode,
-        hip or thigh contact only with ``termination.leg_contact_ends``."""
-        t = self.cfg.termination
-        legs = (self.body_force[:, 1:9] > t.contact_force).any(1)  # hips and thighs
-        self._leg_contact |= legs
-        causes = (
-            self._blown,
-            self.body_force[:, 0] > t.contact_force,
-            legs & t.leg_contact_ends,
-            gravity[:, 2] > -np.cos(np.deg2rad(t.max_tilt_deg)),
-            q[:, 2] < self._floor_ref[self.task, self.level] - t.fall_depth,
+        """Failure ends [N] bool (``sim/terminations.py``); records each env's cause and
+        whether a hip or thigh touched."""
+        floor = self._floor_ref[self.task, self.level]
+        cause, legs = failure_causes(
+            self.cfg.termination, self._blown, self.body_force, gravity, q[:, 2], floor
         )
-        self._cause[:] = len(END_CAUSES) - 1
-        for k in range(len(causes) - 1, -1, -1):  # the first cause that holds wins
-            self._cause[causes[k]] = k
-        return self._cause < len(END_CAUSES) - 1
+        self._leg_contact |= legs
+        self._cause[:] = cause
+        return self._cause < NO_FAILURE
 
     def _outcomes(
         self, done: np.ndarray, terminated: np.ndarray, timed_out: np.ndarray
