@@ -59,7 +59,7 @@ from cli_settings import apply_settings  # noqa: E402
 
 from evaluation.protocol import SEEN_TERRAINS  # noqa: E402
 from services.learner.checkpoint import PATTERN  # noqa: E402
-from sim.env import END_CAUSES  # noqa: E402
+from sim.terminations import END_CAUSES  # noqa: E402
 
 FIELDS = ["wall_s", "env_steps", "iteration", "terrain", "level_mean", "episodes",
           "successes", "failures", "success_rate", "failure_rate", "episode_length",

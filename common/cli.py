@@ -12,7 +12,8 @@ from common.credentials import Credentials, CredentialsError
 
 
 def env_default(name: str, fallback: str | None = None) -> str | None:
-    """The value of environment variable ``CTS_<NAME>``, else ``fallback``."""
+    """The value of environment variable ``CTS_<NAME>``, else ``fallback`` (the flags
+    below treat an empty value as unset)."""
     return os.environ.get(f"CTS_{name.upper()}", fallback)
 
 
@@ -32,13 +33,13 @@ def add_run_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--config",
         type=Path,
-        default=env_default("config"),
+        default=env_default("config") or None,
         help="YAML overrides (env CTS_CONFIG; default: the paper's run)",
     )
     parser.add_argument(
         "--run-dir",
         type=Path,
-        default=env_default("run_dir"),
+        default=env_default("run_dir") or None,
         help="the run folder (env CTS_RUN_DIR; default <trainer.log_dir>/<name>)",
     )
 
@@ -49,7 +50,7 @@ def add_metrics_port_flag(parser: argparse.ArgumentParser, default: str) -> None
     parser.add_argument(
         "--metrics-port",
         type=port_number,
-        default=env_default("metrics_port"),
+        default=env_default("metrics_port") or None,
         help=f"Prometheus port (env CTS_METRICS_PORT; 0: none; default {default})",
     )
 
@@ -59,7 +60,7 @@ def add_threads_flag(parser: argparse.ArgumentParser, what: str, default: str) -
     parser.add_argument(
         "--threads",
         type=int,
-        default=int(env_default("threads", "0")),
+        default=env_default("threads") or "0",
         help=f"torch threads for {what} (env CTS_THREADS; default {default})",
     )
 

@@ -556,3 +556,31 @@ def test_velocity_tasks_turn_towards_their_heading_and_point_tasks_do_not_turn()
         assert np.all(env.commands[~vel, 2] == 0.0)
         assert np.abs(env.commands[vel, 2]).max() > 0.0, "random headings ask for turns"
         env.step(zeros(env))
+
+
+def test_the_first_failure_cause_that_holds_is_the_one_recorded() -> None:
+    """``sim/terminations.py`` without MuJoCo: each cause alone, the order between them, a
+    hip contact that ends an episode only where the config says so."""
+    from common.config import TerminationConfig
+    from sim.terminations import END_CAUSES, NO_FAILURE, failure_causes
+
+    t = TerminationConfig()
+    n = 6
+    blown = np.zeros(n, bool)
+    force = np.zeros((n, 13))
+    gravity = np.tile([0.0, 0.0, -1.0], (n, 1))
+    z, floor = np.full(n, 0.3), np.zeros(n)
+    blown[0] = True
+    force[0, 0] = force[1, 0] = 2 * t.contact_force  # env 0: blown first, env 1: trunk
+    force[2, 3] = 2 * t.contact_force  # a thigh
+    gravity[3] = [1.0, 0.0, 0.0]  # on its side
+    z[4] = -2 * t.fall_depth
+    cause, legs = failure_causes(t, blown, force, gravity, z, floor)
+    names = [END_CAUSES[c] for c in cause]
+    leg = "leg_contact" if t.leg_contact_ends else "timeout"
+    assert names == ["blow_up", "trunk_contact", leg, "tilt", "fall", "timeout"]
+    assert legs.tolist() == [False, False, True, False, False, False]
+    assert cause[5] == NO_FAILURE
+    ends = t.model_copy(update={"leg_contact_ends": not t.leg_contact_ends})
+    cause, _ = failure_causes(ends, blown, force, gravity, z, floor)
+    assert END_CAUSES[cause[2]] == ("leg_contact" if ends.leg_contact_ends else "timeout")

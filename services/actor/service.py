@@ -66,7 +66,8 @@ from services.actor.assignments import fixed_assignments
 from services.actor.collector import RolloutCollector, RolloutInfo
 from services.actor.pacing import ChunkWindow, pacing_ahead
 from sim.curriculum_step import advance_levels, hand_over
-from sim.env import END_CAUSES, EpisodeOutcome, Go1VecEnv
+from sim.env import EpisodeOutcome, Go1VecEnv
+from sim.terminations import END_CAUSES
 
 log = logging.getLogger("actor")
 MAX_CONFIG_BYTES = 1 << 20
@@ -400,8 +401,8 @@ class ActorService(Service):
     def _ask_for_slots(self, timeout_s: float) -> tuple[bytes | None, bytes | None]:
         """The curriculum service's answer to our request: (reply, error reply). Asks again
         while our token has not reached the service (``no_token``, ``SLOT_TRIES`` times)
-        and while the id is in use for at most ``ID_IN_USE_WAIT_S`` (a process of this id
-        that just died), then raises ``AlreadyRunningError``."""
+        and while the id is in use (a process of this id that just died); raises
+        ``AlreadyRunningError`` once it has been in use for ``ID_IN_USE_WAIT_S``."""
         req = AssignRequest(actor=self.actor, session=self.session_id, num_slots=self.env.num_envs)
         payload = encode(ASSIGN_REQUEST, req)
         attempt, in_use_since = 0, None

@@ -51,8 +51,8 @@ class RolloutInbox:
         (``forget``), gone for good unless another live session takes over."""
         with self._lock:
             first, others = self._sessions.went(actor, session)
-        if first:
-            self.forget(actor, gone=not others)
+            if first:  # in the same critical section: a new session may appear meanwhile
+                self._forget(actor, gone=not others)
 
     def refused(self, key: str, h: RolloutHeader) -> str | None:
         """Why a chunk is not the actor's it claims to be: a wildcard key or another actor's
@@ -77,11 +77,14 @@ class RolloutInbox:
         chunks are used as usual). ``gone=False``: another live session of the id takes
         over, and its chunks count from its own numbers."""
         with self._lock:
-            if gone:
-                self._gone.add(actor)
-            self._received.pop(actor, None)
-            if not self._queued_of.get(actor):
-                self._queued_of.pop(actor, None)
+            self._forget(actor, gone)
+
+    def _forget(self, actor: str, gone: bool) -> None:
+        if gone:
+            self._gone.add(actor)
+        self._received.pop(actor, None)
+        if not self._queued_of.get(actor):
+            self._queued_of.pop(actor, None)
 
     def is_gone(self, actor: str) -> bool:
         with self._lock:
@@ -92,7 +95,7 @@ class RolloutInbox:
         """Queue a chunk that passed its checks, unless ``refused`` (a reason of the
         caller's, e.g. its version) or the inbox is full; returns the reason it was not
         queued (``refused``, ``queue_full``), else None. Either way the chunk counts as
-        received, for the actor's pacing."""
+        received for the actor's pacing, unless the actor is gone (``forget``)."""
         h = chunk.header
         steps = h.num_steps * h.num_envs
         with self._lock:
