@@ -68,7 +68,8 @@ def batches(algo, cfg, count: int, data: str) -> list:
 def through_chunk(batch, cfg):
     """``batch`` after the wire: one encoded rollout chunk, decoded and checked as the
     learner service does."""
-    from common.messages import ROLLOUT, RolloutHeader
+    from common.channels import ROLLOUT
+    from common.messages import RolloutHeader
     from common.rollout import concat_envs
     from common.wire import encode
     from services.learner.service import chunk_batch, decode_chunk

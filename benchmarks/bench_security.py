@@ -40,7 +40,8 @@ def sample_messages(cfg) -> dict[str, bytes]:
     """A real rollout chunk and weights message of ``cfg``'s sizes."""
     import torch
 
-    from common.messages import ROLLOUT, RolloutHeader
+    from common.channels import ROLLOUT
+    from common.messages import RolloutHeader
     from common.models.cts_policy import CTSPolicy
     from common.rollout import rollout_dims, rollout_specs
     from common.wire import encode

@@ -24,7 +24,7 @@ from pydantic import (
     model_validator,
 )
 
-from common.keys import ID_PATTERN
+from common.ids import ID_PATTERN
 from sim.reward_terms import REWARD_TERMS
 from sim.terrains import NUM_LEVELS, TERRAIN_SPECS
 

@@ -35,7 +35,6 @@ import fcntl
 import ipaddress
 import json
 import os
-import re
 import shutil
 import socket
 import sys
@@ -49,7 +48,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from common.atomic_file import write_atomic
-from common.keys import ID_PATTERN
+from common.ids import is_id
 
 SERVICE_ROLES = ("learner", "curriculum", "observer")  # one client identity each
 ROLES = (*SERVICE_ROLES, "actor")  # "actor": the shared actor identity (--shared-actor)
@@ -58,7 +57,6 @@ ACTOR_BUNDLE = "actor-bundle"  # the shared actor identity, as a machine needs i
 ACTORS = "actors"  # one folder per actor identity
 ACCESS = Path("access") / "actors.json"  # the router's list of actor identities
 ACTOR_CN = "actor."  # an actor identity's common name: actor.<actor id>
-_ACTOR_NAME = re.compile(ID_PATTERN)
 DEFAULT_HOSTS = ("localhost", "127.0.0.1", "router")  # "router": compose's service name
 VALID_DAYS = 365
 
@@ -120,7 +118,7 @@ def read_access(folder: str | Path) -> ActorAccess:
         raise CredentialsError(f"{path}: cannot be read ({err})") from None
     except (ValueError, KeyError, TypeError) as err:
         raise CredentialsError(f"{path}: not a list of actor identities ({err!r})") from None
-    bad = [n for n in (*access.issued, *access.revoked) if not _is_actor_name(n)]
+    bad = [n for n in (*access.issued, *access.revoked) if not is_id(n)]
     if bad:
         raise CredentialsError(f"{path}: {bad[:3]} are not actor ids")
     return access
@@ -150,10 +148,6 @@ def _access_locked(folder: Path) -> Iterator[None]:
         yield
 
 
-def _is_actor_name(name: object) -> bool:
-    return isinstance(name, str) and bool(_ACTOR_NAME.match(name))
-
-
 def actor_name(cert_path: str | Path) -> str | None:
     """The actor id an actor certificate is bound to (common name ``actor.<id>``), or None
     for the shared actor identity (common name ``actor``)."""
@@ -162,7 +156,7 @@ def actor_name(cert_path: str | Path) -> str | None:
     cn = str(names[0].value) if names else ""
     if cn == "actor":
         return None
-    if not (cn.startswith(ACTOR_CN) and _is_actor_name(cn[len(ACTOR_CN) :])):
+    if not (cn.startswith(ACTOR_CN) and is_id(cn[len(ACTOR_CN) :])):
         raise CredentialsError(f"{cert_path}: common name {cn!r} is not an actor identity")
     return cn[len(ACTOR_CN) :]
 
@@ -369,7 +363,7 @@ def add_actors(folder: str | Path, names: list[str], days: int = VALID_DAYS) -> 
 
 def _add_actors(folder: Path, names: list[str], days: int) -> list[Path]:
     access = read_access(folder)
-    bad = [n for n in names if not _is_actor_name(n)]
+    bad = [n for n in names if not is_id(n)]
     taken = [n for n in names if n in access.issued]
     if bad or taken or len(set(names)) != len(names):
         raise CredentialsError(

@@ -48,23 +48,29 @@ import time
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import ValidationError
 
 from common.atomic_file import previous_path, save_json_atomic
 from common.config import NUM_LEVELS, STUDENT, TEACHER, TRAIN_TASKS, RunConfig
 from common.curriculum_rule import is_allowed
-from common.keys import ID_PATTERN
-from common.messages import CurriculumSummary, Outcome, Outcomes, SlotAssignment
+from common.messages import (
+    STATE_FORMAT,
+    CurriculumStateMsg,
+    CurriculumSummary,
+    Outcome,
+    Outcomes,
+    SlotAssignment,
+    SlotState,
+    TaskCounters,
+)
 
 log = logging.getLogger(__name__)
 
-STATE_FORMAT = 1
 MAX_STATE_BYTES = 256 << 20  # a larger state file is refused unread
 
-_ActorName = Annotated[str, Field(pattern=ID_PATTERN)]
 
 # reasons an outcome is ignored (counted in ``CurriculumState.ignored``)
 UNKNOWN_SLOT, NOT_LEASED, STALE, CONTRADICTORY, FORBIDDEN = (
@@ -83,41 +89,6 @@ class LeaseError(RuntimeError):
     def __init__(self, reason: str, detail: str) -> None:
         super().__init__(f"{reason}: {detail}")
         self.reason = reason
-
-
-# ---------------------------------------------------------------------- wire / file models
-class _Msg(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-class SlotState(_Msg):
-    slot: int = Field(ge=0)
-    task: int = Field(ge=0, lt=len(TRAIN_TASKS))
-    level: int = Field(ge=0, lt=NUM_LEVELS)
-    group: int = Field(ge=0, le=1)
-    actor: _ActorName | None = Field(None, description="the actor holding the lease")
-    last_actor: _ActorName | None = Field(None, description="the last actor that held it")
-    ran: bool = Field(True, description="an episode of it was recorded (older files: True)")
-
-
-class TaskCounters(_Msg):
-    episodes: int = Field(0, ge=0)
-    successes: int = Field(0, ge=0)
-    failures: int = Field(0, ge=0)
-
-
-class CurriculumStateMsg(_Msg):
-    """The full state: the reply of the ``curriculum_state`` queryable (kind
-    ``CURRICULUM_STATE``) and, as JSON, the state file."""
-
-    format: int = STATE_FORMAT
-    run: str
-    slots: list[SlotState]
-    counters: dict[str, TaskCounters] = Field(description="by training-task name")
-    ignored: dict[str, int] = Field(default_factory=dict, description="outcomes, by reason")
-    unconfirmed: list[_ActorName] = Field(
-        default_factory=list, description="actors whose restored leases await confirmation"
-    )
 
 
 # ---------------------------------------------------------------------- the state

@@ -1,7 +1,8 @@
 """Message headers and small messages (pydantic).
 
-Every message is packed by ``common.wire.encode`` under its kind (the constants below). A
-rollout chunk's arrays are the ``RolloutBatch`` fields (specs: ``common.rollout``).
+Every message is packed by ``common.wire.encode`` under its channel (``common.channels``: its
+kind, key, limits, sender and receivers). A rollout chunk's arrays are the ``RolloutBatch``
+fields (specs: ``common.rollout``).
 """
 
 from __future__ import annotations
@@ -11,16 +12,11 @@ from typing import Annotated
 from pydantic import BaseModel, ConfigDict, Field
 
 from common.config import NUM_LEVELS, TRAIN_TASKS
-from common.keys import ID_PATTERN, SESSION_PATTERN
-
-ROLLOUT, WEIGHTS, OUTCOMES, ASSIGN_REQUEST, ASSIGNMENTS = (
-    "rollout", "weights", "outcomes", "assign_request", "assignments",
-)  # fmt: skip
-CONFIG, CURRICULUM_STATE, CURRICULUM_SUMMARY, PROGRESS = (
-    "config", "curriculum_state", "curriculum_summary", "progress",
-)  # fmt: skip
+from common.ids import ID_PATTERN, SESSION_PATTERN
 
 ActorId = str
+ActorName = Annotated[str, Field(pattern=ID_PATTERN)]
+STATE_FORMAT = 1  # of CurriculumStateMsg
 
 
 class _Msg(BaseModel):
@@ -130,3 +126,34 @@ class CurriculumSummary(_Msg):
     episodes: dict[str, int]
     free_slots: int
     leased_slots: int
+
+
+# ---------------------------------------------------------------------- curriculum state
+class SlotState(_Msg):
+    slot: int = Field(ge=0)
+    task: int = Field(ge=0, lt=len(TRAIN_TASKS))
+    level: int = Field(ge=0, lt=NUM_LEVELS)
+    group: int = Field(ge=0, le=1)
+    actor: ActorName | None = Field(None, description="the actor holding the lease")
+    last_actor: ActorName | None = Field(None, description="the last actor that held it")
+    ran: bool = Field(True, description="an episode of it was recorded (older files: True)")
+
+
+class TaskCounters(_Msg):
+    episodes: int = Field(0, ge=0)
+    successes: int = Field(0, ge=0)
+    failures: int = Field(0, ge=0)
+
+
+class CurriculumStateMsg(_Msg):
+    """The full state: the reply of the ``curriculum_state`` queryable (kind
+    ``CURRICULUM_STATE``) and, as JSON, the state file."""
+
+    format: int = STATE_FORMAT
+    run: str
+    slots: list[SlotState]
+    counters: dict[str, TaskCounters] = Field(description="by training-task name")
+    ignored: dict[str, int] = Field(default_factory=dict, description="outcomes, by reason")
+    unconfirmed: list[ActorName] = Field(
+        default_factory=list, description="actors whose restored leases await confirmation"
+    )

@@ -18,31 +18,18 @@ from __future__ import annotations
 
 import re
 import struct
-from collections.abc import Mapping
 from dataclasses import dataclass
-from types import MappingProxyType
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any
 
 import msgpack
 import numpy as np
 from pydantic import BaseModel, ValidationError
 
-from common.messages import (
-    ASSIGN_REQUEST,
-    ASSIGNMENTS,
-    CONFIG,
-    CURRICULUM_STATE,
-    CURRICULUM_SUMMARY,
-    OUTCOMES,
-    PROGRESS,
-    ROLLOUT,
-    WEIGHTS,
-)
+if TYPE_CHECKING:
+    from common.channels import Channel
 
 SCHEMA_VERSION = 1
 DTYPES = {"float32", "int64", "int32", "int8", "bool"}  # what may cross the network
-
-H = TypeVar("H", bound=BaseModel)
 
 
 class DecodeError(ValueError):
@@ -54,9 +41,15 @@ class DecodeError(ValueError):
         self.detail = detail
 
 
-def encode(kind: str, header: BaseModel, arrays: dict[str, np.ndarray] | None = None) -> bytes:
-    """Pack a message; arrays must have one of ``DTYPES`` (a little-endian, C-contiguous
-    copy is made only of an array that is not already)."""
+def encode(
+    channel: Channel, header: BaseModel, arrays: dict[str, np.ndarray] | None = None
+) -> bytes:
+    """Pack a message of ``channel`` (``common.channels``): ``header`` must be of its model;
+    arrays must have one of ``DTYPES`` (a little-endian, C-contiguous copy is made only of an
+    array that is not already)."""
+    if type(header) is not channel.model:
+        raise TypeError(f"a {channel.kind} message has a {channel.model.__name__} header, "
+                        f"got {type(header).__name__}")  # fmt: skip
     packed = {}
     for name, a in (arrays or {}).items():
         a = np.asarray(a)
@@ -68,7 +61,7 @@ def encode(kind: str, header: BaseModel, arrays: dict[str, np.ndarray] | None = 
             raise TypeError(f"array {name}: dtype {a.dtype} cannot be sent")
         data = memoryview(a).cast("B") if a.size else b""
         packed[name] = [a.dtype.name, list(a.shape), data]
-    msg = {"schema": SCHEMA_VERSION, "kind": kind, "header": header.model_dump(mode="json")}
+    msg = {"schema": SCHEMA_VERSION, "kind": channel.kind, "header": header.model_dump(mode="json")}
     msg["arrays"] = packed
     return msgpack.packb(msg, use_bin_type=True)
 
@@ -88,33 +81,6 @@ class WireLimits:
     max_str_len: int
     max_bin_len: int  # 0: the kind carries no arrays
 
-
-# The largest real messages, with room to spare (their tests decode messages of these sizes):
-_EPISODES = 1 << 17  # episodes in one chunk: one per env-step of 24 steps x 4096 envs, 98304
-_SLOTS = 1 << 17  # slots in a curriculum state (cluster.max_slots <= 65536)
-_ACTORS = 4096  # actors of one run
-_SLOT_ASSIGNMENTS = 1 << 13  # an assignment reply (AssignRequest asks for <= 4096 slots)
-_ARRAYS = 1 << 30  # rollouts and weights: cluster.max_message_bytes is the cap
-_NAME = 256  # strings other than the config's: keys, ids (<= 64), tasks, dtypes
-
-WIRE_LIMITS: Mapping[str, WireLimits] = MappingProxyType({
-    # header (<= 64 fields) with an EpisodeSummary map (7 elements) per episode; 17 arrays
-    ROLLOUT: WireLimits(_ARRAYS, 8 * _EPISODES + 4096, 6, _EPISODES, 64, _NAME, _ARRAYS),
-    # ~70 parameters (shapes of <= 4 dims), chunks_done: one entry per actor
-    WEIGHTS: WireLimits(_ARRAYS, 1 << 16, 6, 16, 4 * _ACTORS, _NAME, _ARRAYS),
-    # one Outcome map (19 elements) per episode of a chunk
-    OUTCOMES: WireLimits(1 << 25, 24 * _EPISODES, 6, _EPISODES, 64, _NAME, 0),
-    ASSIGN_REQUEST: WireLimits(1 << 12, 256, 6, 16, 64, _NAME, 0),
-    # one SlotAssignment map (9 elements) per slot
-    ASSIGNMENTS: WireLimits(1 << 20, 16 * _SLOT_ASSIGNMENTS, 6, _SLOT_ASSIGNMENTS, 64, _NAME, 0),
-    # the run's config as plain data: ~1000 elements, 8 deep, paths as strings
-    CONFIG: WireLimits(1 << 20, 1 << 16, 16, 256, 256, 4096, 0),
-    # one SlotState map (15 elements) per slot, an actor list
-    CURRICULUM_STATE: WireLimits(1 << 25, 16 * _SLOTS, 6, _SLOTS, 256, _NAME, 0),
-    CURRICULUM_SUMMARY: WireLimits(1 << 16, 4096, 6, 256, 256, _NAME, 0),
-    # per-task rewards, the actors of the batch
-    PROGRESS: WireLimits(1 << 20, 1 << 14, 6, 2 * _ACTORS, 256, _NAME, 0),
-})  # fmt: skip
 
 # msgpack type bytes: the size of a scalar that its first byte gives (fixints, nil, bools,
 # floats, ints; 0: any other type), and the kind and length-field width of the sized types
@@ -197,16 +163,13 @@ def check_structure(payload: bytes | memoryview, limits: WireLimits) -> int:
 
 
 def decode(
-    payload: bytes | memoryview, kind: str, header_model: type[H], max_bytes: int
-) -> tuple[H, dict[str, np.ndarray]]:
-    """Unpack and check a message of ``kind``: its ``WIRE_LIMITS`` row (and ``max_bytes``)
-    before anything is allocated, then msgpack, schema version, kind, header fields, array
-    dtypes and byte counts. Array shapes and values are the caller's to check
-    (``check_arrays``). An unknown ``kind`` raises KeyError (a programming error)."""
-    try:
-        limits = WIRE_LIMITS[kind]
-    except KeyError:
-        raise KeyError(f"no wire limits for message kind {kind!r}") from None
+    payload: bytes | memoryview, channel: Channel, max_bytes: int
+) -> tuple[Any, dict[str, np.ndarray]]:
+    """Unpack and check a message of ``channel``: its wire limits (and ``max_bytes``) before
+    anything is allocated, then msgpack, schema version, kind, header fields (an instance of
+    the channel's model comes back), array dtypes and byte counts. Array shapes and values
+    are the caller's to check (``check_arrays``)."""
+    limits, kind = channel.limits, channel.kind
     data = payload if isinstance(payload, bytes) else memoryview(payload).cast("B")
     cap = min(limits.max_bytes, max_bytes)
     if len(data) > cap:
@@ -232,7 +195,7 @@ def decode(
     if msg.get("kind") != kind:
         raise DecodeError("wrong_kind", f"got {msg.get('kind')!r}, want {kind!r}")
     try:
-        header = header_model.model_validate(msg.get("header"))
+        header = channel.model.model_validate(msg.get("header"))
     except ValidationError as err:
         raise DecodeError("bad_header", str(err).splitlines()[0][:200]) from None
     raw = msg.get("arrays", {})

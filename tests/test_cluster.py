@@ -28,11 +28,12 @@ from batches import random_batch
 from prometheus_client.parser import text_string_to_metric_families
 from waiting import wait_until
 
+from common.channels import CURRICULUM_STATE, OUTCOMES, ROLLOUT
 from common.config import load_config
 from common.credentials import Credentials, make_credentials
-from common.curriculum_state import CurriculumState, CurriculumStateMsg
+from common.curriculum_state import CurriculumState
 from common.keys import Keys
-from common.messages import CURRICULUM_STATE, OUTCOMES, ROLLOUT, RolloutHeader
+from common.messages import CurriculumStateMsg, RolloutHeader
 from common.transport import RELIABLE, open_client, query
 from common.wire import SCHEMA_VERSION, decode, encode
 
@@ -167,7 +168,7 @@ class Cluster:
     def state(self, session) -> CurriculumStateMsg:
         got = query(session, self.keys.curriculum_state, None, 5.0)
         assert got is not None, "no answer to the curriculum state query"
-        msg, _ = decode(got, CURRICULUM_STATE, CurriculumStateMsg, 1 << 24)
+        msg, _ = decode(got, CURRICULUM_STATE, 1 << 24)
         return msg
 
 
@@ -284,7 +285,7 @@ def test_a_shared_actor_identity_is_refused_unless_the_credentials_allow_it(
 def test_malformed_messages_are_dropped_and_counted(cluster, actor_session) -> None:
     rollout_key, outcome_key = cluster.keys.rollout("intruder"), cluster.keys.outcome("intruder")
     bad_version = msgpack.packb(
-        {"schema": SCHEMA_VERSION + 7, "kind": ROLLOUT, "header": {}, "arrays": {}}
+        {"schema": SCHEMA_VERSION + 7, "kind": ROLLOUT.kind, "header": {}, "arrays": {}}
     )
     header = RolloutHeader(
         actor="intruder",
@@ -316,7 +317,7 @@ def test_malformed_messages_are_dropped_and_counted(cluster, actor_session) -> N
     unknown_task = msgpack.packb(
         {
             "schema": SCHEMA_VERSION,
-            "kind": OUTCOMES,
+            "kind": OUTCOMES.kind,
             "arrays": {},
             "header": {"actor": "a1", "outcomes": [outcome]},
         }

@@ -13,14 +13,8 @@ import pytest
 
 from common.config import NUM_LEVELS, STUDENT, TEACHER, TRAIN_TASKS, make_config
 from common.curriculum_rule import is_allowed, next_level
-from common.curriculum_state import (
-    CurriculumState,
-    CurriculumStateMsg,
-    LeaseError,
-    StateError,
-    slot_layout,
-)
-from common.messages import Outcome, Outcomes
+from common.curriculum_state import CurriculumState, LeaseError, StateError, slot_layout
+from common.messages import CurriculumStateMsg, Outcome, Outcomes
 
 S = "0123456789abcdef"  # an actor session id
 

@@ -25,16 +25,18 @@ import pytest
 import zenoh
 from waiting import wait_until
 
-from common.curriculum_state import CurriculumStateMsg
-from common.keys import Keys
-from common.messages import (
+from common.channels import (
     ASSIGN_REQUEST,
     ASSIGNMENTS,
     CURRICULUM_STATE,
     CURRICULUM_SUMMARY,
     OUTCOMES,
+)
+from common.keys import Keys
+from common.messages import (
     Assignments,
     AssignRequest,
+    CurriculumStateMsg,
     CurriculumSummary,
     Outcome,
     Outcomes,
@@ -133,7 +135,7 @@ class Cluster:
     def state(self) -> CurriculumStateMsg:
         raw = query(self.client, self.keys.curriculum_state, None, 3.0)
         assert raw is not None, "no answer from the state queryable"
-        return decode(raw, CURRICULUM_STATE, CurriculumStateMsg, 1 << 26)[0]
+        return decode(raw, CURRICULUM_STATE, 1 << 26)[0]
 
     def state_when(
         self, pred: Callable[[CurriculumStateMsg], object], what: str, timeout: float = 5.0
@@ -165,7 +167,7 @@ class Cluster:
             5.0,
             f"an answer to {actor}'s assign request",
         )
-        return decode(got, ASSIGNMENTS, Assignments, 1 << 26)[0]
+        return decode(got, ASSIGNMENTS, 1 << 26)[0]
 
     def service_log(self) -> str:
         log = self.service.log
@@ -291,7 +293,7 @@ def _summary(c: Cluster) -> CurriculumSummary | None:
 
     def on_summary(sample: zenoh.Sample) -> None:
         raw = sample.payload.to_bytes()
-        got.append(decode(raw, CURRICULUM_SUMMARY, CurriculumSummary, 1 << 26)[0])
+        got.append(decode(raw, CURRICULUM_SUMMARY, 1 << 26)[0])
 
     sub = c.client.declare_subscriber(c.keys.curriculum_summary, on_summary)
     try:
@@ -309,7 +311,7 @@ def test_bad_messages_are_dropped_and_counted(cluster: Cluster) -> None:
     key = keys.outcome("a1")
 
     def envelope(schema: int, header: object) -> bytes:
-        msg = {"schema": schema, "kind": OUTCOMES, "header": header, "arrays": {}}
+        msg = {"schema": schema, "kind": OUTCOMES.kind, "header": header, "arrays": {}}
         return msgpack.packb(msg, use_bin_type=True)
 
     good = Outcome(
@@ -404,8 +406,9 @@ def test_a_config_other_than_the_learners_is_refused_with_the_fields_named(
     cluster: Cluster,
 ) -> None:
     """A learner appears whose config differs in two fields: the service stops, exit 3."""
+    from common.channels import CONFIG
     from common.config import load_config
-    from common.messages import CONFIG, ConfigReply
+    from common.messages import ConfigReply
 
     c, keys = cluster, cluster.keys
     ours = load_config(c.service.config)
@@ -425,8 +428,9 @@ def test_a_config_other_than_the_learners_is_refused_with_the_fields_named(
 
 
 def test_the_learners_own_config_is_accepted(cluster: Cluster) -> None:
+    from common.channels import CONFIG
     from common.config import load_config
-    from common.messages import CONFIG, ConfigReply
+    from common.messages import ConfigReply
 
     c, keys = cluster, cluster.keys
     reply = encode(

@@ -18,7 +18,8 @@ from batches import small_config
 import common.curriculum_state as curriculum_state
 from common.atomic_file import WriteError, fsync_dir, previous_path, write_atomic
 from common.config import NUM_LEVELS, make_config
-from common.curriculum_state import CurriculumState, LeaseError, TaskCounters
+from common.curriculum_state import CurriculumState, LeaseError
+from common.messages import TaskCounters
 from services.learner.checkpoint import (
     CheckpointError,
     NonFiniteCheckpointError,

@@ -9,7 +9,8 @@ from collections.abc import Callable
 from batches import random_batch, small_config
 from torch.overrides import TorchFunctionMode
 
-from common.messages import ROLLOUT, RolloutHeader
+from common.channels import ROLLOUT
+from common.messages import RolloutHeader
 from common.models.cts_policy import CTSPolicy
 from common.wire import encode
 from services.actor.service import decode_weights

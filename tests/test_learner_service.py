@@ -40,7 +40,7 @@ def test_actors_are_asked_for_their_share_of_a_batch(tmp_path, batch, actors, ex
 def test_a_chunk_with_unknown_task_ids_is_refused_on_arrival(tmp_path) -> None:
     from batches import random_batch
 
-    from common.messages import ROLLOUT
+    from common.channels import ROLLOUT
     from common.wire import DecodeError, encode
     from services.learner.service import decode_chunk
 
@@ -72,7 +72,8 @@ def test_a_chunk_with_unknown_task_ids_is_refused_on_arrival(tmp_path) -> None:
 def test_the_highest_curriculum_level_held_is_kept_in_checkpoints_for_the_evaluation(
     tmp_path,
 ) -> None:
-    from common.messages import CURRICULUM_SUMMARY, CurriculumSummary
+    from common.channels import CURRICULUM_SUMMARY
+    from common.messages import CurriculumSummary
     from common.wire import encode
     from evaluation.__main__ import Method, max_levels
 

@@ -121,7 +121,8 @@ def test_an_actor_keeps_its_own_levels_of_the_slots_it_already_runs() -> None:
     import pytest
     from batches import small_config
 
-    from common.messages import ASSIGNMENTS, Assignments, SlotAssignment
+    from common.channels import ASSIGNMENTS
+    from common.messages import Assignments, SlotAssignment
     from common.wire import DecodeError, encode
     from services.actor.service import ActorService
 

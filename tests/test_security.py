@@ -31,22 +31,11 @@ from test_cluster import CONFIG as CLUSTER_CONFIG
 from test_cluster import free_port, metric
 from waiting import wait_until
 
+from common.channels import ASSIGN_REQUEST, ASSIGNMENTS, CURRICULUM_STATE, OUTCOMES, ROLLOUT
 from common.config import load_config
 from common.credentials import Credentials, add_actors, make_credentials, revoke_actors
-from common.curriculum_state import CurriculumStateMsg
 from common.keys import Keys
-from common.messages import (
-    ASSIGN_REQUEST,
-    ASSIGNMENTS,
-    CURRICULUM_STATE,
-    OUTCOMES,
-    ROLLOUT,
-    Assignments,
-    AssignRequest,
-    Outcome,
-    Outcomes,
-    RolloutHeader,
-)
+from common.messages import AssignRequest, Outcome, Outcomes, RolloutHeader
 from common.transport import RELIABLE, open_client, query, query_reply, wait_for
 from common.wire import decode, encode
 from services.learner.checkpoint import list_checkpoints, load_checkpoint, non_finite_keys
@@ -329,7 +318,7 @@ def test_an_actor_identity_speaks_for_its_own_actor_id_only(
         # slots: bob has no live token (eve cannot declare one); eve's own lease is served
         assert _assign(eve, k, "bob", S1) == (None, b"no_token")
         got, err = _assign(eve, k, "eve", S1)
-        assert err is None and len(decode(got, ASSIGNMENTS, Assignments, 1 << 20)[0].slots) == 4
+        assert err is None and len(decode(got, ASSIGNMENTS, 1 << 20)[0].slots) == 4
     finally:
         for e in entities:
             e.undeclare()
@@ -365,7 +354,7 @@ def test_a_lease_attack_leaves_the_pool_and_the_level_metric_as_they_were(
         bobs = bob.liveliness().declare_token(k.alive("actor", "bob", S2))
         time.sleep(0.5)
         got, err = _assign(bob, k, "bob", S2, per_actor)  # a real actor is served meanwhile
-        assert err is None and len(decode(got, ASSIGNMENTS, Assignments, 1 << 20)[0].slots)
+        assert err is None and len(decode(got, ASSIGNMENTS, 1 << 20)[0].slots)
         assert _assign(bob, k, "bob", S2, per_actor + 1) == (None, b"too_many_slots")
         bobs.undeclare()
     finally:
@@ -406,7 +395,7 @@ def test_forged_replayed_and_duplicated_messages_are_refused_and_counted(
     assert _assign(intruder, k, "ghost", S2) == (None, b"no_token")
     got, err = _assign(intruder, k, "victim", S1)
     assert err is None
-    slots = decode(got, ASSIGNMENTS, Assignments, 1 << 20)[0].slots
+    slots = decode(got, ASSIGNMENTS, 1 << 20)[0].slots
     assert metric(cp, "curriculum_slots_leased") == leased + 4
 
     # outcomes: applied once; the same message again is a replay
@@ -509,7 +498,7 @@ def test_bombs_leave_every_service_answering_with_bounded_memory(
     assert query(observer, k.config, None, 5.0) is not None  # the learner answers
     got = query(observer, k.curriculum_state, None, 5.0)
     assert got is not None  # the curriculum service answers
-    decode(got, CURRICULUM_STATE, CurriculumStateMsg, 1 << 26)
+    decode(got, CURRICULUM_STATE, 1 << 26)
     for name, before in rss.items():
         grown = secure.rss_mib(name) - before
         print(f"{name}: resident memory {before:.0f} MiB, grew by {grown:.0f} MiB")

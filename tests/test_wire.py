@@ -6,8 +6,9 @@ import msgpack
 import numpy as np
 import pytest
 
+from common.channels import ROLLOUT, WEIGHTS
 from common.keys import Keys
-from common.messages import ROLLOUT, WEIGHTS, RolloutHeader, WeightsHeader
+from common.messages import RolloutHeader, WeightsHeader
 from common.wire import SCHEMA_VERSION, ArraySpec, DecodeError, check_arrays, decode, encode
 
 L = "0" * 16  # a learner session id
@@ -26,7 +27,6 @@ def test_round_trip_keeps_dtype_shape_and_values() -> None:
     header, out = decode(
         encode(WEIGHTS, WeightsHeader(version=3, learner_session=L), arrays),
         WEIGHTS,
-        WeightsHeader,
         LIMIT,
     )
     assert header.version == 3
@@ -40,7 +40,6 @@ def test_big_endian_arrays_arrive_as_the_same_values() -> None:
     _, out = decode(
         encode(WEIGHTS, WeightsHeader(version=0, learner_session=L), {"a": a}),
         WEIGHTS,
-        WeightsHeader,
         LIMIT,
     )
     assert out["a"].dtype == np.dtype("<f4")
@@ -51,7 +50,7 @@ def test_decoded_arrays_are_views_of_the_message() -> None:
     payload = encode(
         WEIGHTS, WeightsHeader(version=0, learner_session=L), {"w": np.ones(1000, np.float32)}
     )
-    _, out = decode(payload, WEIGHTS, WeightsHeader, LIMIT)
+    _, out = decode(payload, WEIGHTS, LIMIT)
     assert not out["w"].flags.owndata and not out["w"].flags.writeable
 
 
@@ -67,7 +66,7 @@ def test_objects_that_need_pickle_cannot_be_sent() -> None:
 def _raw(**over) -> bytes:
     msg = {
         "schema": SCHEMA_VERSION,
-        "kind": WEIGHTS,
+        "kind": WEIGHTS.kind,
         "header": {"version": 1, "learner_session": L},
         "arrays": {},
     }
@@ -81,7 +80,7 @@ def _raw(**over) -> bytes:
         (b"\xc1\xc1", "not_msgpack"),
         (msgpack.packb([1, 2]), "bad_envelope"),
         (_raw(schema=SCHEMA_VERSION + 1), "schema_version"),
-        (_raw(kind=ROLLOUT), "wrong_kind"),
+        (_raw(kind=ROLLOUT.kind), "wrong_kind"),
         (_raw(header={"version": -1, "learner_session": L}), "bad_header"),
         (_raw(header={"version": 1, "learner_session": L, "extra": 2}), "bad_header"),
         (_raw(arrays={"a": ["float64", [1], b"\0" * 8]}), "dtype"),
@@ -96,7 +95,7 @@ def _raw(**over) -> bytes:
 )
 def test_bad_messages_name_their_reason(payload: bytes, reason: str) -> None:
     with pytest.raises(DecodeError) as err:
-        decode(payload, WEIGHTS, WeightsHeader, LIMIT)
+        decode(payload, WEIGHTS, LIMIT)
     assert err.value.reason == reason
 
 

@@ -17,13 +17,11 @@ import msgpack
 import numpy as np
 import pytest
 from batches import SMALL_POLICY
-from pydantic import BaseModel
 
-from common.config import NUM_LEVELS, TRAIN_TASKS, RunConfig, make_config
-from common.curriculum_state import CurriculumState, CurriculumStateMsg
-from common.messages import (
+from common.channels import (
     ASSIGN_REQUEST,
     ASSIGNMENTS,
+    CHANNELS,
     CONFIG,
     CURRICULUM_STATE,
     CURRICULUM_SUMMARY,
@@ -31,10 +29,15 @@ from common.messages import (
     PROGRESS,
     ROLLOUT,
     WEIGHTS,
+    WIRE_LIMITS,
+    Channel,
+)
+from common.config import NUM_LEVELS, TRAIN_TASKS, RunConfig, make_config
+from common.curriculum_state import CurriculumState
+from common.messages import (
     Assignments,
     AssignRequest,
     ConfigReply,
-    CurriculumSummary,
     EpisodeSummary,
     Outcome,
     Outcomes,
@@ -53,7 +56,6 @@ from common.rollout import (
 )
 from common.wire import (
     SCHEMA_VERSION,
-    WIRE_LIMITS,
     ArraySpec,
     DecodeError,
     WireLimits,
@@ -66,27 +68,17 @@ from common.wire import (
 PEAK = 1 << 20  # bytes a refused message may allocate while being decoded
 MAX_BYTES = RunConfig().cluster.max_message_bytes  # 64 MiB, the services' default
 SESSION = "0123456789abcdef"
-MODELS: dict[str, type[BaseModel]] = {
-    ROLLOUT: RolloutHeader,
-    WEIGHTS: WeightsHeader,
-    OUTCOMES: Outcomes,
-    ASSIGN_REQUEST: AssignRequest,
-    ASSIGNMENTS: Assignments,
-    CONFIG: ConfigReply,
-    CURRICULUM_STATE: CurriculumStateMsg,
-    CURRICULUM_SUMMARY: CurriculumSummary,
-    PROGRESS: Progress,
-}
-KINDS = list(MODELS)
+# one channel per kind (the latest weights share the weights' kind and limits)
+KINDS = [c for i, c in enumerate(CHANNELS) if c.kind not in {d.kind for d in CHANNELS[:i]}]
 MAX_EPISODES = 24 * 4096  # one per env-step of a 24-step chunk of 4096 envs
 
 
-def _refused(payload: bytes, kind: str, max_bytes: int = MAX_BYTES) -> tuple[str, int]:
+def _refused(payload: bytes, kind: Channel, max_bytes: int = MAX_BYTES) -> tuple[str, int]:
     """The reason ``decode`` refuses ``payload`` with ("accepted" if it does not), and the
     peak bytes allocated while it ran."""
     tracemalloc.start()
     try:
-        decode(payload, kind, MODELS[kind], max_bytes)
+        decode(payload, kind, max_bytes)
         reason = "accepted"
     except DecodeError as err:
         reason = err.reason
@@ -96,8 +88,8 @@ def _refused(payload: bytes, kind: str, max_bytes: int = MAX_BYTES) -> tuple[str
     return reason, peak
 
 
-def _envelope(kind: str, header: object) -> bytes:
-    msg = {"schema": SCHEMA_VERSION, "kind": kind, "header": header, "arrays": {}}
+def _envelope(kind: Channel, header: object) -> bytes:
+    msg = {"schema": SCHEMA_VERSION, "kind": kind.kind, "header": header, "arrays": {}}
     return msgpack.packb(msg)
 
 
@@ -115,10 +107,15 @@ def _count(obj: object) -> int:
 
 
 # ---------------------------------------------------------------------- the table
-def test_every_kind_has_a_limits_row_and_an_unknown_kind_is_a_programming_error() -> None:
-    assert set(WIRE_LIMITS) == set(KINDS)
-    with pytest.raises(KeyError, match="no wire limits"):
-        decode(_envelope("nope", {}), "nope", ConfigReply, MAX_BYTES)
+def test_every_kind_has_one_limits_row_and_a_message_of_another_kind_is_refused() -> None:
+    assert sorted(WIRE_LIMITS) == sorted(c.kind for c in KINDS)
+    assert all(WIRE_LIMITS[c.kind] == c.limits for c in CHANNELS)
+    payload = encode(CONFIG, ConfigReply(config={}))
+    with pytest.raises(DecodeError) as err:
+        decode(payload, PROGRESS, MAX_BYTES)
+    assert err.value.reason == "wrong_kind"
+    with pytest.raises(TypeError, match="Progress header, got ConfigReply"):
+        encode(PROGRESS, ConfigReply(config={}))
 
 
 # ---------------------------------------------------------------------- the structural check
@@ -219,8 +216,8 @@ NESTED_EMPTY_LISTS = {
 }
 
 
-@pytest.mark.parametrize("kind", KINDS)
-def test_four_mib_of_nested_empty_lists_are_refused_without_being_built(kind: str) -> None:
+@pytest.mark.parametrize("kind", KINDS, ids=lambda c: c.kind)
+def test_four_mib_of_nested_empty_lists_are_refused_without_being_built(kind: Channel) -> None:
     reason, peak = _refused(_empty_list_bomb(), kind)
     assert reason == NESTED_EMPTY_LISTS[kind]
     assert peak < PEAK
@@ -244,9 +241,9 @@ def fifty_mb() -> bytes:
     return msgpack.packb({"schema": SCHEMA_VERSION, "kind": "", "header": {}, "arrays": arrays})
 
 
-@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("kind", KINDS, ids=lambda c: c.kind)
 def test_a_fifty_mb_payload_is_too_large_under_the_smaller_of_the_two_caps(
-    kind: str, fifty_mb: bytes
+    kind: Channel, fifty_mb: bytes
 ) -> None:
     """Only rollouts and weights carry arrays: for them ``max_bytes`` decides."""
     arrays = kind in (ROLLOUT, WEIGHTS)
@@ -257,28 +254,28 @@ def test_a_fifty_mb_payload_is_too_large_under_the_smaller_of_the_two_caps(
         assert _refused(fifty_mb, kind, MAX_BYTES)[0] == "wrong_kind"
 
 
-@pytest.mark.parametrize("kind", KINDS)
-def test_deep_nesting_is_refused(kind: str) -> None:
+@pytest.mark.parametrize("kind", KINDS, ids=lambda c: c.kind)
+def test_deep_nesting_is_refused(kind: Channel) -> None:
     reason, peak = _refused(b"\x91" * 2000 + b"\xc0", kind)  # msgpack's own stack: 1024
     assert reason == "too_deep" and peak < PEAK
 
 
-@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("kind", KINDS, ids=lambda c: c.kind)
 def test_open_containers_claiming_many_items_are_refused_before_msgpack_allocates_them(
-    kind: str,
+    kind: Channel,
 ) -> None:
     """Each array header claims the most items the kind allows: msgpack would allocate every
     open list at that length before a single item arrives (tens of MiB from a 136 KB
     payload), and its hooks would run only once a list closes."""
-    width = WIRE_LIMITS[kind].max_array_len
+    width = kind.limits.max_array_len
     payload = _array_header(width) * 1000 + b"\xc0" * width
     reason, peak = _refused(payload, kind)
     assert reason in ("too_deep", "too_many_elements") and peak < PEAK
 
 
-@pytest.mark.parametrize("kind", KINDS)
-def test_a_string_one_byte_over_the_kinds_limit_is_refused(kind: str) -> None:
-    n = WIRE_LIMITS[kind].max_str_len
+@pytest.mark.parametrize("kind", KINDS, ids=lambda c: c.kind)
+def test_a_string_one_byte_over_the_kinds_limit_is_refused(kind: Channel) -> None:
+    n = kind.limits.max_str_len
     assert _refused(_envelope(kind, {"actor": "a" * (n + 1)}), kind)[0] == "too_long"
     assert _refused(_envelope(kind, {"actor": "a" * n}), kind)[0] == "bad_header"
 
@@ -288,12 +285,12 @@ def test_a_megabyte_string_in_a_rollout_header_is_refused_unread() -> None:
     assert reason == "too_long" and peak < PEAK
 
 
-@pytest.mark.parametrize("kind", KINDS)
-def test_huge_maps_are_refused_by_their_header(kind: str) -> None:
+@pytest.mark.parametrize("kind", KINDS, ids=lambda c: c.kind)
+def test_huge_maps_are_refused_by_their_header(kind: Channel) -> None:
     declared = msgpack.Packer().pack_map_header(2**32 - 1)  # 5 bytes claiming 4 G entries
     reason, peak = _refused(declared, kind)
     assert reason == "too_long" and peak < PEAK
-    n = WIRE_LIMITS[kind].max_map_len + 1
+    n = kind.limits.max_map_len + 1
     reason, peak = _refused(_envelope(kind, {f"k{i}": 0 for i in range(n)}), kind)
     assert reason == "too_long" and peak < PEAK
 
@@ -349,7 +346,7 @@ def _state() -> CurriculumState:
     return state
 
 
-def _real(kind: str) -> bytes:
+def _real(kind: Channel) -> bytes:
     if kind == WEIGHTS:
         return _weights()
     if kind == OUTCOMES:
@@ -379,11 +376,11 @@ def _real(kind: str) -> bytes:
     raise AssertionError(kind)
 
 
-@pytest.mark.parametrize("kind", [k for k in KINDS if k != ROLLOUT])
-def test_real_messages_of_every_kind_at_their_largest_still_decode(kind: str) -> None:
+@pytest.mark.parametrize("kind", [k for k in KINDS if k != ROLLOUT], ids=lambda c: c.kind)
+def test_real_messages_of_every_kind_at_their_largest_still_decode(kind: Channel) -> None:
     payload = _real(kind)
-    header, arrays = decode(payload, kind, MODELS[kind], MAX_BYTES)
-    assert header == MODELS[kind].model_validate(msgpack.unpackb(payload)["header"])
+    header, arrays = decode(payload, kind, MAX_BYTES)
+    assert header == kind.model.model_validate(msgpack.unpackb(payload)["header"])
     if kind == WEIGHTS:
         assert len(arrays) > 50 and len(header.chunks_done) == 4096
 
@@ -430,7 +427,7 @@ def chunk(chunk_cfg: RunConfig) -> Parts:
 
 def _check_chunk(payload: bytes, cfg: RunConfig) -> RolloutHeader:
     """What the learner does with a chunk on arrival (``decode_chunk``)."""
-    header, arrays = decode(payload, ROLLOUT, RolloutHeader, cfg.cluster.max_message_bytes)
+    header, arrays = decode(payload, ROLLOUT, cfg.cluster.max_message_bytes)
     dims = rollout_dims(header.num_steps, header.num_envs, header.num_students)
     check_arrays(arrays, rollout_specs(cfg), dims)
     return header

@@ -38,19 +38,12 @@ import numpy as np
 import torch
 import zenoh
 
+from common.channels import ASSIGN_REQUEST, ASSIGNMENTS, CONFIG, OUTCOMES, ROLLOUT, WEIGHTS
 from common.config import TRAIN_TASKS, RunConfig
 from common.credentials import Credentials
 from common.keys import Keys
 from common.messages import (
-    ASSIGN_REQUEST,
-    ASSIGNMENTS,
-    CONFIG,
-    OUTCOMES,
-    ROLLOUT,
-    WEIGHTS,
-    Assignments,
     AssignRequest,
-    ConfigReply,
     Outcome,
     Outcomes,
     RolloutHeader,
@@ -145,7 +138,7 @@ def decode_weights(
     Runs on Zenoh's threads, so its checks use numpy only: a torch op on a second thread
     gives that thread an OpenMP team of its own, and more OpenMP threads than cores slow
     every later torch op on the main thread (``benchmarks/bench_thread_teams.py``)."""
-    header, arrays = decode(payload, WEIGHTS, WeightsHeader, max_bytes)
+    header, arrays = decode(payload, WEIGHTS, max_bytes)
     if arrays.keys() != shapes.keys():
         raise DecodeError("weights_mismatch", "parameter names differ from the config's")
     state = {}
@@ -264,7 +257,7 @@ class ActorService(Service):
         got = wait_for(self.session, self.keys.config, None, self.start_timeout_s)
         if got is None:
             raise RuntimeError(f"no config from the learner within {self.start_timeout_s} s")
-        reply, _ = decode(got, CONFIG, ConfigReply, MAX_CONFIG_BYTES)
+        reply, _ = decode(got, CONFIG, MAX_CONFIG_BYTES)
         return RunConfig.model_validate(reply.config)
 
     # ------------------------------------------------------------------ callbacks (zenoh threads)
@@ -425,7 +418,7 @@ class ActorService(Service):
 
     def _decode_slots(self, payload: bytes) -> list[SlotAssignment]:
         """The slots of an assignments reply, one per env; raises ``DecodeError``."""
-        msg, _ = decode(payload, ASSIGNMENTS, Assignments, self.cfg.cluster.max_message_bytes)
+        msg, _ = decode(payload, ASSIGNMENTS, self.cfg.cluster.max_message_bytes)
         if len(msg.slots) != self.env.num_envs:
             raise DecodeError("assignments", f"{len(msg.slots)} slots for {self.env.num_envs} envs")
         return msg.slots

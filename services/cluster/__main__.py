@@ -29,6 +29,7 @@ import threading
 import time
 from pathlib import Path
 
+from common.channels import CURRICULUM_SUMMARY, PROGRESS
 from common.config import load_config, make_config
 from common.credentials import (
     Credentials,
@@ -38,7 +39,7 @@ from common.credentials import (
     make_credentials,
 )
 from common.keys import Keys
-from common.messages import CURRICULUM_SUMMARY, PROGRESS, CurriculumSummary, Progress
+from common.messages import CurriculumSummary, Progress
 from common.transport import open_client
 from common.wire import DecodeError, decode
 from evaluation.protocol import SEEN_TERRAINS
@@ -151,7 +152,7 @@ class Cluster:
 
         def on_progress(sample) -> None:
             try:
-                p, _ = decode(sample.payload.to_bytes(), PROGRESS, Progress, limit)
+                p, _ = decode(sample.payload.to_bytes(), PROGRESS, limit)
             except DecodeError:
                 return
             self.iterations_seen += 1
@@ -159,9 +160,7 @@ class Cluster:
 
         def on_summary(sample) -> None:
             try:
-                self.summary, _ = decode(
-                    sample.payload.to_bytes(), CURRICULUM_SUMMARY, CurriculumSummary, limit
-                )
+                self.summary, _ = decode(sample.payload.to_bytes(), CURRICULUM_SUMMARY, limit)
             except DecodeError:
                 return
 

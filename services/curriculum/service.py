@@ -47,38 +47,34 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import zenoh
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
-from pydantic import BaseModel
 
 from common import transport
 from common.actor_sessions import ActorSessions
 from common.atomic_file import save_json_atomic
-from common.config import TRAIN_TASKS, RunConfig, config_differences
-from common.credentials import Credentials
-from common.curriculum_state import CurriculumState, LeaseError, TaskCounters
-from common.keys import Keys, is_wildcard
-from common.messages import (
+from common.channels import (
     ASSIGN_REQUEST,
     ASSIGNMENTS,
     CONFIG,
     CURRICULUM_STATE,
     CURRICULUM_SUMMARY,
     OUTCOMES,
-    Assignments,
-    AssignRequest,
-    ConfigReply,
-    Outcomes,
+    Channel,
 )
+from common.config import TRAIN_TASKS, RunConfig, config_differences
+from common.credentials import Credentials
+from common.curriculum_state import CurriculumState, LeaseError
+from common.keys import Keys, is_wildcard
+from common.messages import Assignments, Outcomes, TaskCounters
 from common.service import Service
 from common.wire import DecodeError, decode, encode
 
 log = logging.getLogger(__name__)
 
-M = TypeVar("M", bound=BaseModel)
 
 SUMMARY_INTERVAL_S = 2.0  # a summary at least this often
 SUMMARY_MIN_INTERVAL_S = 0.25  # and after changes, at most this often
@@ -197,8 +193,8 @@ class CurriculumService(Service):
         log.info("curriculum service closed; %d slots saved to %s", n, self.state_path)
 
     # ------------------------------------------------------------------ handlers
-    def _decode(self, payload: bytes, kind: str, model: type[M]) -> M:
-        header, arrays = decode(payload, kind, model, self.max_bytes)
+    def _decode(self, payload: bytes, channel: Channel) -> Any:
+        header, arrays = decode(payload, channel, self.max_bytes)
         if arrays:
             raise DecodeError("arrays", f"unexpected arrays {sorted(arrays)}")
         return header
@@ -209,7 +205,7 @@ class CurriculumService(Service):
             query.reply_err(b"empty")
             return
         try:
-            req = self._decode(query.payload.to_bytes(), ASSIGN_REQUEST, AssignRequest)
+            req = self._decode(query.payload.to_bytes(), ASSIGN_REQUEST)
         except DecodeError as err:
             self.drops.drop("assign", err.reason, err.detail)
             query.reply_err(err.reason.encode())
@@ -237,7 +233,7 @@ class CurriculumService(Service):
 
     def _on_outcomes(self, sample: zenoh.Sample) -> None:
         try:
-            msg = self._decode(sample.payload.to_bytes(), OUTCOMES, Outcomes)
+            msg = self._decode(sample.payload.to_bytes(), OUTCOMES)
         except DecodeError as err:
             self.drops.drop("outcomes", err.reason, err.detail)
             return
@@ -286,7 +282,7 @@ class CurriculumService(Service):
             return
         self._learner_seen.clear()
         try:
-            reply, _ = decode(got, CONFIG, ConfigReply, CONFIG_BYTES)
+            reply, _ = decode(got, CONFIG, CONFIG_BYTES)
             theirs = RunConfig.model_validate(reply.config)
         except (DecodeError, ValueError) as err:
             self.drops.drop("config", "bad_config", repr(err)[:200])

@@ -1,6 +1,6 @@
 """Learner service: rollouts in over Zenoh, CTS-MoE updates, versioned weights out.
 
-Message flow (keys in ``common/keys.py``):
+Message flow (the channels of ``common/channels.py``):
 - serves the run's config (``config``) and the latest weights (``weights/latest``);
 - subscribes to rollout chunks (``rollout/*``): each is decoded on arrival and checked
   against the config (shapes, dtypes, finite values) and its policy lag, and its task ids
@@ -47,21 +47,11 @@ from prometheus_client import Histogram
 from torch.utils.tensorboard import SummaryWriter
 
 from common.atomic_file import WriteError
+from common.channels import CONFIG, CURRICULUM_SUMMARY, PROGRESS, ROLLOUT, WEIGHTS
 from common.config import NUM_LEVELS, TRAIN_TASKS, RunConfig
 from common.credentials import Credentials
 from common.keys import Keys, is_wildcard
-from common.messages import (
-    CONFIG,
-    CURRICULUM_SUMMARY,
-    PROGRESS,
-    ROLLOUT,
-    WEIGHTS,
-    ConfigReply,
-    CurriculumSummary,
-    Progress,
-    RolloutHeader,
-    WeightsHeader,
-)
+from common.messages import ConfigReply, Progress, WeightsHeader
 from common.rollout import (
     BatchError,
     RolloutBatch,
@@ -120,7 +110,7 @@ def decode_chunk(payload: bytes, cfg: RunConfig) -> Chunk:
     Runs on Zenoh's threads, so it uses numpy only: a torch op on a second thread gives
     that thread an OpenMP team of its own, and with more OpenMP threads than cores every
     later update on the main thread runs about 1.5x slower (``bench_thread_teams.py``)."""
-    header, arrays = decode(payload, ROLLOUT, RolloutHeader, cfg.cluster.max_message_bytes)
+    header, arrays = decode(payload, ROLLOUT, cfg.cluster.max_message_bytes)
     if header.num_steps != cfg.trainer.steps_per_env:
         raise DecodeError(
             "shape", f"chunk of {header.num_steps} steps, expected {cfg.trainer.steps_per_env}"
@@ -297,9 +287,7 @@ class LearnerService(Service):
 
     def _take_summary(self, payload: bytes) -> None:
         try:
-            summary, _ = decode(
-                payload, CURRICULUM_SUMMARY, CurriculumSummary, self.cfg.cluster.max_message_bytes
-            )
+            summary, _ = decode(payload, CURRICULUM_SUMMARY, self.cfg.cluster.max_message_bytes)
         except DecodeError as err:
             self.drops.drop("curriculum_summary", err.reason, err.detail)
             return

@@ -1,4 +1,6 @@
-"""What each role may do on the router: Zenoh's ``access_control`` section, from one table.
+"""What each role may do on the router: Zenoh's ``access_control`` section, derived from the
+channel table (``common/channels.py``): a channel's sender may send on its key and its
+receivers may hear it, and nothing else is allowed.
 
 A client's role is its certificate's common name (``common/credentials.py``); anything the
 table does not allow is denied. An actor identity (common name ``actor.<id>``) gets the
@@ -28,6 +30,7 @@ the services (``wildcard_key``).
 
 from __future__ import annotations
 
+from common import channels
 from common.credentials import ACTOR_CN, ROLES, ActorAccess
 
 PUT, SUB, QUERY, QUERYABLE, REPLY = (
@@ -36,56 +39,59 @@ PUT, SUB, QUERY, QUERYABLE, REPLY = (
 TOKEN, LIVELINESS_SUB, LIVELINESS_QUERY = (
     "liveliness_token", "declare_liveliness_subscriber", "liveliness_query",
 )  # fmt: skip
-SERVICES = ["alive/learner/*", "alive/curriculum/*"]
-OWN = ("rollout/*", "outcomes/*", "alive/actor/*/*")  # an actor identity's own keys: * -> id
 
-# role -> (flow, messages, keys under cts/<run>/)
-RULES: dict[str, list[tuple[str, list[str], list[str]]]] = {
-    "actor": [
-        ("ingress", [PUT], ["rollout/*", "outcomes/*"]),
-        ("ingress", [TOKEN], ["alive/actor/*/*"]),
-        ("ingress", [QUERY], ["config", "weights/latest", "curriculum/assign"]),
-        ("ingress", [SUB], ["weights"]),
-        ("ingress", [LIVELINESS_SUB, LIVELINESS_QUERY], SERVICES),
-        ("egress", [PUT], ["weights"]),
-        ("egress", [REPLY], ["config", "weights/latest", "curriculum/assign"]),
-        ("egress", [QUERYABLE], ["config", "weights/latest", "curriculum/assign"]),
-        ("egress", [SUB], ["rollout/*", "outcomes/*"]),
-        ("egress", [TOKEN], SERVICES),
-    ],
-    "learner": [
-        ("ingress", [PUT], ["weights", "progress"]),
-        ("ingress", [QUERYABLE, REPLY], ["config", "weights/latest"]),
-        ("ingress", [SUB], ["rollout/*", "curriculum/summary"]),
-        ("ingress", [TOKEN], ["alive/learner/*"]),
-        ("ingress", [LIVELINESS_SUB, LIVELINESS_QUERY], ["alive/**"]),
-        ("egress", [PUT], ["rollout/*", "curriculum/summary"]),
-        ("egress", [QUERY], ["config", "weights/latest"]),
-        ("egress", [SUB], ["weights", "progress"]),
-        ("egress", [TOKEN], ["alive/**"]),
-    ],
-    "curriculum": [
-        ("ingress", [PUT], ["curriculum/summary"]),
-        ("ingress", [QUERYABLE, REPLY], ["curriculum/assign", "curriculum/state"]),
-        ("ingress", [SUB], ["outcomes/*"]),
-        ("ingress", [QUERY], ["config"]),
-        ("ingress", [TOKEN], ["alive/curriculum/*"]),
-        ("ingress", [LIVELINESS_SUB, LIVELINESS_QUERY], ["alive/**"]),
-        ("egress", [PUT], ["outcomes/*"]),
-        ("egress", [QUERY], ["curriculum/assign", "curriculum/state"]),
-        ("egress", [REPLY, QUERYABLE], ["config"]),
-        ("egress", [SUB], ["curriculum/summary"]),
-        ("egress", [TOKEN], ["alive/**"]),
-    ],
-    "observer": [
-        ("ingress", [SUB], ["progress", "curriculum/summary", "weights"]),
-        ("ingress", [QUERY], ["config", "weights/latest", "curriculum/state"]),
-        ("ingress", [LIVELINESS_SUB, LIVELINESS_QUERY], ["alive/**"]),
-        ("egress", [PUT], ["progress", "curriculum/summary", "weights"]),
-        ("egress", [REPLY, QUERYABLE], ["config", "weights/latest", "curriculum/state"]),
-        ("egress", [TOKEN], ["alive/**"]),
-    ],
+Rows = list[tuple[str, list[str], list[str]]]  # (flow, messages, keys under cts/<run>/)
+
+# What the sender and the receivers of a channel send (ingress) and hear (egress), by how
+# the channel travels: (sender ingress, sender egress, receiver ingress, receiver egress).
+_BY_HOW = {
+    channels.PUT: ([PUT], [SUB], [SUB], [PUT]),
+    channels.REPLY: ([QUERYABLE, REPLY], [QUERY], [QUERY], [REPLY, QUERYABLE]),
+    channels.QUERY: ([QUERY], [REPLY, QUERYABLE], [QUERYABLE, REPLY], [QUERY]),
 }
+
+
+def permissions() -> dict[tuple[str, str, str, str], None]:
+    """Every (role, flow, message, key) the channel table allows, in the table's order. A
+    role that watches every token watches ``alive/**``."""
+    out: dict[tuple[str, str, str, str], None] = {}
+
+    def allow(role: str, flow: str, messages: list[str], key: str) -> None:
+        out.update(dict.fromkeys((role, flow, m, key) for m in messages))
+
+    for c in channels.CHANNELS:
+        send_in, send_out, recv_in, recv_out = _BY_HOW[c.how]
+        allow(c.sender, "ingress", send_in, c.key)
+        allow(c.sender, "egress", send_out, c.key)
+        for role in c.receivers:
+            allow(role, "ingress", recv_in, c.key)
+            allow(role, "egress", recv_out, c.key)
+    for role in channels.ROLES:
+        watched = [t.key for t in channels.TOKENS if role in t.watchers]
+        if len(watched) == len(channels.TOKENS):
+            watched = ["alive/**"]
+        for key in watched:
+            allow(role, "ingress", [LIVELINESS_SUB, LIVELINESS_QUERY], key)
+            allow(role, "egress", [TOKEN], key)
+    for t in channels.TOKENS:
+        allow(t.owner, "ingress", [TOKEN], t.key)
+    return out
+
+
+def role_rows(role: str) -> Rows:
+    """The rules of ``role``: one row per flow and set of messages, with its keys."""
+    grouped: dict[tuple[str, tuple[str, ...]], list[str]] = {}
+    by_key: dict[tuple[str, str], list[str]] = {}
+    for r, flow, message, key in permissions():
+        if r == role:
+            by_key.setdefault((flow, key), []).append(message)
+    for (flow, key), messages in by_key.items():
+        grouped.setdefault((flow, tuple(sorted(messages))), []).append(key)
+    return [(flow, list(messages), keys) for (flow, messages), keys in grouped.items()]
+
+
+RULES: dict[str, Rows] = {role: role_rows(role) for role in channels.ROLES}
+OWN = channels.own_keys()  # an actor identity's own keys: * -> its id
 assert set(RULES) == set(ROLES), "every role of common/credentials.py has its rules"
 
 
@@ -95,7 +101,7 @@ def access_control(access: ActorAccess) -> dict:
     one, for the shared actor identity."""
     rules, subjects, policies = [], [], []
 
-    def policy(name: str, common_name: str, rows: list[tuple[str, list[str], list[str]]]):
+    def policy(name: str, common_name: str, rows: Rows):
         ids = []
         for i, (flow, messages, keys) in enumerate(rows):
             ids.append(f"{name}-{i}")
@@ -125,7 +131,7 @@ def access_control(access: ActorAccess) -> dict:
     }
 
 
-def own_rows(actor: str) -> list[tuple[str, list[str], list[str]]]:
+def own_rows(actor: str) -> Rows:
     """The actor rows for the identity of ``actor``: its own id in place of the wildcard
     in the ``OWN`` keys of its ingress rows."""
 
