@@ -33,8 +33,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common.config import TRAIN_TASKS, RobotConfig, SimConfig, make_config  # noqa: E402
+from common.tasks import TRAIN_TASKS  # noqa: E402
+from cts.config import make_config  # noqa: E402
 from sim import go1  # noqa: E402
+from sim.config import RobotConfig, SimConfig  # noqa: E402
 from sim.env import Go1VecEnv  # noqa: E402
 
 # (damping per joint kind (abduction, hip, knee) N*m*s/rad, friction loss N*m, armature kg*m^2)

@@ -127,7 +127,7 @@ class CpuSampler:
 def run_in_process(cfg, iterations: int) -> tuple[float, float, float]:
     """Env-steps/s, and the mean seconds per iteration in collection and outside it (the
     update)."""
-    from services.learner.inprocess import Trainer
+    from cts.runners.inprocess import Trainer
 
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):
         tr = Trainer(cfg, Path(tmp), resume=False)
@@ -146,7 +146,7 @@ def run_cluster(config: Path, iterations: int, plan: CorePlan, secure: bool = Tr
     TCP."""
     threads = (plan.learner_threads, plan.actor_threads)
     cpus = {"services.learner": plan.learner_cpus, "services.actor": plan.actor_cpus}
-    from common.config import load_config
+    from cts.config import load_config
 
     cfg = load_config(config)
     chunk_steps = cfg.env.num_envs * cfg.trainer.steps_per_env
@@ -275,7 +275,7 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=8)
     parser.add_argument("--rounds", type=int, default=3, help="of all three sides, in turn")
     args = parser.parse_args()
-    from common.config import load_config
+    from cts.config import load_config
 
     cfg = load_config(args.config)
     chunk = cfg.env.num_envs * cfg.trainer.steps_per_env

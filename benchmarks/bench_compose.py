@@ -43,7 +43,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_cluster import free_port, scrape
 
-from common.config import load_config
+from cts.config import load_config
 from services.cluster.cores import CorePlan, compose_override, core_plan
 
 ROOT = Path(__file__).resolve().parents[1]

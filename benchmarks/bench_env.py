@@ -34,7 +34,7 @@ WARMUP_STEPS = 50
 
 
 def _make_env(num_envs: int, student_fraction: float):
-    from common.config import RunConfig
+    from cts.config import RunConfig
     from sim.demo import spread_assignments
     from sim.env import Go1VecEnv
 

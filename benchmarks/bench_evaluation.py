@@ -30,8 +30,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common.config import STUDENT, TERRAINS, load_config
-from common.models.cts_policy import CTSPolicy
+from common.tasks import STUDENT, TERRAINS
+from cts.config import load_config
+from cts.modules.cts_policy import CTSPolicy
 from evaluation.episodes import EpisodeRunner
 from evaluation.protocol import protocol_grid
 from sim.env import Go1VecEnv

@@ -35,7 +35,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common.config import STUDENT, TEACHER, TRAIN_TASKS, load_config  # noqa: E402
+from common.tasks import STUDENT, TEACHER, TRAIN_TASKS  # noqa: E402
+from cts.config import load_config  # noqa: E402
 from evaluation.episodes import load_policy  # noqa: E402
 from sim.commands import heading_yaw_rate  # noqa: E402
 from sim.env import Go1VecEnv  # noqa: E402

@@ -58,9 +58,9 @@ def _params(module) -> int:
 
 # ---------------------------------------------------------------------- ours (CTS-MoE)
 def _our_counts() -> dict[str, int]:
-    from common.config import RunConfig
-    from common.models.cts_policy import CTSPolicy
-    from services.learner.critic import MultiCritic
+    from cts.config import RunConfig
+    from cts.modules.critic import MultiCritic
+    from cts.modules.cts_policy import CTSPolicy
 
     cfg = RunConfig()
     return {
@@ -73,9 +73,9 @@ def _make_batch(algo, cfg, t: int, n: int, gen):
     """A random RolloutBatch that passes ``validate``; actions and latents from the policy."""
     import torch
 
-    from common.models.cts_policy import NUM_TASKS
-    from common.obs_spec import HEIGHTMAP_DIM, NUM_ACTIONS, PRIVILEGED_DIM, PROPRIO_DIM
-    from common.rollout import RolloutBatch
+    from cts.modules.cts_policy import NUM_TASKS
+    from cts.storage.rollout import RolloutBatch
+    from sim.obs_spec import HEIGHTMAP_DIM, NUM_ACTIONS, PRIVILEGED_DIM, PROPRIO_DIM
 
     p = algo.policy
     s = round(STUDENT_FRACTION * n)
@@ -127,8 +127,8 @@ class OurSide:
     def __init__(self, t: int, n: int) -> None:
         import torch
 
-        from common.config import RunConfig
-        from services.learner.cts_ppo import CTSPPO
+        from cts.algorithms.cts_ppo import CTSPPO
+        from cts.config import RunConfig
 
         torch.manual_seed(0)
         self.t, self.n = t, n
@@ -164,8 +164,8 @@ class OurSide:
 
 # ---------------------------------------------------------------------- rsl-rl PPO
 def _obs_dims() -> dict[str, int]:
-    from common.models.cts_policy import NUM_TASKS
-    from common.obs_spec import HEIGHTMAP_DIM, PRIVILEGED_DIM, PROPRIO_DIM
+    from cts.modules.cts_policy import NUM_TASKS
+    from sim.obs_spec import HEIGHTMAP_DIM, PRIVILEGED_DIM, PROPRIO_DIM
 
     return {"proprio": PROPRIO_DIM, "privileged": PRIVILEGED_DIM, "heightmap": HEIGHTMAP_DIM,
             "task": NUM_TASKS}  # fmt: skip
@@ -188,7 +188,7 @@ def _match_hidden(target: int, in_dim: int, out_dim: int, extra: int) -> tuple[i
 
 
 def _rsl_sizes(ours: dict[str, int]) -> tuple[tuple[int, ...], tuple[int, ...]]:
-    from common.obs_spec import NUM_ACTIONS
+    from sim.obs_spec import NUM_ACTIONS
 
     obs_dim = sum(_obs_dims().values())
     actor = _match_hidden(ours["policy"], obs_dim, NUM_ACTIONS, NUM_ACTIONS)  # + std param
@@ -200,7 +200,7 @@ def _random_obs(n: int, gen):
     import torch
     from tensordict import TensorDict
 
-    from common.models.cts_policy import NUM_TASKS
+    from cts.modules.cts_policy import NUM_TASKS
 
     dims = _obs_dims()
     obs = {k: torch.randn(n, v, generator=gen) for k, v in dims.items() if k != "task"}
@@ -221,8 +221,8 @@ class RslSide:
         from rsl_rl.models import MLPModel
         from rsl_rl.storage import RolloutStorage
 
-        from common.config import RunConfig
-        from common.obs_spec import NUM_ACTIONS
+        from cts.config import RunConfig
+        from sim.obs_spec import NUM_ACTIONS
 
         torch.manual_seed(0)
         self.t, self.n = t, n

@@ -55,7 +55,7 @@ def batches(algo, cfg, count: int, data: str) -> list:
     t = cfg.trainer.steps_per_env
     n = max(cfg.cluster.learner_batch_env_steps // t, 1)
     if data == "env":
-        from services.actor.collector import RolloutCollector
+        from cts.runners.collector import RolloutCollector
         from sim.env import Go1VecEnv
 
         env = Go1VecEnv(cfg.env, seed=cfg.seed, num_envs=n)
@@ -70,8 +70,8 @@ def through_chunk(batch, cfg):
     learner service does."""
     from common.channels import ROLLOUT
     from common.messages import RolloutHeader
-    from common.rollout import concat_envs
     from common.wire import encode
+    from cts.storage.rollout import concat_envs
     from services.learner.service import chunk_batch, decode_chunk
 
     header = RolloutHeader(
@@ -103,12 +103,12 @@ def child(args: argparse.Namespace) -> None:
     """One side in this process; prints its update seconds as JSON."""
     import torch
 
-    from common.config import load_config
+    from cts.config import load_config
 
     cfg = load_config(args.config)
     torch.set_num_threads(args.threads)
     if args.side == "plain":
-        from services.learner.cts_ppo import CTSPPO
+        from cts.algorithms.cts_ppo import CTSPPO
 
         torch.manual_seed(cfg.seed)
         seconds = timed_updates(CTSPPO(cfg, cfg.trainer.device), cfg, args.updates, args.data)

@@ -57,8 +57,8 @@ sys.path.insert(0, str(ROOT))
 
 from cli_settings import apply_settings  # noqa: E402
 
+from cts.storage.checkpoint import PATTERN  # noqa: E402
 from evaluation.protocol import SEEN_TERRAINS  # noqa: E402
-from services.learner.checkpoint import PATTERN  # noqa: E402
 from sim.terminations import END_CAUSES  # noqa: E402
 
 FIELDS = ["wall_s", "env_steps", "iteration", "terrain", "level_mean", "episodes",
@@ -314,7 +314,7 @@ def main() -> None:
                         help="only the figure: the runs in these --out folders together, "
                         "into --out/learning.png")  # fmt: skip
     args = parser.parse_args()
-    from common.config import TRAIN_TASKS
+    from common.tasks import TRAIN_TASKS
 
     out = args.out.resolve()
     if args.plot_runs:

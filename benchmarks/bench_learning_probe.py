@@ -4,7 +4,7 @@
         [--config configs/compact_cpu.yaml] [--set env.robot.kd=0.8 ...] [--out DIR]
         [--eval-episodes 2] [--eval-levels 0-1 2-3] [--init CHECKPOINT]
 
-Trains the in-process trainer (``services.learner.inprocess.Trainer``: the same env, update
+Trains the in-process trainer (``cts.runners.inprocess.Trainer``: the same env, update
 and curriculum rule as the cluster, without its timing) on ``--terrains`` only, for
 ``--minutes`` of wall time per seed, the seeds one after the other (seed k runs with
 ``seed = k``). ``--set PATH=VALUE`` changes one config field (YAML value), so that two arms
@@ -50,10 +50,11 @@ sys.path.insert(0, str(ROOT))
 
 from cli_settings import apply_settings, with_setting  # noqa: E402
 
-from common.config import TERRAINS, TRAIN_TASKS, RunConfig, load_config  # noqa: E402
+from common.tasks import TERRAINS, TRAIN_TASKS  # noqa: E402
+from cts.config import RunConfig, load_config  # noqa: E402
+from cts.runners.inprocess import Trainer  # noqa: E402
 from evaluation.episodes import EpisodeRunner  # noqa: E402
 from evaluation.protocol import LEVEL_BUCKETS, eta_summary, protocol_grid  # noqa: E402
-from services.learner.inprocess import Trainer  # noqa: E402
 from sim.terrains import TERRAIN_SPECS  # noqa: E402
 
 LABEL = {s.name: s.label for s in TERRAIN_SPECS}

@@ -34,7 +34,7 @@ sys.path.insert(0, str(ROOT))
 from bench_cluster import free_port, scrape  # noqa: E402
 from bench_time_shares import service_pids  # noqa: E402
 
-from common.config import load_config  # noqa: E402
+from cts.config import load_config  # noqa: E402
 from services.cluster.cores import core_plan  # noqa: E402
 
 STEPS = "learner_env_steps_total"

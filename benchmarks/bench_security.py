@@ -42,9 +42,9 @@ def sample_messages(cfg) -> dict[str, bytes]:
 
     from common.channels import ROLLOUT
     from common.messages import RolloutHeader
-    from common.models.cts_policy import CTSPolicy
-    from common.rollout import rollout_dims, rollout_specs
     from common.wire import encode
+    from cts.modules.cts_policy import CTSPolicy
+    from cts.storage.rollout import rollout_dims, rollout_specs
     from services.learner.service import weights_message
 
     t, n = cfg.trainer.steps_per_env, cfg.env.num_envs
@@ -136,8 +136,8 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--iterations", type=int, default=20)
     args = parser.parse_args()
-    from common.config import load_config
     from common.credentials import make_credentials
+    from cts.config import load_config
     from services.cluster.cores import core_plan
 
     cfg = load_config(args.config)

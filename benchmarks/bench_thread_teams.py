@@ -36,8 +36,8 @@ def child(mode: str, t: int, n: int, repeats: int) -> dict:
     import torch
     from bench_learner import _make_batch
 
-    from common.config import RunConfig
-    from services.learner.cts_ppo import CTSPPO
+    from cts.algorithms.cts_ppo import CTSPPO
+    from cts.config import RunConfig
 
     torch.manual_seed(0)
     cfg = RunConfig()

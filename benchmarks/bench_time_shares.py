@@ -63,8 +63,8 @@ from cli_settings import apply_settings  # noqa: E402
 # except that a final match ends the search (nothing under the update is anything else)
 WAITING = "waiting for weights or slots"
 BUCKETS: list[tuple[str, str, str, bool]] = [
-    ("services.learner.cts_ppo", "CTSPPO.update", "update", True),
-    ("services.learner.checkpoint", "save_checkpoint", "checkpoint", True),
+    ("cts.algorithms.cts_ppo", "CTSPPO.update", "update", True),
+    ("cts.storage.checkpoint", "save_checkpoint", "checkpoint", True),
     ("services.learner.service", "LearnerService._record", "reporting", True),
     ("services.actor.service", "ActorService._wait_for_weights", WAITING, False),
     ("services.actor.service", "ActorService._first_weights", WAITING, False),
@@ -77,9 +77,9 @@ BUCKETS: list[tuple[str, str, str, bool]] = [
     ("sim.env", "Go1VecEnv.reset", "observation and reward", False),
     ("sim.env", "Go1VecEnv._simulate", "physics", False),
     ("sim.env", "Go1VecEnv._update_depth", "depth rendering", False),
-    ("services.actor.collector", "RolloutCollector.collect", "rollout assembly", False),
-    ("services.actor.collector", "RolloutCollector._student_part", "rollout assembly", False),
-    ("common.models.cts_policy", "CTSPolicy.act", "policy forward", False),
+    ("cts.runners.collector", "RolloutCollector.collect", "rollout assembly", False),
+    ("cts.runners.collector", "RolloutCollector._student_part", "rollout assembly", False),
+    ("cts.modules.cts_policy", "CTSPolicy.act", "policy forward", False),
     ("rsl_rl.modules", "GaussianDistribution.update", "policy forward", False),
     ("rsl_rl.modules", "GaussianDistribution.sample", "policy forward", False),
     ("rsl_rl.modules", "GaussianDistribution.log_prob", "policy forward", False),

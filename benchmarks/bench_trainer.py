@@ -60,7 +60,7 @@ def run_env(cfg, steps: int) -> dict:
 
 
 def run_trainer(cfg, iterations: int) -> dict:
-    from services.learner.inprocess import Trainer
+    from cts.runners.inprocess import Trainer
 
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):
         tr = Trainer(cfg, Path(tmp), resume=False)
@@ -98,7 +98,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3, help="of both sides, in turn")
     parser.add_argument("--mode", choices=["env", "trainer"], help=argparse.SUPPRESS)
     args = parser.parse_args()
-    from common.config import load_config
+    from cts.config import load_config
 
     cfg = load_config(args.config)
     if args.mode:

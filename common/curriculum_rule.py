@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.config import NUM_LEVELS
+from common.tasks import NUM_LEVELS
 
 P_ADVANCE = 0.8  # after a success: one level up (else a uniformly random easier level)
 P_FULL_RESET = 0.1  # after a failure: back to level 0 (else one level down)

@@ -2,7 +2,7 @@
 
 Every message is packed by ``common.wire.encode`` under its channel (``common.channels``: its
 kind, key, limits, sender and receivers). A rollout chunk's arrays are the ``RolloutBatch``
-fields (specs: ``common.rollout``).
+fields (specs: ``cts.storage.rollout``).
 """
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from common.config import NUM_LEVELS, TRAIN_TASKS
 from common.ids import ID_PATTERN, SESSION_PATTERN
+from common.tasks import NUM_LEVELS, TRAIN_TASKS
 
 ActorId = str
 ActorName = Annotated[str, Field(pattern=ID_PATTERN)]

@@ -23,7 +23,13 @@ from pathlib import Path
 
 import torch
 
-from common.config import NUM_LEVELS, TRAIN_TASKS, RunConfig, load_config, make_config
+from common.tasks import NUM_LEVELS, TRAIN_TASKS
+from cts.config import RunConfig, load_config, make_config
+from cts.storage.checkpoint import (
+    CheckpointError,
+    IncompatibleCheckpointError,
+    load_checkpoint,
+)
 from evaluation.course import run_course
 from evaluation.episodes import load_policy
 from evaluation.figures import (
@@ -34,11 +40,6 @@ from evaluation.figures import (
 from evaluation.protocol import COMMANDS_VX, PROTOCOL_TERRAINS, protocol_grid
 from evaluation.tables import write_tables
 from evaluation.workers import Method, evaluate
-from services.learner.checkpoint import (
-    CheckpointError,
-    IncompatibleCheckpointError,
-    load_checkpoint,
-)
 
 
 def parse_method(text: str, eval_cfg: RunConfig) -> Method:

@@ -17,8 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from common.config import STUDENT, RunConfig
-from common.models.cts_policy import CTSPolicy
+from common.tasks import STUDENT
+from cts.config import RunConfig
+from cts.modules.cts_policy import CTSPolicy
 from sim.env import Go1VecEnv
 from sim.math_utils import quat_to_rot, yaw_of
 from sim.terrain_map import build_course_map

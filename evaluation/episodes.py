@@ -23,15 +23,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common.config import NUM_LEVELS, STUDENT, TEACHER, TERRAINS, RunConfig
-from common.models.cts_policy import CTSPolicy
-from evaluation.figures import expert_cosine_similarity
-from evaluation.protocol import PROTOCOL_TERRAINS, EpisodeRecord, EpisodeSpec
-from services.learner.checkpoint import (
+from common.tasks import NUM_LEVELS, STUDENT, TEACHER, TERRAINS
+from cts.config import RunConfig
+from cts.modules.cts_policy import CTSPolicy
+from cts.storage.checkpoint import (
     IncompatibleCheckpointError,
     check_compatible,
     load_checkpoint,
 )
+from evaluation.figures import expert_cosine_similarity
+from evaluation.protocol import PROTOCOL_TERRAINS, EpisodeRecord, EpisodeSpec
 from sim.env import Go1VecEnv
 from sim.terrain_map import build_terrain_map
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.config import NUM_LEVELS, TERRAINS
+from common.tasks import NUM_LEVELS, TERRAINS
 from sim.terrains import TERRAIN_SPECS
 
 PAPER_COLUMNS = ("F", "A", "D", "G", "CU", "CD", "SL*", "R*")  # its tables' column order

@@ -13,7 +13,7 @@ import io
 from collections.abc import Sequence
 from pathlib import Path
 
-from common.config import TRAIN_TASKS
+from common.tasks import TRAIN_TASKS
 from evaluation.protocol import (
     LEVEL_BUCKETS,
     PROTOCOL_TERRAINS,

@@ -25,10 +25,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common.config import STUDENT, TEACHER, TERRAINS, load_config, make_config
-from common.models.cts_policy import CTSPolicy
+from common.tasks import STUDENT, TEACHER, TERRAINS
+from cts.config import load_config, make_config
+from cts.modules.cts_policy import CTSPolicy
+from cts.storage.checkpoint import CheckpointError
 from evaluation.episodes import load_policy
-from services.learner.checkpoint import CheckpointError
 from sim.env import Go1VecEnv
 
 POLICY_STEPS_PER_FRAME = 2  # 50 Hz policy -> 25 frames/s

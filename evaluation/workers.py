@@ -17,7 +17,7 @@ from queue import Empty
 
 import torch
 
-from common.config import RunConfig
+from cts.config import RunConfig
 from evaluation.episodes import EpisodeRunner, EvaluationResult, load_policy
 from evaluation.protocol import EpisodeSpec
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.config import CommandConfig
+from sim.config import CommandConfig
 from sim.terrains import TERRAIN_SPECS
 
 _POINT_IDS = np.array([i for i, s in enumerate(TERRAIN_SPECS) if s.point_tracking])

@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.config import TRAIN_TASKS
 from common.curriculum_rule import next_level
 from common.messages import Outcome
+from common.tasks import TRAIN_TASKS
 from sim.env import EpisodeOutcome, Go1VecEnv
 
 

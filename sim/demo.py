@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from common.config import NUM_LEVELS, STUDENT, TEACHER, TRAIN_TASKS, RunConfig, load_config
+from common.tasks import NUM_LEVELS, STUDENT, TEACHER, TRAIN_TASKS
+from cts.config import RunConfig, load_config
 from sim.env import Go1VecEnv
 from sim.pictures import write_pictures
 
@@ -69,7 +70,7 @@ def main() -> None:
     for (task, kind), count in sorted(ends.items()):
         print(f"  episodes ended on {task:<11} {kind:<8} {count}")
     print(f"  physics blow-ups: {env.physics_blowups}")
-    for path in write_pictures(args.out, cfg):
+    for path in write_pictures(args.out, cfg.env, cfg.seed):
         print(f"wrote {path}")
 
 

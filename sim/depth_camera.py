@@ -22,7 +22,7 @@ import math
 import numba
 import numpy as np
 
-from common.config import DepthConfig, ObsNoiseConfig
+from sim.config import DepthConfig, ObsNoiseConfig
 from sim.height_grid import HeightGrid
 
 F32 = np.float32

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.config import DomainRandConfig, RobotConfig
+from sim.config import DomainRandConfig, RobotConfig
 
 
 @dataclass

@@ -19,14 +19,15 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from common.config import NUM_LEVELS, STUDENT, TERRAINS, EnvConfig
-from common.obs_spec import ACTION_CLIP, PROPRIO_DIM, RUNAWAY_SPEED
+from common.tasks import NUM_LEVELS, STUDENT, TERRAINS
 from sim import domain_rand, go1
 from sim import observations as obs_terms
 from sim.actuator import DelayedPDActuator
 from sim.commands import WaypointTracker, heading_yaw_rate, is_point_task, sample_commands
+from sim.config import EnvConfig
 from sim.depth_camera import DepthCamera
 from sim.math_utils import quat_to_rot, to_body, yaw_of, yaw_quat
+from sim.obs_spec import ACTION_CLIP, PROPRIO_DIM, RUNAWAY_SPEED
 from sim.reward_terms import RewardState
 from sim.rewards import RewardManager
 from sim.terminations import END_CAUSES, NO_FAILURE, failure_causes

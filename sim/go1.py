@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.config import RobotConfig
+from sim.config import RobotConfig
 
 LEGS = ("FR", "FL", "RR", "RL")  # Unitree SDK order
 JOINTS_PER_LEG = ("hip", "thigh", "calf")

@@ -12,8 +12,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from common.config import ObservationConfig, ObsNoiseConfig
-from common.obs_spec import PROPRIO_DIM
+from sim.config import ObservationConfig, ObsNoiseConfig
+from sim.obs_spec import PROPRIO_DIM
 
 # 17 x 11 scan points in the yaw-aligned base frame, x-major order (x -0.8..0.8, y -0.5..0.5).
 _XS = np.linspace(-0.8, 0.8, 17)

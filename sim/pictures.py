@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
-from common.config import STUDENT, TERRAINS, RunConfig
+from common.tasks import STUDENT, TERRAINS
+from sim.config import EnvConfig
 from sim.height_grid import HeightGrid
 
 # A perceptually ordered colour ramp (dark blue -> teal -> yellow), 5 anchors.
@@ -63,13 +64,13 @@ def depth_image(depth: np.ndarray, scale: int = 6) -> Image.Image:
     )
 
 
-def write_pictures(out: Path, cfg: RunConfig | None = None) -> list[Path]:
+def write_pictures(out: Path, cfg: EnvConfig | None = None, seed: int = 0) -> list[Path]:
     """Build a small env, write the terrain map and a depth image on stairs; return paths."""
     from sim.env import Go1VecEnv
 
-    cfg = cfg or RunConfig()
+    cfg = cfg or EnvConfig()
     out.mkdir(parents=True, exist_ok=True)
-    env = Go1VecEnv(cfg.env, seed=cfg.seed, num_envs=1)
+    env = Go1VecEnv(cfg, seed=seed, num_envs=1)
     ds = 4
     img = terrain_image(env.terrain.grid, ds)
     label_rows(img, env.terrain.grid, env.terrain.tile_size, ds)
@@ -82,7 +83,7 @@ def write_pictures(out: Path, cfg: RunConfig | None = None) -> list[Path]:
     env.qpos[0, 0:2] = env.terrain.spawn_point(ascend, 5)[:2] + np.array([0.3, 0.0])
     env.qpos[0, 3:7] = (1.0, 0.0, 0.0, 0.0)
     obs = env.step(np.zeros((1, 12), np.float32)).obs
-    for _ in range(cfg.env.observations.depth.update_interval):
+    for _ in range(cfg.observations.depth.update_interval):
         obs = env.step(np.zeros((1, 12), np.float32)).obs
     depth_path = out / "depth_stairs.png"
     depth_image(obs.depth[0]).save(depth_path)

@@ -10,7 +10,8 @@ import functools
 
 import numpy as np
 
-from common.config import TERRAINS, TRAIN_TASKS, RewardConfig
+from common.tasks import TERRAINS, TRAIN_TASKS
+from sim.config import RewardConfig
 from sim.reward_terms import REWARD_TERMS, RewardState
 
 _F32 = np.float32

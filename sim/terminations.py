@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.config import TerminationConfig
+from sim.config import TerminationConfig
 
 END_CAUSES = ("blow_up", "trunk_contact", "leg_contact", "tilt", "fall", "timeout")
 NO_FAILURE = len(END_CAUSES) - 1  # the index of "timeout": nothing failed

@@ -23,7 +23,8 @@ from itertools import pairwise
 
 import numpy as np
 
-from common.config import TERRAINS, TerrainConfig
+from common.tasks import TERRAINS
+from sim.config import TerrainConfig
 from sim.height_grid import HeightGrid
 from sim.terrains import (
     BORDER_COLOUR,

@@ -4,11 +4,10 @@ A terrain's entry holds everything the rest of the system reads about it: its na
 paper's label for it, the builder of its tile, the config range its difficulty parameter
 spans over the levels, whether it is a training task, how it is walked (velocity commands
 from the tile centre, or a course from its start to waypoints), whether its course has
-obstacles and pits, and its colour. ``common.config`` derives ``TERRAINS`` and
-``TRAIN_TASKS`` from the registry (and checks that each difficulty names a config range);
-``sim.terrain_map`` lays the tiles out; ``evaluation.protocol`` groups the terrains by
-label. Ids are positions in the registry:
-training tasks first (one critic head each), evaluation terrains after.
+obstacles and pits, and its colour. The registry has one entry per name of
+``common.tasks.TERRAINS``, in its order (ids are positions: training tasks first, one critic
+head each, evaluation terrains after), and checks it on import; ``sim.terrain_map`` lays
+the tiles out; ``evaluation.protocol`` groups the terrains by label.
 
 A builder is ``(cfg, value, level, rng) -> TileSpec``: the tile of ``cfg.tile_size`` at
 difficulty ``value`` (the level's point of the spec's range); ``rng`` is seeded by (map
@@ -26,10 +25,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from common.config import TerrainConfig
+from common.tasks import NUM_LEVELS, TERRAINS, TRAIN_TASKS
 
-NUM_LEVELS = 6  # curriculum difficulty levels per terrain, 0 (easiest) .. 5
+if TYPE_CHECKING:
+    from sim.config import TerrainConfig
+
 FIRST_OBSTACLE = 1.0  # first obstacle this far after the start platform, m
 OBSTACLE_END_MARGIN = 0.5  # no obstacle within this distance of the tile end, m
 ROUGH_BLEND = 0.5  # rough noise fades in over this distance from the platform, m
@@ -381,12 +381,13 @@ BORDER_COLOUR = "0.40 0.42 0.45 1"
 
 
 def _check_registry(specs: tuple[TerrainSpec, ...]) -> None:
-    names = [s.name for s in specs]
-    if len(set(names)) != len(names):
-        raise ValueError(f"terrain names must be unique, got {names}")
-    trained = [s.train for s in specs]
-    if trained != sorted(trained, reverse=True):
-        raise ValueError("training terrains must come before evaluation terrains")
+    """One spec per terrain of ``common.tasks``, in its order, trained where it is a task."""
+    names = tuple(s.name for s in specs)
+    if names != TERRAINS:
+        raise ValueError(f"terrain specs {names} must be common.tasks.TERRAINS {TERRAINS}")
+    trained = tuple(s.name for s in specs if s.train)
+    if trained != TRAIN_TASKS:
+        raise ValueError(f"training terrains {trained} must be common.tasks.TRAIN_TASKS")
 
 
 _check_registry(TERRAIN_SPECS)

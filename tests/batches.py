@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from common.config import RunConfig, make_config
-from common.rollout import RolloutBatch
+from cts.config import RunConfig, make_config
+from cts.storage.rollout import RolloutBatch
 
 SMALL_POLICY = {
     "privileged_hidden": [32, 32],

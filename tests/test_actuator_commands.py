@@ -2,9 +2,10 @@
 
 import numpy as np
 
-from common.config import TERRAINS, CommandConfig
+from common.tasks import TERRAINS
 from sim.actuator import DelayedPDActuator
 from sim.commands import WaypointTracker, heading_yaw_rate, sample_commands
+from sim.config import CommandConfig
 
 LIMIT = np.array([23.7, 23.7, 35.55] * 4, np.float32)
 

@@ -29,13 +29,13 @@ from prometheus_client.parser import text_string_to_metric_families
 from waiting import wait_until
 
 from common.channels import CURRICULUM_STATE, OUTCOMES, ROLLOUT
-from common.config import load_config
 from common.credentials import Credentials, make_credentials
-from common.curriculum_state import CurriculumState
 from common.keys import Keys
 from common.messages import CurriculumStateMsg, RolloutHeader
 from common.transport import RELIABLE, open_client, query
 from common.wire import SCHEMA_VERSION, decode, encode
+from cts.config import load_config
+from cts.curriculum_state import CurriculumState
 
 RUN = "cluster-test"
 CONFIG = """

@@ -31,8 +31,9 @@ from typing import Any
 import pytest
 from waiting import wait_until
 
-from common.config import NUM_LEVELS, TRAIN_TASKS, load_config
 from common.credentials import make_credentials
+from common.tasks import NUM_LEVELS, TRAIN_TASKS
+from cts.config import load_config
 from services.cluster.cores import compose_override, core_plan, cpuset
 
 pytestmark = pytest.mark.compose

@@ -2,7 +2,9 @@ from pathlib import Path
 
 import pytest
 
-from common.config import ConfigError, RewardConfig, RunConfig, load_config, make_config
+from common.config import ConfigError
+from cts.config import RunConfig, load_config, make_config
+from sim.config import RewardConfig
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -172,7 +174,7 @@ def test_a_config_in_the_layout_before_the_term_registry_reads_as_the_same_terms
 
 
 def test_a_checkpoint_whose_config_does_not_validate_is_refused_not_skipped() -> None:
-    from services.learner.checkpoint import (
+    from cts.storage.checkpoint import (
         CheckpointError,
         IncompatibleCheckpointError,
         check_compatible,

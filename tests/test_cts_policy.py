@@ -8,9 +8,9 @@ import numpy as np
 import torch
 from batches import small_config
 
-from common.config import TERRAINS, TRAIN_TASKS
-from common.models.cts_policy import CTSPolicy
-from common.obs_spec import HEIGHTMAP_DIM, PRIVILEGED_DIM, PROPRIO_DIM
+from common.tasks import TERRAINS, TRAIN_TASKS
+from cts.modules.cts_policy import CTSPolicy
+from sim.obs_spec import HEIGHTMAP_DIM, PRIVILEGED_DIM, PROPRIO_DIM
 
 
 def observations(cfg, n: int, rng: np.random.Generator) -> SimpleNamespace:

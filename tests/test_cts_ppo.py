@@ -9,18 +9,18 @@ import pytest
 import torch
 from batches import random_batch, small_config
 
-from common.config import TRAIN_TASKS
-from common.models.cts_policy import CTSPolicy
-from common.rollout import BatchError
-from services.learner.checkpoint import non_finite_keys
-from services.learner.critic import MultiCritic
-from services.learner.cts_ppo import (
+from common.tasks import TRAIN_TASKS
+from cts.algorithms.cts_ppo import (
     CTSPPO,
     BadBatchError,
     UpdateStats,
     normalize_per_group,
     router_losses,
 )
+from cts.modules.critic import MultiCritic
+from cts.modules.cts_policy import CTSPolicy
+from cts.storage.checkpoint import non_finite_keys
+from cts.storage.rollout import BatchError
 
 
 def grads_are_none(module: torch.nn.Module) -> bool:
@@ -266,7 +266,7 @@ def test_gae_with_timeouts_and_terminations_matches_a_hand_loop() -> None:
 
 
 def test_a_nan_loss_skips_the_step_logs_it_and_keeps_the_weights(monkeypatch, caplog) -> None:
-    import services.learner.cts_ppo as module
+    import cts.algorithms.cts_ppo as module
 
     torch.manual_seed(0)
     alg = CTSPPO(small_config())

@@ -11,10 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.config import NUM_LEVELS, STUDENT, TEACHER, TRAIN_TASKS, make_config
 from common.curriculum_rule import is_allowed, next_level
-from common.curriculum_state import CurriculumState, LeaseError, StateError, slot_layout
 from common.messages import CurriculumStateMsg, Outcome, Outcomes
+from common.tasks import NUM_LEVELS, STUDENT, TEACHER, TRAIN_TASKS
+from cts.config import make_config
+from cts.curriculum_state import CurriculumState, LeaseError, StateError, slot_layout
 
 S = "0123456789abcdef"  # an actor session id
 

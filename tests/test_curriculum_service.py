@@ -407,8 +407,8 @@ def test_a_config_other_than_the_learners_is_refused_with_the_fields_named(
 ) -> None:
     """A learner appears whose config differs in two fields: the service stops, exit 3."""
     from common.channels import CONFIG
-    from common.config import load_config
     from common.messages import ConfigReply
+    from cts.config import load_config
 
     c, keys = cluster, cluster.keys
     ours = load_config(c.service.config)
@@ -429,8 +429,8 @@ def test_a_config_other_than_the_learners_is_refused_with_the_fields_named(
 
 def test_the_learners_own_config_is_accepted(cluster: Cluster) -> None:
     from common.channels import CONFIG
-    from common.config import load_config
     from common.messages import ConfigReply
+    from cts.config import load_config
 
     c, keys = cluster, cluster.keys
     reply = encode(
@@ -458,8 +458,8 @@ def test_the_learners_own_config_is_accepted(cluster: Cluster) -> None:
 def test_a_corrupt_state_file_starts_the_service_from_its_previous_good_copy(
     tmp_path: Path, damage: str
 ) -> None:
-    from common.config import load_config
-    from common.curriculum_state import CurriculumState
+    from cts.config import load_config
+    from cts.curriculum_state import CurriculumState
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     router = zenoh.open(router_config(endpoint, None))
@@ -493,7 +493,7 @@ def test_a_failed_state_write_is_counted_and_logged_once_a_minute(
     import errno
 
     from common.atomic_file import WriteError
-    from common.config import make_config
+    from cts.config import make_config
     from services.curriculum import service as module
 
     svc = module.CurriculumService(make_config({"name": RUN}), tmp_path, "tcp/127.0.0.1:1",

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.config import STUDENT, TEACHER, TERRAINS, make_config
+from common.tasks import STUDENT, TEACHER, TERRAINS
+from cts.config import make_config
 from sim.curriculum_step import advance_levels, hand_over
 from sim.env import EpisodeOutcome, Go1VecEnv
 

@@ -116,7 +116,7 @@ def test_prometheus_scrapes_the_ports_the_services_serve() -> None:
 
 def _unexported(text: str) -> set[str]:
     """The project metric names ``text`` queries that no service exports."""
-    from services.learner.report import METRICS
+    from cts.runners.report import METRICS
 
     source = "\n".join(p.read_text() for p in (ROOT / "services").rglob("*.py"))
     source += (ROOT / "common" / "metrics.py").read_text()
@@ -155,7 +155,7 @@ def test_debian_override_builds_the_same_services_on_the_local_base() -> None:
 
 
 def test_dashboard_panels_have_units_ranges_and_the_run_variable() -> None:
-    from common.config import NUM_LEVELS
+    from common.tasks import NUM_LEVELS
 
     board = json.loads((COMPOSE.parent / "grafana" / "dashboards" / "cts-moe.json").read_text())
     assert [v["name"] for v in board["templating"]["list"]] == ["run"]
@@ -190,7 +190,7 @@ def test_only_the_router_is_published_beyond_this_machine() -> None:
 
 
 def test_services_restart_wait_on_health_and_keep_their_data() -> None:
-    from common.config import RunConfig
+    from cts.config import RunConfig
 
     for name, svc in SERVICES.items():  # but the one-shot copy of the credentials
         assert svc.get("restart") == ("no" if name == "credentials" else "unless-stopped"), name

@@ -8,7 +8,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from common.config import DepthConfig, ObsNoiseConfig
+from sim.config import DepthConfig, ObsNoiseConfig
 from sim.depth_camera import DepthCamera
 from sim.height_grid import HeightGrid
 

@@ -15,12 +15,14 @@ import pytest
 import torch
 from batches import small_config
 
-import common.curriculum_state as curriculum_state
+import cts.curriculum_state as curriculum_state
 from common.atomic_file import WriteError, fsync_dir, previous_path, write_atomic
-from common.config import NUM_LEVELS, make_config
-from common.curriculum_state import CurriculumState, LeaseError
 from common.messages import TaskCounters
-from services.learner.checkpoint import (
+from common.tasks import NUM_LEVELS
+from cts.algorithms.cts_ppo import CTSPPO
+from cts.config import make_config
+from cts.curriculum_state import CurriculumState, LeaseError
+from cts.storage.checkpoint import (
     CheckpointError,
     NonFiniteCheckpointError,
     NonFiniteStateError,
@@ -32,7 +34,6 @@ from services.learner.checkpoint import (
     restore_newest,
     save_checkpoint,
 )
-from services.learner.cts_ppo import CTSPPO
 
 ENOSPC_TEXT = "[enforce fail at inline_container.cc:664] . PytorchStreamWriter failed writing "
 ENOSPC_TEXT += "file data/0: file write failed: No space left on device"

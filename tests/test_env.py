@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from common.config import STUDENT, TEACHER, TERRAINS, make_config
+from common.tasks import STUDENT, TEACHER, TERRAINS
+from cts.config import make_config
 from sim.env import Go1VecEnv, classify_episode
 from sim.observations import HEIGHT_SCAN_POINTS
 
@@ -561,7 +562,7 @@ def test_velocity_tasks_turn_towards_their_heading_and_point_tasks_do_not_turn()
 def test_the_first_failure_cause_that_holds_is_the_one_recorded() -> None:
     """``sim/terminations.py`` without MuJoCo: each cause alone, the order between them, a
     hip contact that ends an episode only where the config says so."""
-    from common.config import TerminationConfig
+    from sim.config import TerminationConfig
     from sim.terminations import END_CAUSES, NO_FAILURE, failure_causes
 
     t = TerminationConfig()

@@ -12,7 +12,9 @@ import yaml
 from batches import small_config
 from PIL import Image
 
-from common.config import NUM_LEVELS
+from common.tasks import NUM_LEVELS
+from cts.algorithms.cts_ppo import CTSPPO
+from cts.storage.checkpoint import learner_state, save_checkpoint
 from evaluation.__main__ import main
 from evaluation.protocol import (
     COMMANDS_VX,
@@ -22,8 +24,6 @@ from evaluation.protocol import (
     protocol_grid,
     success_summary,
 )
-from services.learner.checkpoint import learner_state, save_checkpoint
-from services.learner.cts_ppo import CTSPPO
 
 
 def record(terrain: str, level: int, lin: float, ang: float, term: bool, ok: bool):

@@ -10,9 +10,8 @@ import onnx
 import pytest
 import torch
 
-from common.config import make_config
-from common.models.cts_policy import CTSPolicy
-from common.obs_spec import NUM_ACTIONS, PROPRIO_DIM
+from cts.config import make_config
+from cts.modules.cts_policy import CTSPolicy
 from services.learner.export_onnx import (
     INPUT_NAMES,
     OUTPUT_NAMES,
@@ -20,6 +19,7 @@ from services.learner.export_onnx import (
     export_student_onnx,
     main,
 )
+from sim.obs_spec import NUM_ACTIONS, PROPRIO_DIM
 
 ort = pytest.importorskip("onnxruntime")
 

@@ -4,8 +4,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from common.config import RobotConfig
 from sim import go1
+from sim.config import RobotConfig
 
 FLOOR = '<geom type="box" size="20 20 0.5" pos="0 0 -0.5"/>'
 

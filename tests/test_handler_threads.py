@@ -11,8 +11,8 @@ from torch.overrides import TorchFunctionMode
 
 from common.channels import ROLLOUT
 from common.messages import RolloutHeader
-from common.models.cts_policy import CTSPolicy
 from common.wire import encode
+from cts.modules.cts_policy import CTSPolicy
 from services.actor.service import decode_weights
 from services.learner.service import chunk_batch, decode_chunk, weights_message
 

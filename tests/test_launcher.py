@@ -12,7 +12,7 @@ from pathlib import Path
 
 from test_cluster import CONFIG, free_port
 
-from services.learner.checkpoint import list_checkpoints
+from cts.storage.checkpoint import list_checkpoints
 
 
 def launch(cfg: Path, run_dir: Path, *extra: str) -> str:

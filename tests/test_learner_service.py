@@ -162,7 +162,7 @@ def test_a_full_disk_is_counted_and_training_goes_on_with_the_old_checkpoints(
     leaves no temp file, keeps its earlier checkpoint and can save again later."""
     import torch
 
-    from services.learner.checkpoint import list_checkpoints, load_checkpoint
+    from cts.storage.checkpoint import list_checkpoints, load_checkpoint
 
     cfg = small_config()
     learner = LearnerService(cfg, tmp_path, "tcp/127.0.0.1:1", metrics_port=0)

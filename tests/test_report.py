@@ -6,8 +6,8 @@ from batches import random_batch, small_config
 
 from common.messages import EpisodeSummary
 from common.service import Service
-from services.learner.cts_ppo import UpdateStats
-from services.learner.report import (
+from cts.algorithms.cts_ppo import UpdateStats
+from cts.runners.report import (
     METRICS,
     PrometheusReport,
     iteration_scalars,

@@ -7,9 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from common.config import TERRAINS, TRAIN_TASKS, RewardConfig
+from common.tasks import TERRAINS, TRAIN_TASKS
 from sim import reward_terms as rw
 from sim import rewards
+from sim.config import RewardConfig
 from sim.reward_terms import REWARD_TERMS, RewardState, RewardTerm
 from sim.rewards import RewardManager
 
@@ -436,7 +437,8 @@ def test_a_registry_row_must_have_a_weight_per_task_and_its_functions_parameters
 
 
 def test_a_parameter_outside_its_functions_range_is_a_config_error() -> None:
-    from common.config import ConfigError, make_config
+    from common.config import ConfigError
+    from cts.config import make_config
 
     for term, param, bad in (("lin_vel_xy", "sigma", 0.0), ("joint_limits", "soft_fraction", 1.5),
                              ("collision", "threshold", -1.0)):  # fmt: skip
@@ -445,7 +447,7 @@ def test_a_parameter_outside_its_functions_range_is_a_config_error() -> None:
 
 
 def test_a_term_given_without_its_parameters_keeps_the_registrys() -> None:
-    from common.config import RewardTermConfig
+    from sim.config import RewardTermConfig
 
     cfg = RewardConfig(terms={"base_height": RewardTermConfig(weights=(-1.0,) * 6)})
     assert cfg.terms["base_height"].params == dict(REWARD_TERMS["base_height"].params)

@@ -7,7 +7,7 @@ from dataclasses import fields
 import torch
 from batches import random_batch, small_config
 
-from common.rollout import RolloutBatch, concat_envs, rollout_dims, rollout_specs
+from cts.storage.rollout import RolloutBatch, concat_envs, rollout_dims, rollout_specs
 
 
 def test_the_wire_specs_cover_every_field_with_its_shape() -> None:

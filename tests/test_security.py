@@ -32,13 +32,13 @@ from test_cluster import free_port, metric
 from waiting import wait_until
 
 from common.channels import ASSIGN_REQUEST, ASSIGNMENTS, CURRICULUM_STATE, OUTCOMES, ROLLOUT
-from common.config import load_config
 from common.credentials import Credentials, add_actors, make_credentials, revoke_actors
 from common.keys import Keys
 from common.messages import AssignRequest, Outcome, Outcomes, RolloutHeader
 from common.transport import RELIABLE, open_client, query, query_reply, wait_for
 from common.wire import decode, encode
-from services.learner.checkpoint import list_checkpoints, load_checkpoint, non_finite_keys
+from cts.config import load_config
+from cts.storage.checkpoint import list_checkpoints, load_checkpoint, non_finite_keys
 
 RUN = "security-test"
 CONFIG = CLUSTER_CONFIG.replace("name: cluster-test", f"name: {RUN}")  # the same tiny run
@@ -542,7 +542,7 @@ def _bare_actor():
     swap in weights. Returns it and a learner policy of the same config."""
     from batches import small_config
 
-    from common.models.cts_policy import CTSPolicy
+    from cts.modules.cts_policy import CTSPolicy
     from services.actor.pacing import ChunkWindow
     from services.actor.service import ActorService
 

@@ -28,10 +28,11 @@ from pathlib import Path
 import pytest
 from waiting import wait_until
 
-from common.config import TRAIN_TASKS, load_config
 from common.credentials import router_hosts
-from common.curriculum_state import CurriculumState
-from services.learner.checkpoint import PATTERN, list_checkpoints
+from common.tasks import TRAIN_TASKS
+from cts.config import load_config
+from cts.curriculum_state import CurriculumState
+from cts.storage.checkpoint import PATTERN, list_checkpoints
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "deploy" / "slurm"))
 from one_node import OneNodeSlurm

@@ -10,8 +10,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from common.config import NUM_LEVELS, TERRAINS, TerrainConfig
+from common.tasks import NUM_LEVELS, TERRAINS
 from evaluation.course import course_tiles
+from sim.config import TerrainConfig
 from sim.go1 import scene_xml
 from sim.height_grid import HeightGrid
 from sim.terrain_map import BORDER, TerrainMap, build_course_map, build_terrain_map
@@ -423,7 +424,7 @@ def test_width_parameters_are_realised_in_whole_cells() -> None:
 def test_a_terrain_difficulty_must_name_a_terrain_config_range(monkeypatch) -> None:
     import dataclasses
 
-    from common import config
+    from sim import config
     from sim.terrains import TERRAIN_SPECS
 
     bad = (*TERRAIN_SPECS[:-1], dataclasses.replace(TERRAIN_SPECS[-1], difficulty="slope"))

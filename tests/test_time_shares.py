@@ -95,7 +95,7 @@ def test_real_samples_of_a_stepping_env_are_mostly_physics(tmp_path: Path) -> No
         import sys, time
         sys.path.insert(0, {str(ROOT)!r})
         import numpy as np
-        from common.config import make_config
+        from cts.config import make_config
         from sim.env import Go1VecEnv
         cfg = make_config()
         env = Go1VecEnv(cfg.env.model_copy(update={{"num_envs": 8}}), seed=0)

@@ -10,16 +10,17 @@ import pytest
 import torch
 from batches import random_batch, small_config
 
-from common.config import STUDENT, RunConfig
-from services.learner.checkpoint import (
+from common.tasks import STUDENT
+from cts.config import RunConfig
+from cts.runners.inprocess import Trainer
+from cts.runners.inprocess import main as train_main
+from cts.runners.report import reward_per_task
+from cts.storage.checkpoint import (
     CheckpointError,
     IncompatibleCheckpointError,
     list_checkpoints,
     load_checkpoint,
 )
-from services.learner.inprocess import Trainer
-from services.learner.inprocess import main as train_main
-from services.learner.report import reward_per_task
 
 
 def tiny_run(**over: dict) -> RunConfig:
@@ -214,8 +215,8 @@ def test_the_trainers_levels_move_under_the_curriculum_rule_from_the_next_episod
 def test_a_bad_batch_is_skipped_and_a_full_disk_does_not_stop_training(
     tmp_path: Path, monkeypatch, capsys
 ) -> None:
-    from services.learner import inprocess
-    from services.learner.cts_ppo import BadBatchError
+    from cts.algorithms.cts_ppo import BadBatchError
+    from cts.runners import inprocess
 
     cfg = tiny_run()
     tr = Trainer(cfg, tmp_path, resume=False)

@@ -11,9 +11,9 @@ import yaml
 from batches import small_config
 from PIL import Image
 
+from cts.algorithms.cts_ppo import CTSPPO
+from cts.storage.checkpoint import learner_state, save_checkpoint
 from evaluation.video import main
-from services.learner.checkpoint import learner_state, save_checkpoint
-from services.learner.cts_ppo import CTSPPO
 
 ROOT = Path(__file__).resolve().parents[1]
 

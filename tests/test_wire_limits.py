@@ -32,8 +32,6 @@ from common.channels import (
     WIRE_LIMITS,
     Channel,
 )
-from common.config import NUM_LEVELS, TRAIN_TASKS, RunConfig, make_config
-from common.curriculum_state import CurriculumState
 from common.messages import (
     Assignments,
     AssignRequest,
@@ -46,14 +44,7 @@ from common.messages import (
     SlotAssignment,
     WeightsHeader,
 )
-from common.models.cts_policy import NUM_TASKS, CTSPolicy
-from common.obs_spec import ACTION_CLIP, RUNAWAY_SPEED
-from common.rollout import (
-    ACTION_STD_RANGE,
-    rollout_bounds,
-    rollout_dims,
-    rollout_specs,
-)
+from common.tasks import NUM_LEVELS, TRAIN_TASKS
 from common.wire import (
     SCHEMA_VERSION,
     ArraySpec,
@@ -64,6 +55,16 @@ from common.wire import (
     decode,
     encode,
 )
+from cts.config import RunConfig, make_config
+from cts.curriculum_state import CurriculumState
+from cts.modules.cts_policy import NUM_TASKS, CTSPolicy
+from cts.storage.rollout import (
+    ACTION_STD_RANGE,
+    rollout_bounds,
+    rollout_dims,
+    rollout_specs,
+)
+from sim.obs_spec import ACTION_CLIP, RUNAWAY_SPEED
 
 PEAK = 1 << 20  # bytes a refused message may allocate while being decoded
 MAX_BYTES = RunConfig().cluster.max_message_bytes  # 64 MiB, the services' default
@@ -404,8 +405,8 @@ def chunk(chunk_cfg: RunConfig) -> Parts:
     """A real chunk, collected as an actor does (``services/actor/service.py``)."""
     import torch
 
+    from cts.runners.collector import RolloutCollector
     from services.actor.assignments import fixed_assignments
-    from services.actor.collector import RolloutCollector
     from sim.env import Go1VecEnv
 
     cfg = chunk_cfg

@@ -31,6 +31,7 @@ RUN useradd --system --uid 10001 --user-group --no-create-home --home-dir /app c
 COPY pyproject.toml README.md ./
 COPY common ./common
 COPY sim ./sim
+COPY cts ./cts
 COPY services ./services
 COPY evaluation ./evaluation
 COPY configs ./configs

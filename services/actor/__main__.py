@@ -25,9 +25,10 @@ from common.cli import (
     env_default,
     setup_logging,
 )
-from common.config import ConfigError, RunConfig, load_config
+from common.config import ConfigError
 from common.credentials import CredentialsError, actor_identity
 from common.keys import Keys
+from cts.config import RunConfig, load_config
 from services.actor.service import ActorService
 
 

@@ -8,8 +8,9 @@ from fractions import Fraction
 
 import numpy as np
 
-from common.config import TRAIN_TASKS, RunConfig
-from common.curriculum_state import slot_layout
+from common.tasks import TRAIN_TASKS
+from cts.config import RunConfig
+from cts.curriculum_state import slot_layout
 
 
 def fixed_assignments(cfg: RunConfig, rng: np.random.Generator) -> tuple[np.ndarray, ...]:

@@ -39,7 +39,6 @@ import torch
 import zenoh
 
 from common.channels import ASSIGN_REQUEST, ASSIGNMENTS, CONFIG, OUTCOMES, ROLLOUT, WEIGHTS
-from common.config import TRAIN_TASKS, RunConfig
 from common.credentials import Credentials
 from common.keys import Keys
 from common.messages import (
@@ -50,13 +49,15 @@ from common.messages import (
     SlotAssignment,
     WeightsHeader,
 )
-from common.models.cts_policy import CTSPolicy
-from common.rollout import RolloutBatch
 from common.service import AlreadyRunningError, Service
+from common.tasks import TRAIN_TASKS
 from common.transport import RELIABLE, query, query_reply, wait_for
 from common.wire import DecodeError, decode, encode
+from cts.config import RunConfig
+from cts.modules.cts_policy import CTSPolicy
+from cts.runners.collector import RolloutCollector, RolloutInfo
+from cts.storage.rollout import RolloutBatch
 from services.actor.assignments import fixed_assignments
-from services.actor.collector import RolloutCollector, RolloutInfo
 from services.actor.pacing import ChunkWindow, pacing_ahead
 from sim.curriculum_step import advance_levels, hand_over
 from sim.env import EpisodeOutcome, Go1VecEnv

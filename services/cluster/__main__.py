@@ -30,7 +30,6 @@ import time
 from pathlib import Path
 
 from common.channels import CURRICULUM_SUMMARY, PROGRESS
-from common.config import load_config, make_config
 from common.credentials import (
     Credentials,
     CredentialsError,
@@ -42,9 +41,10 @@ from common.keys import Keys
 from common.messages import CurriculumSummary, Progress
 from common.transport import open_client
 from common.wire import DecodeError, decode
+from cts.config import load_config, make_config
+from cts.storage.checkpoint import list_checkpoints
 from evaluation.protocol import SEEN_TERRAINS
 from services.cluster.cores import core_plan
-from services.learner.checkpoint import list_checkpoints
 
 STOP_TIMEOUT_S = 20.0
 

@@ -88,7 +88,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.actors < 1 or (args.cores is not None and args.cores < 1):
         parser.error("--actors and --cores must be at least 1")
     cpus = range(args.cores) if args.cores else sorted(os.sched_getaffinity(0))
-    from common.config import load_config, make_config
+    from cts.config import load_config, make_config
 
     cfg = load_config(args.config) if args.config else make_config()
     handoff = cfg.cluster.max_policy_lag == 0

@@ -42,7 +42,6 @@ import sys
 from pathlib import Path
 
 from common.atomic_file import write_atomic
-from common.config import load_config, make_config
 from common.credentials import (
     ACTORS,
     CredentialsError,
@@ -51,6 +50,7 @@ from common.credentials import (
     has_credentials,
     make_credentials,
 )
+from cts.config import load_config, make_config
 
 ROLES = ("router", "learner", "curriculum", "actor")
 PROMETHEUS_YML = """\
@@ -251,7 +251,7 @@ def step(role: str, index: int) -> None:
 def complete() -> bool:
     """Whether the run's newest checkpoint has reached the job's iterations
     (``cluster.json``: ``CTS_ITERATIONS``, else ``trainer.iterations``)."""
-    from services.learner.checkpoint import PATTERN, list_checkpoints  # torch: only here
+    from cts.storage.checkpoint import PATTERN, list_checkpoints  # torch: only here
 
     run_dir = Path(env("CTS_RUN_DIR")).resolve()
     info = read_cluster(run_dir)

@@ -25,7 +25,8 @@ from common.cli import (
     default_router,
     setup_logging,
 )
-from common.config import ConfigError, load_config, make_config
+from common.config import ConfigError
+from cts.config import load_config, make_config
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

@@ -14,10 +14,10 @@ to run on if it differs from its own: it logs every differing field and stops, a
 ``python -m services.curriculum`` exits with status 3. Slots laid out under another task
 list or student fraction than the learner's would train the wrong envs without a sign.
 
-The state (``common.curriculum_state.CurriculumState``) is persisted to
+The state (``cts.curriculum_state.CurriculumState``) is persisted to
 ``run_dir / cluster.curriculum_state`` at most every 0.5 s while it changes, and on exit;
 it is restored at start, with restored leases unconfirmed until the actor shows its
-liveliness token, asks again or sends outcomes (see ``common.curriculum_state``'s
+liveliness token, asks again or sends outcomes (see ``cts.curriculum_state``'s
 docstring), and released after ``lease_grace_s`` otherwise.
 
 The actors draw each slot's next level by the curriculum rule themselves, as its episode
@@ -65,13 +65,14 @@ from common.channels import (
     OUTCOMES,
     Channel,
 )
-from common.config import TRAIN_TASKS, RunConfig, config_differences
 from common.credentials import Credentials
-from common.curriculum_state import CurriculumState, LeaseError
 from common.keys import Keys, is_wildcard
 from common.messages import Assignments, Outcomes, TaskCounters
 from common.service import Service
+from common.tasks import TRAIN_TASKS
 from common.wire import DecodeError, decode, encode
+from cts.config import RunConfig, config_differences
+from cts.curriculum_state import CurriculumState, LeaseError
 
 log = logging.getLogger(__name__)
 

@@ -20,7 +20,7 @@ from common.cli import (
     env_default,
     setup_logging,
 )
-from common.config import load_config, make_config
+from cts.config import load_config, make_config
 from services.learner.service import LearnerService
 
 

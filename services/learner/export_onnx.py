@@ -34,9 +34,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common.config import RunConfig
-from common.models.cts_policy import CTSPolicy, DeployedStudent
-from common.obs_spec import PROPRIO_DIM
+from cts.config import RunConfig
+from cts.modules.cts_policy import CTSPolicy, DeployedStudent
+from sim.obs_spec import PROPRIO_DIM
 
 INPUT_NAMES = ("proprio", "history", "depth", "h_in")
 OUTPUT_NAMES = ("actions", "h_out")

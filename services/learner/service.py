@@ -48,35 +48,36 @@ from torch.utils.tensorboard import SummaryWriter
 
 from common.atomic_file import WriteError
 from common.channels import CONFIG, CURRICULUM_SUMMARY, PROGRESS, ROLLOUT, WEIGHTS
-from common.config import NUM_LEVELS, TRAIN_TASKS, RunConfig
 from common.credentials import Credentials
 from common.keys import Keys, is_wildcard
 from common.messages import ConfigReply, Progress, WeightsHeader
-from common.rollout import (
-    BatchError,
-    RolloutBatch,
-    concat_envs,
-    rollout_dims,
-    rollout_specs,
-)
 from common.service import Service
+from common.tasks import NUM_LEVELS, TRAIN_TASKS
 from common.wire import DecodeError, check_arrays, decode, encode
-from services.learner.checkpoint import (
-    NonFiniteStateError,
-    learner_state,
-    load_checkpoint,
-    restore_newest,
-    save_checkpoint,
-)
-from services.learner.cts_ppo import CTSPPO, BadBatchError, UpdateStats
-from services.learner.inbox import Chunk, RolloutInbox
-from services.learner.report import (
+from cts.algorithms.cts_ppo import CTSPPO, BadBatchError, UpdateStats
+from cts.config import RunConfig
+from cts.runners.report import (
     PrometheusReport,
     iteration_scalars,
     level_scalars,
     reward_per_task,
     write_tensorboard,
 )
+from cts.storage.checkpoint import (
+    NonFiniteStateError,
+    learner_state,
+    load_checkpoint,
+    restore_newest,
+    save_checkpoint,
+)
+from cts.storage.rollout import (
+    BatchError,
+    RolloutBatch,
+    concat_envs,
+    rollout_dims,
+    rollout_specs,
+)
+from services.learner.inbox import Chunk, RolloutInbox
 
 log = logging.getLogger("learner")
 REPUBLISH_S = 5.0  # while waiting for a batch, the current weights go out again this often

@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from common.models.batched_mlp import BatchedLinear
+from cts.modules.batched_mlp import BatchedLinear
 
 SIGMA_MIN = 1e-3  # floor on sigma_k, return units
 SIGMA_MAX = 1e6

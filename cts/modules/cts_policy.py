@@ -24,9 +24,11 @@ from rsl_rl.utils import resolve_nn_activation
 from torch import nn
 from torch.nn import functional as F  # noqa: N812
 
-from common.config import TRAIN_TASKS, EnvConfig, PolicyConfig
-from common.models.batched_mlp import BatchedMLP
-from common.obs_spec import HEIGHTMAP_DIM, NUM_ACTIONS, PRIVILEGED_DIM, PROPRIO_DIM
+from common.tasks import TRAIN_TASKS
+from cts.config import PolicyConfig
+from cts.modules.batched_mlp import BatchedMLP
+from sim.config import EnvConfig
+from sim.obs_spec import HEIGHTMAP_DIM, NUM_ACTIONS, PRIVILEGED_DIM, PROPRIO_DIM
 
 NUM_TASKS = len(TRAIN_TASKS)
 

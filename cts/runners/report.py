@@ -15,11 +15,11 @@ import numpy as np
 from prometheus_client import Gauge
 from torch.utils.tensorboard import SummaryWriter
 
-from common.config import TRAIN_TASKS
 from common.messages import EpisodeSummary
-from common.rollout import RolloutBatch
 from common.service import Service
-from services.learner.cts_ppo import LOSS, UpdateStats, stats_marked
+from common.tasks import TRAIN_TASKS
+from cts.algorithms.cts_ppo import LOSS, UpdateStats, stats_marked
+from cts.storage.rollout import RolloutBatch
 
 # metric -> (description, label names)
 METRICS: dict[str, tuple[str, tuple[str, ...]]] = {

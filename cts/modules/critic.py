@@ -14,11 +14,11 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from common.config import AlgorithmConfig, PolicyConfig
-from common.models.batched_mlp import BatchedMLP
-from common.models.cts_policy import NUM_TASKS
-from common.obs_spec import PROPRIO_DIM
-from services.learner.popart import PopArt
+from cts.config import AlgorithmConfig, PolicyConfig
+from cts.modules.batched_mlp import BatchedMLP
+from cts.modules.cts_policy import NUM_TASKS
+from cts.modules.popart import PopArt
+from sim.obs_spec import PROPRIO_DIM
 
 
 class MultiCritic(nn.Module):

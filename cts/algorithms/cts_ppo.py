@@ -42,11 +42,11 @@ import torch
 from torch import nn
 from torch.nn import functional as F  # noqa: N812
 
-from common.config import AlgorithmConfig, RunConfig
-from common.models.cts_policy import NUM_TASKS, CTSPolicy
-from common.rollout import RolloutBatch
-from services.learner.checkpoint import non_finite_keys
-from services.learner.critic import MultiCritic
+from cts.config import AlgorithmConfig, RunConfig
+from cts.modules.critic import MultiCritic
+from cts.modules.cts_policy import NUM_TASKS, CTSPolicy
+from cts.storage.checkpoint import non_finite_keys
+from cts.storage.rollout import RolloutBatch
 
 LR_MIN, LR_MAX = 1e-5, 1e-2  # adaptive-KL learning-rate bounds (rsl-rl's)
 log = logging.getLogger(__name__)

@@ -23,18 +23,19 @@ from typing import Any
 import numpy as np
 import torch
 
-from common.config import EnvConfig, RunConfig
-from common.models.cts_policy import NUM_TASKS
-from common.obs_spec import ACTION_CLIP, NUM_ACTIONS, RUNAWAY_SPEED, obs_shapes
 from common.wire import ArraySpec
+from cts.config import RunConfig
+from cts.modules.cts_policy import NUM_TASKS
 from sim import go1
+from sim.config import EnvConfig
+from sim.obs_spec import ACTION_CLIP, NUM_ACTIONS, RUNAWAY_SPEED, obs_shapes
 from sim.observations import proprio_noise_scale
 from sim.rewards import RewardManager
 
 _TORCH = {"float32": torch.float32, "int64": torch.int64, "bool": torch.bool}
 
 # What the policy guarantees, mirrored here so that the learner need not build one (a test
-# checks it against ``CTSPolicy``); the env's own are ``common.obs_spec``'s:
+# checks it against ``CTSPolicy``); the env's own are ``sim.obs_spec``'s:
 ACTION_STD_RANGE = (1e-6, 1e6)  # the action distribution clamps its std to this
 _SLACK = 1e-4  # relative and absolute, for float32 rounding at a derived bound
 

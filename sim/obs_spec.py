@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from common.config import EnvConfig
+from sim.config import EnvConfig
 
 PROPRIO_DIM = 45  # o^p: command (3), ang vel (3), gravity (3), q - q0 (12), qdot (12), a (12)
 HEIGHTMAP_DIM = 187  # h: 17 x 11 scan points

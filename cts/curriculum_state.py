@@ -54,7 +54,6 @@ import numpy as np
 from pydantic import ValidationError
 
 from common.atomic_file import previous_path, save_json_atomic
-from common.config import NUM_LEVELS, STUDENT, TEACHER, TRAIN_TASKS, RunConfig
 from common.curriculum_rule import is_allowed
 from common.messages import (
     STATE_FORMAT,
@@ -66,6 +65,8 @@ from common.messages import (
     SlotState,
     TaskCounters,
 )
+from common.tasks import NUM_LEVELS, STUDENT, TEACHER, TRAIN_TASKS
+from cts.config import RunConfig
 
 log = logging.getLogger(__name__)
 

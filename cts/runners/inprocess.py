@@ -1,6 +1,6 @@
 """In-process training: the batched Go1 env and the CTS-MoE update in one process.
 
-    python -m services.learner.inprocess --config FILE [--iterations N] [--run-dir DIR] [--fresh]
+    python -m cts.runners.inprocess --config FILE [--iterations N] [--run-dir DIR] [--fresh]
 
 writes checkpoints and TensorBoard scalars under ``<trainer.log_dir>/<name>/`` (or
 ``--run-dir``) and resumes from the newest checkpoint there unless ``--fresh`` is given.
@@ -34,25 +34,26 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 
 from common.atomic_file import WriteError
-from common.config import TRAIN_TASKS, RunConfig, load_config, make_config
-from common.curriculum_state import CurriculumState, StateError
 from common.messages import Outcomes
-from common.models.cts_policy import CTSPolicy
-from common.rollout import RolloutBatch
-from services.actor.collector import RolloutCollector, RolloutInfo
-from services.learner.checkpoint import (
-    NonFiniteStateError,
-    learner_state,
-    restore_newest,
-    save_checkpoint,
-)
-from services.learner.cts_ppo import CTSPPO, BadBatchError, UpdateStats
-from services.learner.report import (
+from common.tasks import TRAIN_TASKS
+from cts.algorithms.cts_ppo import CTSPPO, BadBatchError, UpdateStats
+from cts.config import RunConfig, load_config, make_config
+from cts.curriculum_state import CurriculumState, StateError
+from cts.modules.cts_policy import CTSPolicy
+from cts.runners.collector import RolloutCollector, RolloutInfo
+from cts.runners.report import (
     iteration_scalars,
     level_scalars,
     reward_per_task,
     write_tensorboard,
 )
+from cts.storage.checkpoint import (
+    NonFiniteStateError,
+    learner_state,
+    restore_newest,
+    save_checkpoint,
+)
+from cts.storage.rollout import RolloutBatch
 from sim.curriculum_step import advance_levels
 from sim.env import EpisodeOutcome, Go1VecEnv
 

@@ -20,7 +20,7 @@ import torch
 from pydantic import ValidationError
 
 from common.atomic_file import fsync_dir, write_atomic
-from common.config import RunConfig
+from cts.config import RunConfig
 
 log = logging.getLogger(__name__)
 PATTERN = re.compile(r"^model_(\d+)\.pt$")

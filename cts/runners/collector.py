@@ -16,10 +16,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from common.config import STUDENT, TRAIN_TASKS
 from common.messages import EpisodeSummary
-from common.models.cts_policy import CTSPolicy
-from common.rollout import RolloutBatch
+from common.tasks import STUDENT, TRAIN_TASKS
+from cts.modules.cts_policy import CTSPolicy
+from cts.storage.rollout import RolloutBatch
 from sim.env import EpisodeOutcome, Go1VecEnv
 from sim.observations import Observations
 

@@ -1,1 +1,0 @@
-"""Networks shared by the actor (inference) and the learner (training)."""
