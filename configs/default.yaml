@@ -25,15 +25,13 @@ env:
     platform_size: 2.0
     horizontal_scale: 0.02
     floor_depth: 1.0
-    step_height: [0.02, 0.22]
+    # Each terrain's difficulty range (level 0 to the last) is on its TerrainSpec
+    # (sim/terrains.py); a run may set any of them, e.g.
+    #   difficulty: {ascend: [0.02, 0.15], gap: [0.05, 0.3]}
     step_width: 0.3
-    gap_width: [0.05, 0.5]
-    obstacle_height: [0.05, 0.5]
     obstacle_spacing: 2.0
     rough_frequency: [18.0, 40.0]
-    rough_height: [0.12, 0.58]
     rough_cell: 0.1
-    slope_deg: [0.0, 30.0]
   commands:
     velocity_vx: [-1.0, 1.0]
     velocity_vy: [-0.5, 0.5]
@@ -78,27 +76,11 @@ env:
       depth: 0.0
       depth_dropout: 0.0
   rewards:
-    # Paper Table 'MTRL Reward Weights by Terrain Task'; null is the table's '--'.
-    # Each term: its weight per task and its function's parameters.
-    #                               [    flat,   ascend,  descend,      gap, climb_up, climb_down]
-    terms:
-      lin_vel_xy:        {weights: [     2.0,      1.5,      1.5,     null,     null,     null], params: {sigma: 0.25}}
-      ang_vel_z:         {weights: [     1.0,     0.75,     0.75,     null,     null,     null], params: {sigma: 0.25}}
-      waypoint:          {weights: [    null,     null,     null,      1.0,      1.0,      1.0], params: {min_speed: 0.1}}
-      lin_vel_z:         {weights: [    -1.5,    -0.25,     -1.5,     -1.0,    -0.25,     -1.5]}
-      ang_vel_xy:        {weights: [   -0.05,    -0.05,    -0.05,    -0.05,    -0.05,    -0.05]}
-      joint_limits:      {weights: [    -2.0,     -2.0,     -2.0,     -2.0,     -2.0,     -2.0], params: {soft_fraction: 0.9}}
-      joint_acc:         {weights: [ -2.5e-7,  -2.5e-7,  -2.5e-7,  -2.5e-7,  -2.5e-7,  -2.5e-7]}
-      torques:           {weights: [ -1.0e-4,  -1.0e-4,  -1.0e-4,  -1.0e-4,  -1.0e-4,  -1.0e-4]}
-      power:             {weights: [ -2.0e-5,  -2.0e-5,  -2.0e-5,  -2.0e-5,  -2.0e-5,  -2.0e-5]}
-      action_rate:       {weights: [   -0.01,    -0.01,    -0.01,    -0.01,    -0.01,    -0.01]}
-      action_smoothness: {weights: [   -0.01,    -0.01,    -0.01,    -0.01,    -0.01,    -0.01]}
-      collision:         {weights: [    -0.5,     -1.0,     -1.0,     -1.0,     -1.0,     -1.0], params: {threshold: 0.1}}
-      hip_pos:           {weights: [   -0.05,    -0.05,    -0.05,    -0.05,    -0.05,    -0.05]}
-      feet_stumble:      {weights: [   -0.05,     -0.2,     -0.1,    -0.05,     -0.2,     -0.1], params: {ratio: 4.0}}
-      orientation:       {weights: [    -1.0,     null,     null,     null,     null,     null]}
-      base_height:       {weights: [   -10.0,    -10.0,    -10.0,    -10.0,    -10.0,    -10.0], params: {target: 0.3}}
-      termination:       {weights: [    -5.0,     -5.0,     -5.0,    -20.0,    -20.0,    -20.0]}
+    # The paper's table 'MTRL Reward Weights by Terrain Task' is the reward registry
+    # (sim/reward_terms.py); `python -m sim.reward_terms` prints it in this file's form. A run
+    # may set any task's weight or any parameter of a term, and keeps the rest, e.g.
+    #   terms:
+    #     collision: {weights: {gap: -2.0}, params: {threshold: 0.5}}
     shared_reward: false
     scale_by_dt: true
     # legged_gym's only_positive_rewards: each step's sum of every term but termination is

@@ -30,9 +30,11 @@ LABELS = {s.name: s.course_label or s.label for s in TERRAIN_SPECS}
 
 
 def course_tiles(level: int) -> list[tuple[str, int]]:
-    """The course at one difficulty level: flat start, stairs, gaps, climb up and down,
-    the unseen slope up and down and rough ground, flat run-out."""
-    middle = ["descend", "gap", "climb_up", "climb_down", "slope_up", "slope_down", "rough"]
+    """The course at one difficulty level: flat start, the terrains with a place on it in
+    that order (``TerrainSpec.course``: stairs, gaps, climb up and down, the unseen slope up
+    and down and rough ground), flat run-out."""
+    placed = sorted((s for s in TERRAIN_SPECS if s.course is not None), key=lambda s: s.course)
+    middle = [s.name for s in placed]
     run_out = 1 if level == 0 else 0  # a second flat tile: another (terrain, level) pair
     return [("flat", level), *[(t, level) for t in middle], ("flat", run_out)]
 

@@ -61,50 +61,74 @@ class RobotConfig(ConfigModel):
         return v
 
 
+def _difficulties() -> dict[str, Range]:
+    return {s.name: s.difficulty for s in TERRAIN_SPECS if s.difficulty is not None}
+
+
+# The layout before the ranges moved onto the terrain specs: one field per quantity, read
+# as the same ranges of the terrains it spans (checkpoints and run folders written then load).
+_EARLIER_RANGES = {
+    "step_height": ("ascend", "descend"),
+    "gap_width": ("gap",),
+    "obstacle_height": ("climb_up", "climb_down"),
+    "rough_height": ("rough",),
+    "slope_deg": ("slope_up", "slope_down"),
+}
+
+
 class TerrainConfig(ConfigModel):
     tile_size: float = Field(8.0, gt=2, description="sub-terrain side, m")
     platform_size: float = Field(2.0, gt=0, description="start platform side, m")
     horizontal_scale: float = Field(0.02, gt=0, le=0.1, description="height-grid cell, m")
     floor_depth: float = Field(1.0, gt=0, description="depth of gap pits below the surface, m")
-    step_height: Range = (0.02, 0.22)
+    difficulty: dict[str, Range] = Field(
+        default_factory=_difficulties,
+        description="terrain -> the range its parameter spans from level 0 to the last, in "
+        "its builder's unit (defaults: each TerrainSpec's, sim/terrains.py); a terrain left "
+        "out keeps its spec's",
+    )
     step_width: float = Field(0.30, gt=0, description="stair tread, m")
-    gap_width: Range = (0.05, 0.50)
-    obstacle_height: Range = (0.05, 0.50)
     obstacle_spacing: float = Field(2.0, gt=0.5, description="course distance between obstacles, m")
     rough_frequency: Range = Field(
         (18.0, 40.0), description="noise frequency, cycles per 100 m (paper: 18-40)"
     )
-    rough_height: Range = Field((0.12, 0.58), description="peak-to-peak height, m")
     rough_cell: float = Field(0.1, gt=0, description="collision height-field cell for rough, m")
-    slope_deg: Range = (0.0, 30.0)
 
-    _ranges = field_validator(
-        "step_height",
-        "gap_width",
-        "obstacle_height",
-        "rough_frequency",
-        "rough_height",
-        "slope_deg",
-    )(check_range)
+    _ranges = field_validator("rough_frequency")(check_range)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _earlier(cls, data: Any) -> Any:
+        if not isinstance(data, dict) or not _EARLIER_RANGES.keys() & data.keys():
+            return data
+        data = dict(data)
+        ranges = dict(data.get("difficulty") or {})
+        for key, terrains in _EARLIER_RANGES.items():
+            if key in data:
+                ranges.update(dict.fromkeys(terrains, data.pop(key)))
+        return {**data, "difficulty": ranges}
+
+    @field_validator("difficulty")
+    @classmethod
+    def _difficulty(cls, v: dict[str, Range]) -> dict[str, Range]:
+        known = _difficulties()
+        unknown = sorted(set(v) - set(known))
+        if unknown:
+            raise ValueError(
+                f"{unknown} have no difficulty range; terrains that do: {sorted(known)}"
+            )
+        for name, bounds in v.items():
+            try:
+                check_range(bounds)
+            except ValueError as err:
+                raise ValueError(f"{name}: {err}") from None
+        return {**known, **v}
 
     @model_validator(mode="after")
     def _fits(self) -> TerrainConfig:
         if self.platform_size >= self.tile_size:
             raise ValueError("platform_size must be smaller than tile_size")
         return self
-
-
-def _check_terrain_ranges() -> None:
-    """Every terrain's difficulty names a ``TerrainConfig`` range."""
-    for spec in TERRAIN_SPECS:
-        if spec.difficulty is not None and spec.difficulty not in TerrainConfig.model_fields:
-            raise ValueError(
-                f"terrain {spec.name!r}: difficulty {spec.difficulty!r} is not a field of "
-                "TerrainConfig"
-            )
-
-
-_check_terrain_ranges()
 
 
 class CommandConfig(ConfigModel):
@@ -167,14 +191,37 @@ class ObservationConfig(ConfigModel):
 
 
 class RewardTermConfig(ConfigModel):
-    """One row of the reward table."""
+    """One row of the reward table: its weight per training task, by task name, and its
+    parameters. A task or a parameter left out keeps the registry's (``RewardConfig``); the
+    earlier layout's list of weights, one per task in ``TRAIN_TASKS`` order, reads as the
+    same row."""
 
-    weights: tuple[float | None, ...] = Field(
-        description="signed weight per training task (TRAIN_TASKS order); None = unused"
+    weights: dict[str, float | None] = Field(
+        default_factory=dict, description="training task -> signed weight; None = unused"
     )
     params: dict[str, float] = Field(
         default_factory=dict, description="the term function's keyword parameters"
     )
+
+    @field_validator("weights", mode="before")
+    @classmethod
+    def _by_name(cls, v: Any) -> Any:
+        if isinstance(v, list | tuple):
+            if len(v) != len(TRAIN_TASKS):
+                raise ValueError(
+                    f"a list of weights needs {len(TRAIN_TASKS)}, one per training task "
+                    f"{TRAIN_TASKS}, got {len(v)}"
+                )
+            return dict(zip(TRAIN_TASKS, v, strict=True))
+        return v
+
+    @field_validator("weights")
+    @classmethod
+    def _tasks(cls, v: dict[str, float | None]) -> dict[str, float | None]:
+        unknown = sorted(set(v) - set(TRAIN_TASKS))
+        if unknown:
+            raise ValueError(f"{unknown} are not training tasks {TRAIN_TASKS}")
+        return v
 
 
 @functools.cache
@@ -186,7 +233,7 @@ def _parameter_type(term: str, param: str) -> TypeAdapter:
 
 def _paper_terms() -> dict[str, RewardTermConfig]:
     return {
-        name: RewardTermConfig(weights=t.weights, params=dict(t.params))
+        name: RewardTermConfig(weights=t.per_task(), params=dict(t.params))
         for name, t in REWARD_TERMS.items()
     }
 
@@ -227,8 +274,9 @@ def _from_earlier_layout(data: dict[str, Any]) -> dict[str, Any]:
 class RewardConfig(ConfigModel):
     terms: dict[str, RewardTermConfig] = Field(
         default_factory=_paper_terms,
-        description="the reward table: term -> weights and parameters (defaults: the paper's "
-        "table, sim.reward_terms.REWARD_TERMS); a file that sets one entry keeps the others",
+        description="the reward table: term -> weights by task and parameters (defaults: the "
+        "paper's table, sim.reward_terms.REWARD_TERMS, which python -m sim.reward_terms "
+        "prints); a file that sets one entry keeps the others",
     )
     shared_reward: bool = Field(False, description="every task uses the Flat column (ablation)")
     scale_by_dt: bool = Field(True, description="multiply weights by the policy dt")
@@ -251,9 +299,6 @@ class RewardConfig(ConfigModel):
             known = REWARD_TERMS.get(name)
             if known is None:
                 raise ValueError(f"unknown reward term {name!r}; known: {sorted(REWARD_TERMS)}")
-            if len(term.weights) != len(TRAIN_TASKS):
-                n = len(TRAIN_TASKS)
-                raise ValueError(f"term {name!r} needs {n} weights, got {len(term.weights)}")
             unknown = set(term.params) - set(known.params)
             if unknown:
                 raise ValueError(
@@ -265,9 +310,12 @@ class RewardConfig(ConfigModel):
                 except ValidationError as err:
                     msg = err.errors()[0]["msg"]
                     raise ValueError(f"term {name!r} parameter {param!r}: {msg}") from None
-        # a parameter a file does not set keeps the registry's default
+        # a task's weight or a parameter that a file does not set keeps the registry's
         return {
-            name: term.model_copy(update={"params": {**REWARD_TERMS[name].params, **term.params}})
+            name: RewardTermConfig(
+                weights={**REWARD_TERMS[name].per_task(), **term.weights},
+                params={**REWARD_TERMS[name].params, **term.params},
+            )
             for name, term in v.items()
         }
 

@@ -3,10 +3,13 @@ Task", one entry per row).
 
 Each term is a pure function ``(state, **params) -> [N] float32`` returning the raw,
 unweighted value in its positive form (penalties are >= 0). ``REWARD_TERMS`` gives each term
-its function, its signed weight per training task and its parameters, as IsaacLab's
-``RewardTermCfg(func, weight, params)`` does; ``common.config.RewardConfig`` takes its
-defaults and its validation from the registry, and ``sim.rewards.RewardManager`` sums the
-weighted terms. A new term is one function here plus one registry entry.
+its function, its signed weight (one for every training task, and by task name where a task
+differs) and its parameters, as IsaacLab's ``RewardTermCfg(func, weight, params)`` does;
+``sim.config.RewardConfig`` takes its defaults and its validation from the registry, and
+``sim.rewards.RewardManager`` sums the weighted terms. A new term is one function here plus
+one registry entry; a new training task takes every term's weight for all tasks unless an
+entry names it. ``python -m sim.reward_terms`` prints the table as ``configs/default.yaml``
+shows it (a test keeps the two equal).
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from typing import Annotated
 import numpy as np
 from pydantic import Field
 
-from sim.terrains import TERRAIN_SPECS
+from common.tasks import TRAIN_TASKS
 
 # Parameter types: the config validates each parameter against its function's annotation.
 Positive = Annotated[float, Field(gt=0)]
@@ -185,58 +188,107 @@ def termination(s: RewardState) -> np.ndarray:
 
 @dataclass(frozen=True)
 class RewardTerm:
-    """One row of the reward table: the term's function, its weight per training task
-    (``common.config.TRAIN_TASKS`` order; None is the paper's "--", the term does not apply)
-    and the keyword parameters its function takes."""
+    """One row of the reward table: the term's function, its signed weight for every
+    training task (None is the paper's "--", the term does not apply) but those that
+    ``tasks`` names (task name -> weight), and the keyword parameters its function takes."""
 
     func: Callable[..., np.ndarray]
-    weights: tuple[float | None, ...]
+    weight: float | None
+    tasks: Mapping[str, float | None] = field(default_factory=lambda: MappingProxyType({}))
     params: Mapping[str, float] = field(default_factory=lambda: MappingProxyType({}))
 
+    def per_task(self) -> dict[str, float | None]:
+        """The weight of each training task, in ``TRAIN_TASKS`` order."""
+        return {t: self.tasks.get(t, self.weight) for t in TRAIN_TASKS}
 
-def _term(func: Callable[..., np.ndarray], *weights: float | None, **params: float) -> RewardTerm:
-    return RewardTerm(func, weights, MappingProxyType(params))
+
+def _term(
+    func: Callable[..., np.ndarray],
+    weight: float | None,
+    tasks: Mapping[str, float | None] | None = None,
+    **params: float,
+) -> RewardTerm:
+    return RewardTerm(func, weight, MappingProxyType(dict(tasks or {})), MappingProxyType(params))
 
 
 NA = None  # the paper's "--"
+_COURSES = ("gap", "climb_up", "climb_down")  # the point-tracking tasks
 
-# Rows in the paper's order, named by their function. Weights as printed in the paper, per
-# task:        flat     ascend   descend  gap      climb_up climb_down  parameters
+# Rows in the paper's order, named by their function: the weight most tasks share, then the
+# tasks whose weight differs, then the function's parameters.
 _TABLE = (
-    # shared task components
-    _term(lin_vel_xy,        2.0,     1.5,     1.5,     NA,      NA,      NA, sigma=0.25),
-    _term(ang_vel_z,         1.0,     0.75,    0.75,    NA,      NA,      NA, sigma=0.25),
-    _term(waypoint,          NA,      NA,      NA,      1.0,     1.0,     1.0, min_speed=0.1),
+    # shared task components: velocity tracking, or the waypoint on the courses
+    _term(lin_vel_xy, NA, {"flat": 2.0, "ascend": 1.5, "descend": 1.5}, sigma=0.25),
+    _term(ang_vel_z, NA, {"flat": 1.0, "ascend": 0.75, "descend": 0.75}, sigma=0.25),
+    _term(waypoint, NA, dict.fromkeys(_COURSES, 1.0), min_speed=0.1),
     # shared regularisation
-    _term(lin_vel_z,         -1.5,    -0.25,   -1.5,    -1.0,    -0.25,   -1.5),
-    _term(ang_vel_xy,        -0.05,   -0.05,   -0.05,   -0.05,   -0.05,   -0.05),
-    _term(joint_limits,      -2.0,    -2.0,    -2.0,    -2.0,    -2.0,    -2.0, soft_fraction=0.9),
-    _term(joint_acc,         -2.5e-7, -2.5e-7, -2.5e-7, -2.5e-7, -2.5e-7, -2.5e-7),
-    _term(torques,           -1.0e-4, -1.0e-4, -1.0e-4, -1.0e-4, -1.0e-4, -1.0e-4),
-    _term(power,             -2e-5,   -2e-5,   -2e-5,   -2e-5,   -2e-5,   -2e-5),
-    _term(action_rate,       -0.01,   -0.01,   -0.01,   -0.01,   -0.01,   -0.01),
-    _term(action_smoothness, -0.01,   -0.01,   -0.01,   -0.01,   -0.01,   -0.01),
+    _term(lin_vel_z, -1.5, {"ascend": -0.25, "gap": -1.0, "climb_up": -0.25}),
+    _term(ang_vel_xy, -0.05),
+    _term(joint_limits, -2.0, soft_fraction=0.9),
+    _term(joint_acc, -2.5e-7),
+    _term(torques, -1.0e-4),
+    _term(power, -2e-5),
+    _term(action_rate, -0.01),
+    _term(action_smoothness, -0.01),
     # task-specific stylistic terms
-    _term(collision,         -0.5,    -1.0,    -1.0,    -1.0,    -1.0,    -1.0, threshold=0.1),
-    _term(hip_pos,           -0.05,   -0.05,   -0.05,   -0.05,   -0.05,   -0.05),
-    _term(feet_stumble,      -0.05,   -0.2,    -0.1,    -0.05,   -0.2,    -0.1, ratio=4.0),
-    _term(orientation,       -1.0,    NA,      NA,      NA,      NA,      NA),
-    _term(base_height,       -10.0,   -10.0,   -10.0,   -10.0,   -10.0,   -10.0, target=0.30),
-    _term(termination,       -5.0,    -5.0,    -5.0,    -20.0,   -20.0,   -20.0),
-)  # fmt: skip
+    _term(collision, -1.0, {"flat": -0.5}, threshold=0.1),
+    _term(hip_pos, -0.05),
+    _term(
+        feet_stumble,
+        -0.05,
+        {"ascend": -0.2, "descend": -0.1, "climb_up": -0.2, "climb_down": -0.1},
+        ratio=4.0,
+    ),
+    _term(orientation, NA, {"flat": -1.0}),
+    _term(base_height, -10.0, target=0.30),
+    _term(termination, -5.0, dict.fromkeys(_COURSES, -20.0)),
+)
 REWARD_TERMS: Mapping[str, RewardTerm] = MappingProxyType({t.func.__name__: t for t in _TABLE})
 
 
 def _check_registry(terms: Mapping[str, RewardTerm]) -> None:
-    """Each row has a weight per training task and exactly its function's parameters."""
-    tasks = sum(spec.train for spec in TERRAIN_SPECS)
+    """Each row names training tasks only and has exactly its function's parameters."""
     for name, term in terms.items():
-        if len(term.weights) != tasks:
-            raise ValueError(f"reward term {name!r}: {len(term.weights)} weights for {tasks} tasks")
+        unknown = sorted(set(term.tasks) - set(TRAIN_TASKS))
+        if unknown:
+            raise ValueError(f"reward term {name!r}: {unknown} are not training tasks")
         takes = set(inspect.signature(term.func).parameters) - {"s"}
         if takes != set(term.params):
-            raise ValueError(f"reward term {name!r}: parameters {sorted(term.params)}, its "
-                             f"function takes {sorted(takes)}")  # fmt: skip
+            raise ValueError(
+                f"reward term {name!r}: parameters {sorted(term.params)}, its function takes "
+                f"{sorted(takes)}"
+            )
 
 
 _check_registry(REWARD_TERMS)
+
+
+def _number(x: float | None) -> str:
+    """A weight or parameter as YAML reads it back as the same float (``null`` for None)."""
+    if x is None:
+        return "null"
+    text = repr(float(x))
+    mantissa, _, exponent = text.partition("e")
+    if exponent and "." not in mantissa:  # YAML 1.1 reads 2e-05 as a string
+        text = f"{mantissa}.0e{exponent}"
+    return text
+
+
+def table_yaml(indent: int = 6) -> str:
+    """The registry as a run's YAML sets it under ``env.rewards.terms`` (the form
+    ``sim.config.RewardTermConfig`` reads): one line per term, its weight for each training
+    task and its parameters."""
+    width = max(map(len, REWARD_TERMS)) + 1
+    lines = []
+    for name, term in REWARD_TERMS.items():
+        weights = ", ".join(f"{t}: {_number(w)}" for t, w in term.per_task().items())
+        entry = f"weights: {{{weights}}}"
+        if term.params:
+            params = ", ".join(f"{p}: {_number(v)}" for p, v in term.params.items())
+            entry += f", params: {{{params}}}"
+        lines.append(f"{' ' * indent}{name + ':':<{width}} {{{entry}}}")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    print(table_yaml(), end="")

@@ -40,7 +40,9 @@ class RewardManager:
         for j, name in enumerate(REWARD_TERMS):
             term = cfg.terms.get(name)
             if term is not None:
-                full[:, j] = [0.0 if w is None else w for w in term.weights]
+                full[:, j] = [
+                    0.0 if term.weights[t] is None else term.weights[t] for t in TRAIN_TASKS
+                ]
         if cfg.shared_reward:
             full[:] = full[TRAIN_TASKS.index("flat")]
         if cfg.scale_by_dt:

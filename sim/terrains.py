@@ -335,13 +335,14 @@ Builder = Callable[["TerrainConfig", float, int, np.random.Generator], TileSpec]
 
 @dataclass(frozen=True)
 class TerrainSpec:
-    """One terrain. ``difficulty`` names the ``TerrainConfig`` range its parameter spans from
-    level 0 to the last level (None: no parameter, flat)."""
+    """One terrain. ``difficulty`` is the range its parameter spans from level 0 to the last
+    level, in the builder's unit (None: no parameter, flat); a run's config may set another
+    (``env.terrain.difficulty.<name>``)."""
 
     name: str
     label: str  # the paper's label (its evaluation tables' columns)
     build: Builder
-    difficulty: str | None
+    difficulty: tuple[float, float] | None
     colour: str  # MJCF rgba
     train: bool = True  # a training task: a curriculum, a reward column, a critic head
     point_tracking: bool = False  # a course from its start to waypoints (else velocity
@@ -351,30 +352,35 @@ class TerrainSpec:
     on_grid: bool = False  # its parameter is a width, realised in whole grid cells
     rim: bool = False  # framed by a flush rim on the training map (``framed``): its surface
     # does not reach the border height 0 along every edge by itself
+    course: int | None = None  # its place on the evaluation course after the flat start
+    # (None: not on it; ``evaluation.course``)
     course_label: str = ""  # its label on the evaluation course (default: ``label``)
 
 
 _up, _down = {"up": True}, {"up": False}
 TERRAIN_SPECS: tuple[TerrainSpec, ...] = (
     TerrainSpec("flat", "F", flat_tile, None, "0.55 0.58 0.62 1"),
-    TerrainSpec("ascend", "A", functools.partial(stairs_tile, **_up), "step_height",
+    # step height, m
+    TerrainSpec("ascend", "A", functools.partial(stairs_tile, **_up), (0.02, 0.22),
                 "0.62 0.55 0.45 1"),
-    TerrainSpec("descend", "D", functools.partial(stairs_tile, **_down), "step_height",
-                "0.52 0.47 0.40 1", course_label="A+D"),  # a pyramid: up, then down
-    TerrainSpec("gap", "G", gap_tile, "gap_width", "0.45 0.55 0.62 1", point_tracking=True,
-                obstacles=True, pits=True, on_grid=True, rim=True),
-    TerrainSpec("climb_up", "CU", functools.partial(climb_tile, **_up), "obstacle_height",
-                "0.60 0.50 0.55 1", point_tracking=True, obstacles=True, rim=True),
-    TerrainSpec("climb_down", "CD", functools.partial(climb_tile, **_down), "obstacle_height",
-                "0.52 0.43 0.48 1", point_tracking=True, obstacles=True, rim=True),
-    # evaluation only: never trained on
-    TerrainSpec("rough", "R*", rough_ground_tile, "rough_height", "0.45 0.58 0.45 1",
-                train=False, point_tracking=True),
-    TerrainSpec("slope_up", "SL*", functools.partial(ramp_tile, **_up), "slope_deg",
-                "0.62 0.60 0.45 1", train=False, point_tracking=True, rim=True,
+    TerrainSpec("descend", "D", functools.partial(stairs_tile, **_down), (0.02, 0.22),
+                "0.52 0.47 0.40 1", course=1, course_label="A+D"),  # a pyramid: up, then down
+    # gap width, m
+    TerrainSpec("gap", "G", gap_tile, (0.05, 0.50), "0.45 0.55 0.62 1", point_tracking=True,
+                obstacles=True, pits=True, on_grid=True, rim=True, course=2),
+    # obstacle height, m
+    TerrainSpec("climb_up", "CU", functools.partial(climb_tile, **_up), (0.05, 0.50),
+                "0.60 0.50 0.55 1", point_tracking=True, obstacles=True, rim=True, course=3),
+    TerrainSpec("climb_down", "CD", functools.partial(climb_tile, **_down), (0.05, 0.50),
+                "0.52 0.43 0.48 1", point_tracking=True, obstacles=True, rim=True, course=4),
+    # evaluation only, never trained on. Rough: peak-to-peak height, m; slopes: degrees
+    TerrainSpec("rough", "R*", rough_ground_tile, (0.12, 0.58), "0.45 0.58 0.45 1",
+                train=False, point_tracking=True, course=7),
+    TerrainSpec("slope_up", "SL*", functools.partial(ramp_tile, **_up), (0.0, 30.0),
+                "0.62 0.60 0.45 1", train=False, point_tracking=True, rim=True, course=5,
                 course_label="SL* up"),
-    TerrainSpec("slope_down", "SL*", functools.partial(ramp_tile, **_down), "slope_deg",
-                "0.55 0.52 0.38 1", train=False, point_tracking=True, rim=True,
+    TerrainSpec("slope_down", "SL*", functools.partial(ramp_tile, **_down), (0.0, 30.0),
+                "0.55 0.52 0.38 1", train=False, point_tracking=True, rim=True, course=6,
                 course_label="SL* down"),
 )  # fmt: skip
 BORDER_COLOUR = "0.40 0.42 0.45 1"
@@ -388,17 +394,21 @@ def _check_registry(specs: tuple[TerrainSpec, ...]) -> None:
     trained = tuple(s.name for s in specs if s.train)
     if trained != TRAIN_TASKS:
         raise ValueError(f"training terrains {trained} must be common.tasks.TRAIN_TASKS")
+    for spec in specs:
+        if spec.difficulty is not None and not spec.difficulty[0] <= spec.difficulty[1]:
+            raise ValueError(f"terrain {spec.name!r}: difficulty range {spec.difficulty}")
 
 
 _check_registry(TERRAIN_SPECS)
 
 
 def level_parameter(cfg: TerrainConfig, spec: TerrainSpec, level: int) -> float:
-    """The level's realised parameter: the point of the spec's range (m, or deg for slopes),
-    rounded to the grid cell where ``on_grid``; 0.0 for a terrain without one."""
+    """The level's realised parameter: the point of the terrain's range in ``cfg`` (its
+    spec's where ``cfg`` has none; m, or deg for slopes), rounded to the grid cell where
+    ``on_grid``; 0.0 for a terrain without one."""
     if spec.difficulty is None:
         return 0.0
-    value = level_value(getattr(cfg, spec.difficulty), level)
+    value = level_value(cfg.difficulty.get(spec.name, spec.difficulty), level)
     if spec.on_grid:
         cell = cfg.horizontal_scale
         return to_cells(value, cell) * cell

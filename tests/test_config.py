@@ -3,6 +3,7 @@ from pathlib import Path
 import pytest
 
 from common.config import ConfigError
+from common.tasks import TRAIN_TASKS
 from cts.config import RunConfig, load_config, make_config
 from sim.config import RewardConfig
 
@@ -15,10 +16,12 @@ def test_defaults_are_the_papers() -> None:
     assert c.env.sim.policy_dt == pytest.approx(0.02)
     assert c.student_fraction == 0.15
     assert c.env.observations.history_length == 10
-    assert c.env.terrain.step_height == (0.02, 0.22)
-    assert c.env.terrain.gap_width == (0.05, 0.50)
-    assert c.env.terrain.obstacle_height == (0.05, 0.50)
-    assert c.env.terrain.slope_deg == (0.0, 30.0)
+    d = c.env.terrain.difficulty
+    assert d["ascend"] == d["descend"] == (0.02, 0.22)  # step height, m
+    assert d["gap"] == (0.05, 0.50)  # gap width, m
+    assert d["climb_up"] == d["climb_down"] == (0.05, 0.50)  # obstacle height, m
+    assert d["slope_up"] == d["slope_down"] == (0.0, 30.0)  # deg
+    assert "flat" not in d
     assert not c.env.domain_rand.enabled
 
 
@@ -40,10 +43,12 @@ def test_yaml_overrides_only_what_it_names(tmp_path: Path) -> None:
     [
         ("env:\n  sim:\n    dt: -0.1\n", "env.sim.dt"),
         ("env:\n  sim:\n    dtt: 0.1\n", "env.sim.dtt"),
-        ("env:\n  terrain:\n    gap_width: [0.5, 0.1]\n", "env.terrain.gap_width"),
+        ("env:\n  terrain:\n    difficulty: {gap: [0.5, 0.1]}\n", "env.terrain.difficulty"),
+        ("env:\n  terrain:\n    difficulty: {flat: [0, 1]}\n", "env.terrain.difficulty"),
+        ("env:\n  terrain:\n    gap_width: [0.5, 0.1]\n", "env.terrain.difficulty"),
         ("env:\n  robot:\n    default_pose: [0, 1]\n", "env.robot.default_pose"),
         (
-            "env:\n  rewards:\n    terms:\n      bogus: {weights: [1, 1, 1, 1, 1, 1]}\n",
+            "env:\n  rewards:\n    terms:\n      bogus: {weights: {flat: 1}}\n",
             "env.rewards.terms",
         ),
         (
@@ -52,7 +57,11 @@ def test_yaml_overrides_only_what_it_names(tmp_path: Path) -> None:
         ),
         (
             "env:\n  rewards:\n    terms:\n      collision: {weights: [1, 1]}\n",
-            "env.rewards.terms",
+            "env.rewards.terms.collision.weights",
+        ),
+        (
+            "env:\n  rewards:\n    terms:\n      collision: {weights: {stairs: -1}}\n",
+            "env.rewards.terms.collision.weights",
         ),
         ("env:\n  observations:\n    depth:\n      near: 3.0\n", "env.observations.depth"),
         ("student_fraction: 1.5\n", "student_fraction"),
@@ -137,10 +146,11 @@ def test_local_paper_config_differs_from_the_default_only_in_the_hand_off() -> N
 
 def test_a_file_that_sets_one_reward_term_keeps_every_other_term(tmp_path: Path) -> None:
     p = tmp_path / "one_term.yaml"
-    p.write_text("env:\n  rewards:\n    terms:\n      collision: {weights: [-2,-2,-2,-2,-2,-2]}")
+    p.write_text("env:\n  rewards:\n    terms:\n      collision: {weights: {gap: -2}}")
     terms = load_config(p).env.rewards.terms
     paper = RewardConfig().terms
-    assert terms["collision"].weights == (-2.0,) * 6
+    assert terms["collision"].weights == {**paper["collision"].weights, "gap": -2.0}
+    assert terms["collision"].weights["flat"] == -0.5
     assert terms["collision"].params == paper["collision"].params == {"threshold": 0.1}
     assert {k: v for k, v in terms.items() if k != "collision"} == {
         k: v for k, v in paper.items() if k != "collision"
@@ -158,7 +168,7 @@ def test_a_file_that_sets_one_parameter_keeps_the_terms_weights(tmp_path: Path) 
 def test_a_config_in_the_layout_before_the_term_registry_reads_as_the_same_terms() -> None:
     paper = RewardConfig().terms
     earlier = {
-        "weights": {name: list(t.weights) for name, t in paper.items()},
+        "weights": {name: list(t.weights.values()) for name, t in paper.items()},
         "tracking_sigma": 0.3, "base_height_target": 0.3, "soft_joint_limit": 0.9,
         "contact_force_threshold": 0.1, "shared_reward": False,
     }  # fmt: skip
@@ -169,8 +179,27 @@ def test_a_config_in_the_layout_before_the_term_registry_reads_as_the_same_terms
     }
     # a file of the earlier layout that set one term's weights keeps the rest
     one = make_config({"env": {"rewards": {"weights": {"collision": [-2.0] * 6}}}})
-    assert one.env.rewards.terms["collision"].weights == (-2.0,) * 6
+    assert one.env.rewards.terms["collision"].weights == dict.fromkeys(TRAIN_TASKS, -2.0)
     assert one.env.rewards.terms["torques"] == paper["torques"]
+
+
+def test_a_config_with_a_weight_list_per_term_reads_as_the_same_table() -> None:
+    """The layout before the weights were keyed by task: a list per term, in task order."""
+    saved = RunConfig().model_dump(mode="json")
+    for term in saved["env"]["rewards"]["terms"].values():
+        term["weights"] = [term["weights"][t] for t in TRAIN_TASKS]
+    assert RunConfig.model_validate(saved) == RunConfig()
+    assert make_config(saved) == RunConfig()
+
+
+def test_a_config_with_a_range_per_quantity_reads_as_the_same_terrain_ranges() -> None:
+    """The layout before the ranges moved onto the terrain specs: step_height, gap_width,
+    obstacle_height, rough_height and slope_deg, each for the terrains it spans."""
+    earlier = {"step_height": [0.02, 0.15], "gap_width": [0.05, 0.3], "slope_deg": [0, 20]}
+    got = make_config({"env": {"terrain": earlier}}).env.terrain.difficulty
+    assert got["ascend"] == got["descend"] == (0.02, 0.15)
+    assert got["gap"] == (0.05, 0.3) and got["slope_up"] == got["slope_down"] == (0.0, 20.0)
+    assert got["climb_up"] == RunConfig().env.terrain.difficulty["climb_up"]
 
 
 def test_a_checkpoint_whose_config_does_not_validate_is_refused_not_skipped() -> None:

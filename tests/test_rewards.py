@@ -91,17 +91,17 @@ def test_task_order_matches_table_columns() -> None:
 
 
 def test_weight_table_matches_paper() -> None:
-    assert list(REWARD_TERMS) == list(PAPER_TABLE)
+    assert list(REWARD_TERMS)[: len(PAPER_TABLE)] == list(PAPER_TABLE)  # its rows, in order
     for name, row in PAPER_TABLE.items():
-        got = REWARD_TERMS[name].weights
-        assert len(got) == len(TRAIN_TASKS), name
-        for task, want, have in zip(TRAIN_TASKS, row, got, strict=True):
+        got = REWARD_TERMS[name].per_task()
+        assert list(got) == list(TRAIN_TASKS), name
+        for task, want, have in zip(TRAIN_TASKS, row, got.values(), strict=True):
             if want is None:
                 assert have is None, (name, task)
             else:
                 assert have == pytest.approx(want), (name, task)
     assert {n: t.weights for n, t in CFG.terms.items()} == {
-        n: t.weights for n, t in REWARD_TERMS.items()
+        n: t.per_task() for n, t in REWARD_TERMS.items()
     }
     assert {n: t.params for n, t in CFG.terms.items()} == {
         n: dict(t.params) for n, t in REWARD_TERMS.items()
@@ -109,7 +109,6 @@ def test_weight_table_matches_paper() -> None:
 
 
 def test_registry_names_and_order() -> None:
-    assert list(REWARD_TERMS) == list(PAPER_TABLE)
     for name, term in REWARD_TERMS.items():
         assert term.func is getattr(rw, name)
 
@@ -397,8 +396,10 @@ def test_non_integer_task_ids_raise() -> None:
 
 def test_all_zero_terms_skipped(monkeypatch: pytest.MonkeyPatch) -> None:
     terms = dict(CFG.terms)
-    terms["joint_acc"] = terms["joint_acc"].model_copy(update={"weights": (0.0,) * 6})
-    terms["power"] = terms["power"].model_copy(update={"weights": (None,) * 6})
+    terms["joint_acc"] = terms["joint_acc"].model_copy(
+        update={"weights": dict.fromkeys(TRAIN_TASKS, 0.0)}
+    )
+    terms["power"] = terms["power"].model_copy(update={"weights": dict.fromkeys(TRAIN_TASKS)})
     del terms["hip_pos"]
 
     def boom(s: RewardState) -> np.ndarray:
@@ -406,7 +407,7 @@ def test_all_zero_terms_skipped(monkeypatch: pytest.MonkeyPatch) -> None:
 
     registry = dict(REWARD_TERMS)
     for name in ("joint_acc", "power", "hip_pos"):
-        registry[name] = RewardTerm(boom, REWARD_TERMS[name].weights)
+        registry[name] = RewardTerm(boom, REWARD_TERMS[name].weight, REWARD_TERMS[name].tasks)
     monkeypatch.setattr(rewards, "REWARD_TERMS", registry)
     mgr = RewardManager(RewardConfig(terms=terms), DT)
     assert not {"joint_acc", "power", "hip_pos"} & set(mgr.term_names)
@@ -417,23 +418,42 @@ def test_all_zero_terms_skipped(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_tracking_fraction_reads_the_velocity_term_or_the_waypoint_term_by_task() -> None:
     mgr = RewardManager(CFG, DT)
     flat, gap = TRAIN_TASKS.index("flat"), TRAIN_TASKS.index("gap")
-    w_vel = REWARD_TERMS["lin_vel_xy"].weights[flat] * DT
-    w_wp = REWARD_TERMS["waypoint"].weights[gap] * DT
+    w_vel = REWARD_TERMS["lin_vel_xy"].per_task()["flat"] * DT
+    w_wp = REWARD_TERMS["waypoint"].per_task()["gap"] * DT
     half = {"lin_vel_xy": 0.5 * w_vel * 100, "waypoint": 0.25 * w_wp * 100}
     assert mgr.tracking_fraction(flat, half, 100) == pytest.approx(0.5)
     assert mgr.tracking_fraction(gap, half, 100) == pytest.approx(0.25)
     assert math.isnan(mgr.tracking_fraction(flat, half, 0))
 
 
-def test_a_registry_row_must_have_a_weight_per_task_and_its_functions_parameters() -> None:
+def test_a_registry_row_must_name_training_tasks_and_its_functions_parameters() -> None:
     good = dict(REWARD_TERMS)
     rw._check_registry(good)
-    short = {**good, "torques": RewardTerm(rw.torques, (-1.0,) * 5)}
-    with pytest.raises(ValueError, match="5 weights for 6 tasks"):
-        rw._check_registry(short)
-    unnamed = {**good, "collision": RewardTerm(rw.collision, REWARD_TERMS["collision"].weights)}
+    unknown = {**good, "torques": RewardTerm(rw.torques, -1.0, {"stairs": -2.0})}
+    with pytest.raises(ValueError, match=r"'stairs'.* not training tasks"):
+        rw._check_registry(unknown)
+    unnamed = {**good, "collision": RewardTerm(rw.collision, -1.0)}
     with pytest.raises(ValueError, match="threshold"):
         rw._check_registry(unnamed)
+
+
+def test_a_task_the_registry_does_not_name_takes_the_terms_weight() -> None:
+    term = REWARD_TERMS["termination"]
+    assert term.weight == -5.0 and "flat" not in term.tasks
+    assert term.per_task()["flat"] == -5.0 and term.per_task()["gap"] == -20.0
+    assert REWARD_TERMS["orientation"].per_task() == {t: (-1.0 if t == "flat" else None)
+                                                      for t in TRAIN_TASKS}  # fmt: skip
+
+
+def test_the_printed_table_reads_back_as_the_default_reward_config() -> None:
+    """``python -m sim.reward_terms`` prints the table a run's YAML can hold: read back, it is
+    every default term with every weight and parameter."""
+    import yaml
+
+    terms = yaml.safe_load("terms:\n" + rw.table_yaml(indent=2))["terms"]
+    assert list(terms) == list(REWARD_TERMS)
+    assert RewardConfig(terms=terms) == CFG
+    assert "-2.0e-05" in rw.table_yaml()  # not 2e-05, which YAML 1.1 reads as a string
 
 
 def test_a_parameter_outside_its_functions_range_is_a_config_error() -> None:
@@ -449,5 +469,7 @@ def test_a_parameter_outside_its_functions_range_is_a_config_error() -> None:
 def test_a_term_given_without_its_parameters_keeps_the_registrys() -> None:
     from sim.config import RewardTermConfig
 
-    cfg = RewardConfig(terms={"base_height": RewardTermConfig(weights=(-1.0,) * 6)})
+    cfg = RewardConfig(terms={"base_height": RewardTermConfig(weights={"gap": -1.0})})
     assert cfg.terms["base_height"].params == dict(REWARD_TERMS["base_height"].params)
+    assert cfg.terms["base_height"].weights == {**REWARD_TERMS["base_height"].per_task(),
+                                                "gap": -1.0}  # fmt: skip

@@ -379,15 +379,14 @@ def test_block_bounds_cover_every_cell_including_a_ragged_edge() -> None:
 # --- registry -------------------------------------------------------------------------------
 
 
-def test_every_terrain_difficulty_names_a_terrain_config_range() -> None:
+def test_every_terrain_but_flat_has_a_difficulty_range_and_the_config_takes_it() -> None:
     from sim.terrains import TERRAIN_SPECS
 
     assert tuple(s.name for s in TERRAIN_SPECS) == TERRAINS
-    for spec in TERRAIN_SPECS:
-        if spec.difficulty is not None:
-            lo, hi = getattr(CFG, spec.difficulty)
-            assert lo <= hi, spec.name
     assert {s.name for s in TERRAIN_SPECS if s.difficulty is None} == {"flat"}
+    assert CFG.difficulty == {s.name: s.difficulty for s in TERRAIN_SPECS if s.difficulty}
+    wider = TerrainConfig(difficulty={"gap": (0.1, 0.6)})
+    assert wider.difficulty == {**CFG.difficulty, "gap": (0.1, 0.6)}
 
 
 def test_a_registry_entry_builds_its_tile_at_its_levels_parameter() -> None:
@@ -402,11 +401,11 @@ def test_a_registry_entry_builds_its_tile_at_its_levels_parameter() -> None:
         surface[n // 2] = value
         return TileSpec(surface=surface, box_tops=surface)
 
-    spec = TerrainSpec("ridge", "RI", ridge, "obstacle_height", "1 1 1 1", train=False)
+    spec = TerrainSpec("ridge", "RI", ridge, (0.05, 0.4), "1 1 1 1", train=False)
     tiles = [tile_spec(CFG, spec, 9, lv, seed=4) for lv in LEVELS]
     assert [c[:2] for c in calls] == [(level_parameter(CFG, spec, lv), lv) for lv in LEVELS]
-    assert calls[0][0] == CFG.obstacle_height[0] and calls[-1][0] == CFG.obstacle_height[1]
-    assert tiles[-1].surface.max() == pytest.approx(CFG.obstacle_height[1])
+    assert calls[0][0] == 0.05 and calls[-1][0] == pytest.approx(0.4)  # the spec's range
+    assert tiles[-1].surface.max() == pytest.approx(0.4)
     tile_spec(CFG, spec, 9, 0, seed=4)
     assert calls[-1] == calls[0]  # the tile's generator is seeded by (seed, terrain, level)
     assert len({c[2] for c in calls[:NUM_LEVELS]}) == NUM_LEVELS
@@ -421,13 +420,17 @@ def test_width_parameters_are_realised_in_whole_cells() -> None:
         assert cells == pytest.approx(round(cells), abs=1e-9)
 
 
-def test_a_terrain_difficulty_must_name_a_terrain_config_range(monkeypatch) -> None:
+def test_the_terrain_registry_must_follow_the_task_names_and_hold_real_ranges() -> None:
     import dataclasses
 
-    from sim import config
-    from sim.terrains import TERRAIN_SPECS
+    from sim.terrains import TERRAIN_SPECS, _check_registry
 
-    bad = (*TERRAIN_SPECS[:-1], dataclasses.replace(TERRAIN_SPECS[-1], difficulty="slope"))
-    monkeypatch.setattr(config, "TERRAIN_SPECS", bad)
-    with pytest.raises(ValueError, match=r"slope_down.*'slope'"):
-        config._check_terrain_ranges()
+    _check_registry(TERRAIN_SPECS)
+    reversed_range = dataclasses.replace(TERRAIN_SPECS[-1], difficulty=(30.0, 0.0))
+    with pytest.raises(ValueError, match=r"slope_down.*\(30.0, 0.0\)"):
+        _check_registry((*TERRAIN_SPECS[:-1], reversed_range))
+    with pytest.raises(ValueError, match=r"common\.tasks\.TERRAINS"):
+        _check_registry(TERRAIN_SPECS[:-1])
+    with pytest.raises(ValueError, match="TRAIN_TASKS"):
+        _check_registry((TERRAIN_SPECS[0], dataclasses.replace(TERRAIN_SPECS[1], train=False),
+                         *TERRAIN_SPECS[2:]))  # fmt: skip
