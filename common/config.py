@@ -94,13 +94,13 @@ class ClusterConfig(ConfigModel):
         le=1 << 16,
         description="the pool's configured layout (None: all of max_slots): a released slot "
         "below it keeps its level for the next actor, one beyond it starts afresh "
-        "(common/curriculum_state.py)",
+        "(cts/curriculum_state.py)",
     )
     max_actors: int = Field(
         1024, ge=1, le=4096, description="actor ids that may hold slots at once"
     )
     # Bounds a rollout chunk's values must keep where the env itself bounds nothing (the
-    # others follow from the env config: ``common.rollout.rollout_bounds``)
+    # others follow from the env config: ``cts.storage.rollout.rollout_bounds``)
     max_abs_reward: float = Field(
         1e4,
         gt=0,

@@ -1,4 +1,10 @@
-"""Prometheus metrics shared by the services, and the drop counter for bad messages."""
+"""Prometheus metrics shared by the services: how a service declares its metrics (one
+``MetricSpec`` per metric, in one table per service), the endpoint, and the drop counter
+for bad messages.
+
+Every metric is labelled by ``run`` first, then by the spec's labels. The dashboard
+(``services/cluster/dashboard.py``) and the console page are checked against the tables.
+"""
 
 from __future__ import annotations
 
@@ -6,10 +12,79 @@ import logging
 import os
 import threading
 import time
+from collections.abc import Iterable
+from dataclasses import dataclass
 
-from prometheus_client import CollectorRegistry, Counter, start_http_server
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 
 log = logging.getLogger(__name__)
+
+GAUGE, COUNTER, HISTOGRAM = "gauge", "counter", "histogram"
+_SUFFIXES = {GAUGE: ("",), COUNTER: ("_total",), HISTOGRAM: ("_bucket", "_sum", "_count")}
+
+
+@dataclass(frozen=True)
+class MetricSpec:
+    """One metric: its name (a counter's without ``_total``), kind, help text and the label
+    names after ``run``."""
+
+    name: str
+    kind: str
+    doc: str
+    labels: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.kind not in _SUFFIXES:
+            raise ValueError(
+                f"metric {self.name}: kind {self.kind!r}, not one of {list(_SUFFIXES)}"
+            )
+
+    @property
+    def series(self) -> tuple[str, ...]:
+        """The names its samples carry in Prometheus (``_total``, ``_bucket``, ...)."""
+        return tuple(self.name + s for s in _SUFFIXES[self.kind])
+
+
+Metric = Gauge | Counter | Histogram
+
+
+def register(
+    registry: CollectorRegistry,
+    specs: Iterable[MetricSpec],
+    buckets: dict[str, list[float]] | None = None,
+) -> dict[str, Metric]:
+    """One Prometheus metric per spec in ``registry``, by name; a histogram takes its
+    buckets from ``buckets``."""
+    out: dict[str, Metric] = {}
+    for spec in specs:
+        labels = ["run", *spec.labels]
+        if spec.kind == HISTOGRAM:
+            edges = (buckets or {})[spec.name]
+            out[spec.name] = Histogram(
+                spec.name, spec.doc, labels, buckets=edges, registry=registry
+            )
+        else:
+            kind = Gauge if spec.kind == GAUGE else Counter
+            out[spec.name] = kind(spec.name, spec.doc, labels, registry=registry)
+    return out
+
+
+def family(spec: MetricSpec) -> GaugeMetricFamily | CounterMetricFamily:
+    """An empty metric family of ``spec``, for a collector that reads its values at scrape
+    time."""
+    kind = {GAUGE: GaugeMetricFamily, COUNTER: CounterMetricFamily}[spec.kind]
+    return kind(spec.name, spec.doc, labels=["run", *spec.labels])
+
+
+def drop_metric(service: str) -> MetricSpec:
+    """The drop counter of ``service`` (``DropCounter``)."""
+    return MetricSpec(
+        f"{service}_messages_dropped",
+        COUNTER,
+        "Messages dropped, by channel and reason",
+        ("channel", "reason"),
+    )
 
 
 def metrics_address() -> str:
@@ -33,12 +108,8 @@ class DropCounter:
     def __init__(
         self, registry: CollectorRegistry, service: str, run: str, log_interval_s: float = 60.0
     ) -> None:
-        self._counter = Counter(
-            f"{service}_messages_dropped",
-            "Messages dropped, by channel and reason",
-            ["run", "channel", "reason"],
-            registry=registry,
-        )
+        spec = drop_metric(service)
+        self._counter = register(registry, [spec])[spec.name]
         self.run = run
         self.interval = log_interval_s
         self._last: dict[tuple[str, str], float] = {}

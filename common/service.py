@@ -25,15 +25,15 @@ import secrets
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import zenoh
-from prometheus_client import CollectorRegistry, Counter, Gauge
+from prometheus_client import CollectorRegistry
 
 from common.credentials import Credentials
 from common.keys import Keys
-from common.metrics import DropCounter, serve_metrics
+from common.metrics import DropCounter, Metric, MetricSpec, register, serve_metrics
 from common.transport import DEFAULT_MAX_MESSAGE_BYTES, open_client
 
 ERROR_LOG_INTERVAL_S = 60.0  # a channel's handler traceback is logged at most this often
@@ -82,13 +82,11 @@ class Service:
         self._closed = False
 
     # ------------------------------------------------------------------ metrics
-    def gauge(self, name: str, doc: str, *labels: str) -> Gauge:
-        """A gauge in this service's registry, labelled by run and ``labels``."""
-        return Gauge(name, doc, ["run", *labels], registry=self.registry)
-
-    def counter(self, name: str, doc: str, *labels: str) -> Counter:
-        """A counter in this service's registry, labelled by run and ``labels``."""
-        return Counter(name, doc, ["run", *labels], registry=self.registry)
+    def metrics(
+        self, specs: Iterable[MetricSpec], buckets: dict[str, list[float]] | None = None
+    ) -> dict[str, Metric]:
+        """The metrics of a service's table in its registry, by name (``register``)."""
+        return register(self.registry, specs, buckets)
 
     def serve_metrics(self, port: int) -> int:
         """Serve the registry on ``port`` (0: no endpoint)."""

@@ -26,8 +26,9 @@ env:
     horizontal_scale: 0.02
     floor_depth: 1.0
     # Each terrain's difficulty range (level 0 to the last) is on its TerrainSpec
-    # (sim/terrains.py); a run may set any of them, e.g.
-    #   difficulty: {ascend: [0.02, 0.15], gap: [0.05, 0.3]}
+    # (sim/terrains.py); a run may set any of them, each for its own terrain (the evaluation
+    # course's stairs pyramid, A+D, is built from descend's), e.g.
+    #   difficulty: {ascend: [0.02, 0.15], descend: [0.02, 0.15], gap: [0.05, 0.3]}
     step_width: 0.3
     obstacle_spacing: 2.0
     rough_frequency: [18.0, 40.0]
@@ -77,7 +78,8 @@ env:
       depth_dropout: 0.0
   rewards:
     # The paper's table 'MTRL Reward Weights by Terrain Task' is the reward registry
-    # (sim/reward_terms.py); `python -m sim.reward_terms` prints it in this file's form. A run
+    # (sim/reward_terms.py); `python -m sim.reward_terms` prints its entries as they go under
+    # `terms:`. A run
     # may set any task's weight or any parameter of a term, and keeps the rest, e.g.
     #   terms:
     #     collision: {weights: {gap: -2.0}, params: {threshold: 0.5}}

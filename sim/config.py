@@ -67,6 +67,8 @@ def _difficulties() -> dict[str, Range]:
 
 # The layout before the ranges moved onto the terrain specs: one field per quantity, read
 # as the same ranges of the terrains it spans (checkpoints and run folders written then load).
+# Where a file gives one, it sets those terrains' ranges: merged onto the defaults, which
+# name every terrain, an explicit ``difficulty`` entry cannot be told from a default one.
 _EARLIER_RANGES = {
     "step_height": ("ascend", "descend"),
     "gap_width": ("gap",),

@@ -8,8 +8,8 @@ differs) and its parameters, as IsaacLab's ``RewardTermCfg(func, weight, params)
 ``sim.config.RewardConfig`` takes its defaults and its validation from the registry, and
 ``sim.rewards.RewardManager`` sums the weighted terms. A new term is one function here plus
 one registry entry; a new training task takes every term's weight for all tasks unless an
-entry names it. ``python -m sim.reward_terms`` prints the table as ``configs/default.yaml``
-shows it (a test keeps the two equal).
+entry names it. ``python -m sim.reward_terms`` prints the table in the form a run's YAML
+holds it under ``env.rewards.terms`` (a test reads it back as the defaults).
 """
 
 from __future__ import annotations

@@ -1,10 +1,11 @@
 """The terrains: one ``TerrainSpec`` per terrain in ``TERRAIN_SPECS``, and the tile builders.
 
 A terrain's entry holds everything the rest of the system reads about it: its name, the
-paper's label for it, the builder of its tile, the config range its difficulty parameter
-spans over the levels, whether it is a training task, how it is walked (velocity commands
-from the tile centre, or a course from its start to waypoints), whether its course has
-obstacles and pits, and its colour. The registry has one entry per name of
+paper's label for it, the builder of its tile, the range its difficulty parameter spans over
+the levels (a run's config may set another), whether it is a training task, how it is
+walked (velocity commands from the tile centre, or a course from its start to waypoints),
+whether its course has obstacles and pits, its colour and its place on the evaluation
+course. The registry has one entry per name of
 ``common.tasks.TERRAINS``, in its order (ids are positions: training tasks first, one critic
 head each, evaluation terrains after), and checks it on import; ``sim.terrain_map`` lays
 the tiles out; ``evaluation.protocol`` groups the terrains by label.

@@ -114,31 +114,32 @@ def test_prometheus_scrapes_the_ports_the_services_serve() -> None:
         assert int(cmd[cmd.index("--metrics-port") + 1]) == targets[name], name
 
 
-def _unexported(text: str) -> set[str]:
-    """The project metric names ``text`` queries that no service exports."""
-    from cts.runners.report import METRICS
+def test_the_dashboard_file_is_the_panel_list() -> None:
+    from services.cluster.dashboard import DASHBOARD, dashboard_json
 
-    source = "\n".join(p.read_text() for p in (ROOT / "services").rglob("*.py"))
-    source += (ROOT / "common" / "metrics.py").read_text()
-    source += "".join(f'"learner_{m}"' for m in METRICS)  # the report's gauges
-    names = re.findall(r"\b((?:curriculum|learner|actor)_[a-z_]+)", text)
-    bases = {re.sub(r"_(total|bucket|count|sum)$", "", n) for n in names}
-    return {b for b in bases if f'"{b}"' not in source}
+    assert DASHBOARD.read_text() == dashboard_json(), "run python -m services.cluster.dashboard"
 
 
 def test_dashboard_queries_metrics_the_services_export() -> None:
-    board = COMPOSE.parent / "grafana" / "dashboards" / "cts-moe.json"
-    panels = json.loads(board.read_text())["panels"]
-    for panel in panels:
-        for target in panel["targets"]:
-            assert not _unexported(target["expr"]), panel["title"]
-    assert any("curriculum_level_mean" in p["targets"][0]["expr"] for p in panels)
+    from services.cluster.dashboard import PANELS, missing_metrics
+
+    for panel in PANELS:
+        for expr, _ in panel.queries:
+            assert missing_metrics(expr) == set(), panel.title
+    # what the check catches: a name, a name inside a pattern, a pattern that matches nothing
+    assert missing_metrics("rate(learner_nope_total[1m])") == {"learner_nope_total"}
+    assert missing_metrics('{__name__=~"learner_env_steps_total|actor_nope_total"}') == {
+        "actor_nope_total"
+    }
+    assert missing_metrics('{__name__=~".*_nope_total"}') == {".*_nope_total"}
 
 
 def test_console_page_queries_metrics_the_services_export() -> None:
+    from services.cluster.dashboard import missing_metrics
+
     page = (COMPOSE.parent / "prometheus" / "consoles" / "curriculum.html").read_text()
     assert "curriculum_level_mean" in page and "curriculum_episodes_total" in page
-    assert not _unexported(page)
+    assert missing_metrics(page) == set()
     prom = SERVICES["prometheus"]
     consoles = next(v for v in prom["volumes"] if "consoles" in v).split(":")
     assert (COMPOSE.parent / consoles[0] / "curriculum.html").is_file()
@@ -211,6 +212,29 @@ def test_services_restart_wait_on_health_and_keep_their_data() -> None:
     assert "prometheus:/prometheus" in SERVICES["prometheus"]["volumes"]
     roles = ("router", "learner", "curriculum", "actors")
     assert set(SPEC["volumes"]) == {"runs", "prometheus", *(f"credentials-{r}" for r in roles)}
+
+
+def test_the_slurm_job_names_its_run_folder_after_its_config(tmp_path: Path) -> None:
+    """``deploy/slurm/steps.sh`` puts a job without ``CTS_RUN_DIR`` in ``runs/<name>``, the
+    name from ``services.cluster.slurm run-name``."""
+    import os
+    import subprocess
+    import sys
+
+    def run_name(config: str | None) -> subprocess.CompletedProcess:
+        env = {k: v for k, v in os.environ.items() if k != "CTS_CONFIG"}
+        env |= {"CTS_CONFIG": config} if config else {}
+        cmd = [sys.executable, "-m", "services.cluster.slurm", "run-name"]
+        return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text("name: stairs-7\n")
+    assert run_name(str(cfg)).stdout == "stairs-7\n"
+    assert run_name(None).stdout == "cts-moe\n"
+    cfg.write_text("name: [not, a, name]\n")
+    bad = run_name(str(cfg))
+    assert bad.returncode != 0 and "slurm:" in bad.stderr and "name" in bad.stderr
+    assert "services.cluster.slurm run-name" in (ROOT / "deploy/slurm/steps.sh").read_text()
 
 
 def test_the_actor_takes_its_run_name_from_the_config_it_is_given(tmp_path, monkeypatch) -> None:

@@ -39,6 +39,38 @@ def test_a_package_imports_nothing_above_it(package: str) -> None:
     assert wrong == {}
 
 
+SHELL = ("deploy/**/*.sh", "deploy/**/*.sbatch", "scripts/*", ".ci/run", "*.md", "docs/*.md")
+
+
+def test_every_module_a_script_or_the_docs_name_exists() -> None:
+    """``python -m X`` and ``from X import a, b`` in the shell scripts, the batch scripts
+    and the docs name modules and names of the project that exist (a moved module leaves no
+    command behind)."""
+    import importlib
+    import importlib.util
+    import re
+
+    project = (*ABOVE, "services", "evaluation")
+    missing, seen = {}, 0
+    for pattern in SHELL:
+        for path in sorted(p for p in ROOT.glob(pattern) if p.is_file()):
+            text, where = path.read_text(), path.relative_to(ROOT).as_posix()
+            for module in re.findall(r"python3? -m ([A-Za-z_][\w.]*)", text):
+                if module.split(".")[0] in project:
+                    seen += 1
+                    if importlib.util.find_spec(module) is None:
+                        missing.setdefault(where, []).append(module)
+            for module, names in re.findall(r"^\s*from ([\w.]+) import ([\w, ]+)$", text, re.M):
+                if module.split(".")[0] in project:
+                    seen += 1
+                    got = importlib.import_module(module)
+                    lost = [n for n in names.replace(" ", "").split(",") if not hasattr(got, n)]
+                    if lost:
+                        missing.setdefault(where, []).append(f"{module}: {lost}")
+    assert missing == {}
+    assert seen > 20  # the scripts and the docs do name modules
+
+
 def test_the_check_sees_an_import_inside_a_function(tmp_path: Path) -> None:
     module = tmp_path / "m.py"
     module.write_text("def f():\n    from cts.config import RunConfig\n    import sim.env\n")

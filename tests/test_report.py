@@ -9,6 +9,7 @@ from common.service import Service
 from cts.algorithms.cts_ppo import UpdateStats
 from cts.runners.report import (
     METRICS,
+    REPORT_METRICS,
     PrometheusReport,
     iteration_scalars,
     level_scalars,
@@ -50,7 +51,7 @@ def test_tensorboard_and_prometheus_receive_the_same_figures() -> None:
     writer = Writer()
     write_tensorboard(writer, scalars, step=7)
     svc = Service("learner", "r", "tcp/127.0.0.1:1")
-    PrometheusReport(svc).write(scalars)
+    PrometheusReport(svc.run, svc.metrics(REPORT_METRICS)).write(scalars)
     samples = {
         (s.name, tuple(v for k, v in sorted(s.labels.items()) if k != "run")): s.value
         for family in svc.registry.collect() for s in family.samples

@@ -331,6 +331,19 @@ def _newest_iteration(job: Job) -> int:
     return int(PATTERN.match(newest.name).group(1))
 
 
+def _resumes_and_trains(job: Job, iteration: int, since: int, timeout_s: float, what: str) -> None:
+    """The learner's log after ``since`` says it resumed at ``iteration``, and it goes on
+    training."""
+    wait_until(
+        lambda: re.search(
+            rf"resumed from \S+ at iteration {iteration}\b", job.log("learner")[since:]
+        ),
+        timeout_s,
+        what,
+    )
+    wait_until(lambda: job.iteration() >= iteration + 2, 240, "training going on")
+
+
 def test_a_requeued_job_resumes_at_its_checkpoint_with_the_same_levels(job: Job) -> None:
     """Step 5: requeue the running job (held, to read what it left): the learner stopped
     with a checkpoint of its last iteration and the curriculum saved its levels; released,
@@ -354,13 +367,7 @@ def test_a_requeued_job_resumes_at_its_checkpoint_with_the_same_levels(job: Job)
     job.slurm.run("scontrol", "release", job.id)
     router = json.loads((job.run_dir / "slurm" / "cluster.json").read_text())["router"]
     wait_until(lambda: job.state(job.id) == "RUNNING", 120, "the job running again")
-    wait_until(
-        lambda: re.search(
-            rf"resumed from \S+ at iteration {iteration}\b", job.log("learner")[learner_log:]
-        ),
-        180,
-        "the learner resumed at the checkpoint's iteration",
-    )
+    _resumes_and_trains(job, iteration, learner_log, 180, "the learner resumed at the checkpoint")
     wait_until(
         lambda: (
             f"restored slots per level (0/1/...): {levels}\n"
@@ -369,7 +376,6 @@ def test_a_requeued_job_resumes_at_its_checkpoint_with_the_same_levels(job: Job)
         120,
         "the curriculum restored with the same levels",
     )
-    wait_until(lambda: job.iteration() >= iteration + 2, 240, "training going on")
     # the router's port was free again: the same address, for actors of other jobs
     assert json.loads((job.run_dir / "slurm" / "cluster.json").read_text())["router"] == router
 
@@ -396,14 +402,7 @@ def test_the_time_limit_warning_stops_in_order_and_requeues(job: Job) -> None:
     assert stop > 0, curriculum[-2000:]
     for i in range(ACTORS):
         assert 0 <= curriculum.find(f"actor {job.id}-{i} is gone") < stop, curriculum[-2000:]
-    wait_until(
-        lambda: re.search(
-            rf"resumed from \S+ at iteration {iteration}\b", job.log("learner")[learner_log:]
-        ),
-        240,
-        "the learner resumed at that iteration",
-    )
-    wait_until(lambda: job.iteration() >= iteration + 2, 240, "training going on")
+    _resumes_and_trains(job, iteration, learner_log, 240, "the learner resumed at that iteration")
 
 
 def test_a_dead_learner_ends_the_job_and_a_requeue_resumes_it(job: Job) -> None:
@@ -420,14 +419,7 @@ def test_a_dead_learner_ends_the_job_and_a_requeue_resumes_it(job: Job) -> None:
     iteration = _newest_iteration(job)
     learner_log = len(job.log("learner"))
     job.slurm.run("scontrol", "requeue", job.id)
-    wait_until(
-        lambda: re.search(
-            rf"resumed from \S+ at iteration {iteration}\b", job.log("learner")[learner_log:]
-        ),
-        240,
-        "the learner resumed from the newest checkpoint",
-    )
-    wait_until(lambda: job.iteration() >= iteration + 2, 240, "training going on")
+    _resumes_and_trains(job, iteration, learner_log, 240, "the learner resumed from the newest")
 
 
 def test_scancel_stops_every_process(job: Job) -> None:

@@ -2,9 +2,10 @@
 Prometheus (the learner service) alike.
 
 ``iteration_scalars`` turns an update's ``UpdateStats``, its batch and the episodes that
-ended in it into named scalars; ``METRICS`` names each scalar's meaning and labels once.
-A scalar ``("loss", ("value_loss",))`` is the TensorBoard tag ``loss/value_loss`` and the
-Prometheus sample ``learner_loss{run=..., loss="value_loss"}``.
+ended in it into named scalars; ``METRICS`` names each scalar's meaning and labels once
+(``REPORT_METRICS``: the same as the learner service's gauges). A scalar
+``("loss", ("value_loss",))`` is the TensorBoard tag ``loss/value_loss`` and the Prometheus
+sample ``learner_loss{run=..., loss="value_loss"}``.
 """
 
 from __future__ import annotations
@@ -12,11 +13,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from prometheus_client import Gauge
 from torch.utils.tensorboard import SummaryWriter
 
 from common.messages import EpisodeSummary
-from common.service import Service
+from common.metrics import GAUGE, Metric, MetricSpec
 from common.tasks import TRAIN_TASKS
 from cts.algorithms.cts_ppo import LOSS, UpdateStats, stats_marked
 from cts.storage.rollout import RolloutBatch
@@ -39,6 +39,10 @@ METRICS: dict[str, tuple[str, tuple[str, ...]]] = {
     "curriculum_level_mean": ("Mean curriculum level", ("terrain",)),
 }
 LOSSES = stats_marked(LOSS)  # the loss fields of UpdateStats
+PREFIX = "learner_"  # of the report's gauges in Prometheus
+REPORT_METRICS: tuple[MetricSpec, ...] = tuple(
+    MetricSpec(PREFIX + m, GAUGE, doc, labels) for m, (doc, labels) in METRICS.items()
+)
 
 
 @dataclass(frozen=True)
@@ -109,13 +113,11 @@ def write_tensorboard(writer: SummaryWriter, scalars: list[Scalar], step: int) -
 
 
 class PrometheusReport:
-    """A gauge ``learner_<metric>`` per ``METRICS`` entry, in the service's registry."""
+    """Writes scalars to the gauges ``learner_<metric>`` (``REPORT_METRICS``) of ``run``."""
 
-    def __init__(self, svc: Service) -> None:
-        self.run = svc.run
-        self.gauges: dict[str, Gauge] = {
-            m: svc.gauge(f"learner_{m}", doc, *labels) for m, (doc, labels) in METRICS.items()
-        }
+    def __init__(self, run: str, gauges: dict[str, Metric]) -> None:
+        self.run = run
+        self.gauges = {m: gauges[PREFIX + m] for m in METRICS}
 
     def write(self, scalars: list[Scalar]) -> None:
         for x in scalars:

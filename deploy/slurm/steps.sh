@@ -29,10 +29,7 @@ slurm_cluster_init() {
     exit 2
   fi
   if [ -z "${CTS_RUN_DIR:-}" ]; then
-    name="$("$CTS_PYTHON" -c 'import os
-from common.config import load_config, make_config
-c = os.environ.get("CTS_CONFIG")
-print((load_config(c) if c else make_config()).name)')" || exit 2
+    name="$("$CTS_PYTHON" -m services.cluster.slurm run-name)" || exit 2
     CTS_RUN_DIR="$CTS_PROJECT/runs/$name"
   fi
   export CTS_RUN_DIR

@@ -49,6 +49,7 @@ from common.messages import (
     SlotAssignment,
     WeightsHeader,
 )
+from common.metrics import COUNTER, GAUGE, MetricSpec
 from common.service import AlreadyRunningError, Service
 from common.tasks import TRAIN_TASKS
 from common.transport import RELIABLE, query, query_reply, wait_for
@@ -81,43 +82,74 @@ class ActorStopped(Exception):  # noqa: N818 (a signal, not an error)
 OUTCOME_LABELS = ("success", "failure", "neither")  # an episode's outcome, as a label
 
 
+ACTOR_METRICS: tuple[MetricSpec, ...] = (
+    MetricSpec("actor_env_steps_per_second", GAUGE, "Env-steps/s of the last chunk", ("actor",)),
+    MetricSpec("actor_env_steps", COUNTER, "Env-steps simulated", ("actor",)),
+    MetricSpec("actor_rollouts_published", COUNTER, "Rollout chunks published", ("actor",)),
+    MetricSpec("actor_rollout_bytes", COUNTER, "Bytes of rollout chunks published", ("actor",)),
+    MetricSpec("actor_publish_seconds", COUNTER, "Time spent encoding and publishing", ("actor",)),
+    MetricSpec("actor_policy_version", GAUGE, "Weights version in use", ("actor",)),
+    MetricSpec("actor_weight_swaps", COUNTER, "Weights swapped in", ("actor",)),
+    MetricSpec(
+        "actor_weights_delay_seconds",
+        GAUGE,
+        "From the learner publishing weights to their first use here (last swap)",
+        ("actor",),
+    ),
+    MetricSpec(
+        "actor_curriculum_connected",
+        GAUGE,
+        "1 while the curriculum service is reachable",
+        ("actor",),
+    ),
+    MetricSpec(
+        "actor_curriculum_level_mean",
+        GAUGE,
+        "Mean level of this actor's envs",
+        ("actor", "terrain"),
+    ),
+    MetricSpec("actor_episodes", COUNTER, "Finished episodes", ("actor", "terrain", "outcome")),
+    MetricSpec(
+        "actor_episode_ends",
+        COUNTER,
+        "Finished episodes by what ended them (" + ", ".join(END_CAUSES) + ")",
+        ("actor", "terrain", "cause"),
+    ),
+    MetricSpec(
+        "actor_leg_contact_episodes",
+        COUNTER,
+        "Finished episodes in which a hip or thigh touched something, by outcome",
+        ("actor", "terrain", "outcome"),
+    ),
+    MetricSpec(
+        "actor_tracking_reward_fraction",
+        GAUGE,
+        "Tracking return over its maximum (velocity, or waypoint on point-tracking tasks), "
+        "over the episodes that ended in the last chunk",
+        ("actor", "terrain"),
+    ),
+)
+
+
 class ActorMetrics:
+    """The actor's metrics (``ACTOR_METRICS``), by role."""
+
     def __init__(self, svc: Service, run: str, actor: str) -> None:
-        g, c = svc.gauge, svc.counter
-        self.rate = g("actor_env_steps_per_second", "Env-steps/s of the last chunk", "actor")
-        self.steps = c("actor_env_steps", "Env-steps simulated", "actor")
-        self.published = c("actor_rollouts_published", "Rollout chunks published", "actor")
-        self.bytes = c("actor_rollout_bytes", "Bytes of rollout chunks published", "actor")
-        self.publish_s = c("actor_publish_seconds", "Time spent encoding and publishing", "actor")
-        self.version = g("actor_policy_version", "Weights version in use", "actor")
-        self.swaps = c("actor_weight_swaps", "Weights swapped in", "actor")
-        self.weights_delay = g(
-            "actor_weights_delay_seconds",
-            "From the learner publishing weights to their first use here (last swap)",
-            "actor",
-        )
-        self.curriculum_up = g(
-            "actor_curriculum_connected", "1 while the curriculum service is reachable", "actor"
-        )
-        self.level = g("actor_curriculum_level_mean", "Mean level of this actor's envs", "actor",
-                       "terrain")  # fmt: skip
-        self.episodes = c("actor_episodes", "Finished episodes", "actor", "terrain", "outcome")
-        self.ends = c(
-            "actor_episode_ends",
-            "Finished episodes by what ended them (" + ", ".join(END_CAUSES) + ")",
-            "actor", "terrain", "cause",
-        )  # fmt: skip
-        self.leg_contact = c(
-            "actor_leg_contact_episodes",
-            "Finished episodes in which a hip or thigh touched something, by outcome",
-            "actor", "terrain", "outcome",
-        )  # fmt: skip
-        self.tracking = g(
-            "actor_tracking_reward_fraction",
-            "Tracking return over its maximum (velocity, or waypoint on point-tracking "
-            "tasks), over the episodes that ended in the last chunk",
-            "actor", "terrain",
-        )  # fmt: skip
+        m = svc.metrics(ACTOR_METRICS)
+        self.rate = m["actor_env_steps_per_second"]
+        self.steps = m["actor_env_steps"]
+        self.published = m["actor_rollouts_published"]
+        self.bytes = m["actor_rollout_bytes"]
+        self.publish_s = m["actor_publish_seconds"]
+        self.version = m["actor_policy_version"]
+        self.swaps = m["actor_weight_swaps"]
+        self.weights_delay = m["actor_weights_delay_seconds"]
+        self.curriculum_up = m["actor_curriculum_connected"]
+        self.level = m["actor_curriculum_level_mean"]
+        self.episodes = m["actor_episodes"]
+        self.ends = m["actor_episode_ends"]
+        self.leg_contact = m["actor_leg_contact_episodes"]
+        self.tracking = m["actor_tracking_reward_fraction"]
         self.labels = (run, actor)
         # Every task's outcome series exist from the start at 0, so that a ratio of rates
         # (successes with a leg contact over successes) reads 0 or "no successes yet" from

@@ -42,6 +42,7 @@ import sys
 from pathlib import Path
 
 from common.atomic_file import write_atomic
+from common.config import ConfigError
 from common.credentials import (
     ACTORS,
     CredentialsError,
@@ -50,7 +51,7 @@ from common.credentials import (
     has_credentials,
     make_credentials,
 )
-from cts.config import load_config, make_config
+from cts.config import RunConfig, load_config, make_config
 
 ROLES = ("router", "learner", "curriculum", "actor")
 PROMETHEUS_YML = """\
@@ -106,11 +107,17 @@ def write_text(path: Path, text: str) -> None:
     write_atomic(path, lambda f: f.write(text.encode()))
 
 
+def job_config() -> RunConfig:
+    """The job's run config: ``CTS_CONFIG``'s file, else the defaults."""
+    config = os.environ.get("CTS_CONFIG") or None
+    return load_config(config) if config else make_config()
+
+
 def prepare() -> dict:
     """The batch step's work: credentials, ``cluster.json`` and ``prometheus.yml``."""
     run_dir = Path(env("CTS_RUN_DIR")).resolve()
     config = os.environ.get("CTS_CONFIG") or None
-    cfg = load_config(config) if config else make_config()
+    cfg = job_config()
     # a heterogeneous job's first component holds the router and the learner
     nodelist = os.environ.get("SLURM_JOB_NODELIST_HET_GROUP_0") or env("SLURM_JOB_NODELIST")
     address = node_address(first_node(nodelist))
@@ -266,6 +273,7 @@ def main(argv: list[str] | None = None) -> None:
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("prepare", help="credentials, cluster.json, prometheus.yml (batch step)")
     sub.add_parser("complete", help="exit status 0 if the run has done its iterations, else 1")
+    sub.add_parser("run-name", help="the run's name, from CTS_CONFIG (the default run folder)")
     p = sub.add_parser("identities", help="the identities of this job's actors (batch step)")
     p.add_argument("count", type=int, help="the job's actors")
     p = sub.add_parser("step", help="one role's service, inside an srun step")
@@ -282,9 +290,11 @@ def main(argv: list[str] | None = None) -> None:
                 print(f"issued actor identities {', '.join(added)}", flush=True)
         elif args.command == "complete":
             sys.exit(0 if complete() else 1)
+        elif args.command == "run-name":
+            print(job_config().name)
         else:
             step(args.role, args.index)
-    except SlurmError as err:
+    except (SlurmError, ConfigError) as err:
         sys.exit(f"slurm: {err}")
 
 

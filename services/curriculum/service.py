@@ -50,7 +50,7 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
-from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
+from prometheus_client.core import Metric
 from prometheus_client.registry import Collector
 
 from common import transport
@@ -68,6 +68,7 @@ from common.channels import (
 from common.credentials import Credentials
 from common.keys import Keys, is_wildcard
 from common.messages import Assignments, Outcomes, TaskCounters
+from common.metrics import COUNTER, GAUGE, MetricSpec, family
 from common.service import Service
 from common.tasks import TRAIN_TASKS
 from common.wire import DecodeError, decode, encode
@@ -76,6 +77,52 @@ from cts.curriculum_state import CurriculumState, LeaseError
 
 log = logging.getLogger(__name__)
 
+
+# The state's metrics, computed from it at scrape time (``_StateCollector``), and the
+# service's own counter
+STATE_METRICS: dict[str, MetricSpec] = {
+    m.name: m
+    for m in (
+        MetricSpec(
+            "curriculum_level_mean", GAUGE, "Mean level over a terrain's slots", ("terrain",)
+        ),
+        MetricSpec("curriculum_slots", GAUGE, "Slots at each level", ("terrain", "level")),
+        MetricSpec(
+            "curriculum_success_rate",
+            GAUGE,
+            "Successes over the episodes received (whole run, persisted)",
+            ("terrain",),
+        ),
+        MetricSpec(
+            "curriculum_episodes",
+            COUNTER,
+            "Episodes applied to the curriculum by this process, by outcome",
+            ("terrain", "outcome"),
+        ),
+        MetricSpec(
+            "curriculum_outcomes_ignored",
+            COUNTER,
+            "Outcomes not recorded (slot unknown, not leased to the sender, another task or "
+            "group than the slot's, a level move the rule cannot make) by this process, by "
+            "reason",
+            ("reason",),
+        ),
+        MetricSpec(
+            "curriculum_level_resyncs",
+            COUNTER,
+            "Outcomes whose level was not the slot's recorded one: the actor's was taken",
+        ),
+        MetricSpec("curriculum_slots_leased", GAUGE, "Slots leased"),
+        MetricSpec("curriculum_slots_free", GAUGE, "Slots in the pool"),
+    )
+}
+WRITE_FAILURES = MetricSpec(
+    "curriculum_state_write_failures",
+    COUNTER,
+    "State file writes that failed (kept in memory, tried again)",
+    ("reason",),
+)
+CURRICULUM_METRICS: tuple[MetricSpec, ...] = (*STATE_METRICS.values(), WRITE_FAILURES)
 
 SUMMARY_INTERVAL_S = 2.0  # a summary at least this often
 SUMMARY_MIN_INTERVAL_S = 0.25  # and after changes, at most this often
@@ -130,10 +177,7 @@ class CurriculumService(Service):
         """The state's metrics are computed from the state at scrape time (a collector), so
         a scrape always shows the current pool; the drop counter counts as drops happen."""
         self.registry.register(_StateCollector(self))
-        self.write_failures = self.counter(
-            "curriculum_state_write_failures", "State file writes that failed (kept in memory, "
-            "tried again)", "reason",
-        )  # fmt: skip
+        self.write_failures = self.metrics([WRITE_FAILURES])[WRITE_FAILURES.name]
         self._write_error_logged = -1e18
 
     def _restore(self) -> tuple[CurriculumState, int]:
@@ -418,49 +462,22 @@ class _StateCollector(Collector):
             episodes = svc._episode_counts()
             ignored = dict(svc.state.ignored)
             resyncs = svc.state.resyncs
-        mean = GaugeMetricFamily(
-            "curriculum_level_mean", "Mean level over a terrain's slots", labels=["run", "terrain"]
-        )
-        slots = GaugeMetricFamily(
-            "curriculum_slots", "Slots at each level", labels=["run", "terrain", "level"]
-        )
-        rate = GaugeMetricFamily(
-            "curriculum_success_rate",
-            "Successes over the episodes received (whole run, persisted)",
-            labels=["run", "terrain"],
-        )
+        f = {name: family(spec) for name, spec in STATE_METRICS.items()}
         for terrain, m in summary.mean_level.items():
-            mean.add_metric([run, terrain], m)
-            rate.add_metric([run, terrain], summary.success_rate[terrain])
+            f["curriculum_level_mean"].add_metric([run, terrain], m)
+            f["curriculum_success_rate"].add_metric([run, terrain], summary.success_rate[terrain])
             for level, n in enumerate(summary.level_counts[terrain]):
-                slots.add_metric([run, terrain, str(level)], n)
-        eps = CounterMetricFamily(
-            "curriculum_episodes",
-            "Episodes applied to the curriculum by this process, by outcome",
-            labels=["run", "terrain", "outcome"],
-        )
+                f["curriculum_slots"].add_metric([run, terrain, str(level)], n)
         for key, n in sorted(episodes.items()):
-            eps.add_metric([run, *key], n - svc._base_episodes.get(key, 0))
-        ign = CounterMetricFamily(
-            "curriculum_outcomes_ignored",
-            "Outcomes not recorded (slot unknown, not leased to the sender, another task or "
-            "group than the slot's, a level move the rule cannot make) by this process, by "
-            "reason",
-            labels=["run", "reason"],
-        )
+            f["curriculum_episodes"].add_metric([run, *key], n - svc._base_episodes.get(key, 0))
         for reason, n in sorted(ignored.items()):
-            ign.add_metric([run, reason], n - svc._base_ignored.get(reason, 0))
-        resync = CounterMetricFamily(
-            "curriculum_level_resyncs",
-            "Outcomes whose level was not the slot's recorded one: the actor's was taken",
-            labels=["run"],
-        )
-        resync.add_metric([run], resyncs)
-        leased = GaugeMetricFamily("curriculum_slots_leased", "Slots leased", labels=["run"])
-        leased.add_metric([run], summary.leased_slots)
-        free = GaugeMetricFamily("curriculum_slots_free", "Slots in the pool", labels=["run"])
-        free.add_metric([run], summary.free_slots)
-        yield from (mean, slots, rate, eps, ign, resync, leased, free)
+            f["curriculum_outcomes_ignored"].add_metric(
+                [run, reason], n - svc._base_ignored.get(reason, 0)
+            )
+        f["curriculum_level_resyncs"].add_metric([run], resyncs)
+        f["curriculum_slots_leased"].add_metric([run], summary.leased_slots)
+        f["curriculum_slots_free"].add_metric([run], summary.free_slots)
+        yield from f.values()
 
 
 def _ranges(slots: list[Any]) -> str:

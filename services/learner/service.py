@@ -43,7 +43,6 @@ from pathlib import Path
 import numpy as np
 import torch
 import zenoh
-from prometheus_client import Histogram
 from torch.utils.tensorboard import SummaryWriter
 
 from common.atomic_file import WriteError
@@ -51,12 +50,14 @@ from common.channels import CONFIG, CURRICULUM_SUMMARY, PROGRESS, ROLLOUT, WEIGH
 from common.credentials import Credentials
 from common.keys import Keys, is_wildcard
 from common.messages import ConfigReply, Progress, WeightsHeader
+from common.metrics import COUNTER, GAUGE, HISTOGRAM, MetricSpec
 from common.service import Service
 from common.tasks import NUM_LEVELS, TRAIN_TASKS
 from common.wire import DecodeError, check_arrays, decode, encode
 from cts.algorithms.cts_ppo import CTSPPO, BadBatchError, UpdateStats
 from cts.config import RunConfig
 from cts.runners.report import (
+    REPORT_METRICS,
     PrometheusReport,
     iteration_scalars,
     level_scalars,
@@ -132,37 +133,49 @@ def chunk_batch(chunk: Chunk, cfg: RunConfig) -> RolloutBatch:
     return batch
 
 
+LEARNER_METRICS: tuple[MetricSpec, ...] = (
+    MetricSpec("learner_iteration", GAUGE, "Learner iteration"),
+    MetricSpec("learner_policy_lag_versions", HISTOGRAM, "Policy lag of used chunks"),
+    MetricSpec("learner_rollouts_received", COUNTER, "Rollout chunks accepted", ("actor",)),
+    # per actor, from the chunks themselves: actors on other machines, which no Prometheus
+    # scrapes, show up here too
+    MetricSpec(
+        "learner_actor_env_steps",
+        COUNTER,
+        "Env-steps in the chunks used from each actor",
+        ("actor",),
+    ),
+    MetricSpec(
+        "learner_actor_collect_seconds",
+        COUNTER,
+        "Actor wall time spent on the chunks used from it, s",
+        ("actor",),
+    ),
+    MetricSpec("learner_env_steps", COUNTER, "Env-steps used in updates"),
+    MetricSpec(
+        "learner_bad_batches", COUNTER, "Batches skipped: their update left a non-finite state"
+    ),
+    MetricSpec(
+        "learner_checkpoint_failures", COUNTER, "Checkpoints not written, by reason", ("reason",)
+    ),
+    *REPORT_METRICS,  # an iteration's figures (``cts.runners.report``)
+)
+
+
 class LearnerMetrics:
-    """The service's own metrics; the per-iteration figures are ``report.METRICS``."""
+    """The learner's metrics (``LEARNER_METRICS``), by role."""
 
     def __init__(self, svc: Service, max_lag: int) -> None:
-        self.iteration = svc.gauge("learner_iteration", "Learner iteration")
-        self.lag = Histogram(
-            "learner_policy_lag_versions",
-            "Policy lag of used chunks",
-            ["run"],
-            buckets=list(range(max_lag + 2)),
-            registry=svc.registry,
-        )
-        self.received = svc.counter("learner_rollouts_received", "Rollout chunks accepted", "actor")
-        # per actor, from the chunks themselves: actors on other machines, which no
-        # Prometheus scrapes, show up here too
-        self.actor_steps = svc.counter(
-            "learner_actor_env_steps", "Env-steps in the chunks used from each actor", "actor"
-        )
-        self.actor_seconds = svc.counter(
-            "learner_actor_collect_seconds",
-            "Actor wall time spent on the chunks used from it, s",
-            "actor",
-        )
-        self.env_steps = svc.counter("learner_env_steps", "Env-steps used in updates")
-        self.report = PrometheusReport(svc)
-        self.bad_batches = svc.counter(
-            "learner_bad_batches", "Batches skipped: their update left a non-finite state"
-        )
-        self.checkpoint_failures = svc.counter(
-            "learner_checkpoint_failures", "Checkpoints not written, by reason", "reason"
-        )
+        m = svc.metrics(LEARNER_METRICS, {"learner_policy_lag_versions": list(range(max_lag + 2))})
+        self.iteration = m["learner_iteration"]
+        self.lag = m["learner_policy_lag_versions"]
+        self.received = m["learner_rollouts_received"]
+        self.actor_steps = m["learner_actor_env_steps"]
+        self.actor_seconds = m["learner_actor_collect_seconds"]
+        self.env_steps = m["learner_env_steps"]
+        self.bad_batches = m["learner_bad_batches"]
+        self.checkpoint_failures = m["learner_checkpoint_failures"]
+        self.report = PrometheusReport(svc.run, m)
 
 
 class LearnerService(Service):
