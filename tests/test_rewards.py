@@ -86,8 +86,8 @@ def make_state(n: int = 1, **over: object) -> RewardState:
 # --- weight table ---------------------------------------------------------------------------
 
 
-def test_task_order_matches_table_columns() -> None:
-    assert PAPER_COLUMNS == TRAIN_TASKS
+def test_the_papers_tasks_come_first_in_its_columns_order() -> None:
+    assert TRAIN_TASKS[: len(PAPER_COLUMNS)] == PAPER_COLUMNS
 
 
 def test_weight_table_matches_paper() -> None:
@@ -95,7 +95,8 @@ def test_weight_table_matches_paper() -> None:
     for name, row in PAPER_TABLE.items():
         got = REWARD_TERMS[name].per_task()
         assert list(got) == list(TRAIN_TASKS), name
-        for task, want, have in zip(TRAIN_TASKS, row, got.values(), strict=True):
+        for task, want in zip(PAPER_COLUMNS, row, strict=True):  # the paper's tasks
+            have = got[task]
             if want is None:
                 assert have is None, (name, task)
             else:
