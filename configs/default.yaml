@@ -151,7 +151,7 @@ algorithm:
 # The in-process trainer.
 trainer:
   device: cpu
-  tasks: [flat, ascend, descend, gap, climb_up, climb_down]
+  # tasks: every training task of common/tasks.py unless a run names some, e.g. [flat]
   max_initial_level: 0
   torch_threads: 0
   steps_per_env: 24

@@ -178,7 +178,7 @@ def test_a_config_in_the_layout_before_the_term_registry_reads_as_the_same_terms
         k: v for k, v in paper.items() if k not in ("lin_vel_xy", "ang_vel_z")
     }
     # a file of the earlier layout that set one term's weights keeps the rest
-    one = make_config({"env": {"rewards": {"weights": {"collision": [-2.0] * 6}}}})
+    one = make_config({"env": {"rewards": {"weights": {"collision": [-2.0] * len(TRAIN_TASKS)}}}})
     assert one.env.rewards.terms["collision"].weights == dict.fromkeys(TRAIN_TASKS, -2.0)
     assert one.env.rewards.terms["torques"] == paper["torques"]
 

@@ -216,8 +216,8 @@ def test_update_reports_losses_usage_and_learning_rate() -> None:
     stats = alg.update(random_batch(alg.cfg))
     assert stats.skipped_steps == 0 and stats.distill_loss > 0
     usage = torch.tensor(stats.expert_usage_per_task)
-    assert usage.shape == (6, alg.cfg.policy.num_experts)
-    torch.testing.assert_close(usage.sum(1), torch.ones(6))
+    assert usage.shape == (len(TRAIN_TASKS), alg.cfg.policy.num_experts)
+    torch.testing.assert_close(usage.sum(1), torch.ones(len(TRAIN_TASKS)))
     assert 1e-5 <= stats.learning_rate <= 1e-2
     assert len(stats.value_loss_per_task) == 6
 

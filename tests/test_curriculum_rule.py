@@ -97,11 +97,12 @@ def test_layout_keeps_proportions_over_every_prefix(fraction: float, num_tasks: 
 
 
 def test_layout_spreads_students_over_tasks() -> None:
-    cfg = make_config({"student_fraction": 1 / 6, "env": {"num_envs": 120}})  # i % 6: one task
+    n = len(TRAIN_TASKS)  # one student in n: i % n would put them all on one task
+    cfg = make_config({"student_fraction": 1 / n, "env": {"num_envs": 20 * n}})
     st = CurriculumState(cfg)
-    slots = st.lease("a", 120)
+    slots = st.lease("a", 20 * n)
     student_tasks = Counter(s.task for s in slots if s.group == STUDENT)
-    assert sorted(student_tasks) == list(range(6)) and sum(student_tasks.values()) == 20
+    assert sorted(student_tasks) == list(range(n)) and sum(student_tasks.values()) == 20
     assert max(student_tasks.values()) - min(student_tasks.values()) <= 1
 
 

@@ -237,7 +237,7 @@ def test_bad_assignment_lengths_and_values_raise(flat_env: Go1VecEnv) -> None:
 
 @pytest.mark.parametrize(
     ("task", "level", "group", "message"),
-    [(9, 0, 0, "unknown task"), (-1, 0, 0, "unknown task"), (0, 6, 0, "outside 0..5"),
+    [(len(TERRAINS), 0, 0, "unknown task"), (-1, 0, 0, "unknown task"), (0, 6, 0, "outside 0..5"),
      (0, -1, 0, "outside 0..5"), (0, 0, 2, "group")],
 )  # fmt: skip
 def test_bad_assignments_raise(

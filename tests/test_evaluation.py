@@ -102,8 +102,8 @@ def test_an_untrained_checkpoint_evaluates_end_to_end_into_tables_and_figures(
     assert "moe" in table2 and "again" in table2 and "R*" in table2 and "4-5" in table2
     assert "SL*" in table3
     csv = (out / "table2_tracking_error.csv").read_text().splitlines()
-    # 2 methods x 8 terrains x 2 buckets (levels 0 and 5)
-    assert len(csv) == 1 + 2 * 8 * 2
+    # 2 methods x the protocol's terrains x 2 buckets (levels 0 and 5)
+    assert len(csv) == 1 + 2 * len(PROTOCOL_TERRAINS) * 2
     etas = [float(row.split(",")[3]) for row in csv[1:]]
     assert all(math.isfinite(e) and e >= 0.0 for e in etas)
     for name in ("moe", "again"):

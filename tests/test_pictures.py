@@ -5,14 +5,16 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from common.tasks import NUM_LEVELS, TERRAINS
 from sim.pictures import write_pictures
 
 
 def test_writes_terrain_map_and_stairs_depth(tmp_path: Path) -> None:
     terrain_png, depth_png = write_pictures(tmp_path)
     terrain = np.asarray(Image.open(terrain_png))
-    # 9 terrain rows x 6 levels of 8 m tiles plus a 3 m border, 2 cm cells, 4 cells per pixel
-    assert terrain.shape == ((9 * 8 + 6) * 50 // 4, (6 * 8 + 6) * 50 // 4, 3)
+    # a row of 8 m tiles per terrain x 6 levels plus a 3 m border, 2 cm cells, 4 cells a pixel
+    rows, levels = len(TERRAINS), NUM_LEVELS
+    assert terrain.shape == ((rows * 8 + 6) * 50 // 4, (levels * 8 + 6) * 50 // 4, 3)
     assert terrain.std() > 10
     depth = np.asarray(Image.open(depth_png))
     assert depth.shape == (48 * 6, 64 * 6, 3)

@@ -6,6 +6,7 @@ from batches import random_batch, small_config
 
 from common.messages import EpisodeSummary
 from common.service import Service
+from common.tasks import TRAIN_TASKS
 from cts.algorithms.cts_ppo import UpdateStats
 from cts.runners.report import (
     METRICS,
@@ -29,8 +30,8 @@ class Writer:
 def stats() -> UpdateStats:
     return UpdateStats(
         surrogate_teacher=-0.1, value_loss=0.5, kl=0.01, learning_rate=1e-3, skipped_steps=2,
-        value_loss_per_task=[0.1 * k for k in range(6)],
-        expert_usage_per_task=[[0.25, 0.75]] * 6,
+        value_loss_per_task=[0.1 * k for k in range(len(TRAIN_TASKS))],
+        expert_usage_per_task=[[0.25, 0.75]] * len(TRAIN_TASKS),
     )  # fmt: skip
 
 

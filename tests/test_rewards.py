@@ -252,9 +252,10 @@ def test_manager_weight_matrix() -> None:
     mgr = RewardManager(CFG, DT)
     assert mgr.term_names == tuple(PAPER_TABLE)  # every term is used by some task
     assert mgr.weights.shape == (len(TRAIN_TASKS), len(PAPER_TABLE))
+    paper = [TRAIN_TASKS.index(t) for t in PAPER_COLUMNS]  # the paper's tasks' rows
     for j, name in enumerate(mgr.term_names):
         want = [0.0 if w is None else w * DT for w in PAPER_TABLE[name]]
-        np.testing.assert_allclose(mgr.weights[:, j], want, rtol=1e-6)
+        np.testing.assert_allclose(mgr.weights[paper, j], want, rtol=1e-6)
     w = mgr.weights
     w[:] = 0.0  # a copy
     assert np.any(mgr.weights != 0)
@@ -262,7 +263,8 @@ def test_manager_weight_matrix() -> None:
 
 def test_scale_by_dt_off() -> None:
     mgr = RewardManager(RewardConfig(scale_by_dt=False), DT)
-    np.testing.assert_allclose(_col(mgr, "termination"), PAPER_TABLE["termination"])
+    paper = [TRAIN_TASKS.index(t) for t in PAPER_COLUMNS]
+    np.testing.assert_allclose(_col(mgr, "termination")[paper], PAPER_TABLE["termination"])
     scaled = RewardManager(CFG, DT)
     np.testing.assert_allclose(scaled.weights, mgr.weights * DT, rtol=1e-6)
 

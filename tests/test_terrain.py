@@ -307,7 +307,7 @@ def test_spawn_point_is_on_the_platform(tm: TerrainMap) -> None:
             sp = tm.spawn_point(t, lv)
             ox, oy = tm.tile_origin(t, lv)
             lx, ly = sp[0] - ox, sp[1] - oy
-            centred = name in ("flat", "ascend", "descend")
+            centred = not TERRAIN_SPECS[t].point_tracking  # velocity tasks: the tile centre
             rim = RIM if TERRAIN_SPECS[t].rim else 0.0
             start = (rim + CFG.platform_size) / 2  # between the rim and the platform's end
             assert lx == pytest.approx(tm.tile_size / 2 if centred else start)
