@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+from common.tasks import TRAIN_TASKS
 from cts.config import RunConfig, make_config
 from cts.storage.rollout import RolloutBatch
 
@@ -29,10 +30,16 @@ def small_config(**overrides: dict) -> RunConfig:
 
 
 def random_batch(
-    cfg: RunConfig, t: int = 8, n: int = 12, s: int = 3, seed: int = 0, tasks: int = 6
+    cfg: RunConfig,
+    t: int = 8,
+    n: int = 12,
+    s: int = 3,
+    seed: int = 0,
+    tasks: int = len(TRAIN_TASKS),
 ) -> RolloutBatch:
     """A valid batch of random data: T steps, N envs, the first S of them students, task
-    of env j = j mod ``tasks``, about one episode end in ten steps."""
+    of env j = j mod ``tasks`` (default: every training task), about one episode end in ten
+    steps."""
     g = torch.Generator().manual_seed(seed)
     h = cfg.env.observations.history_length
     d = cfg.env.observations.depth
