@@ -10,8 +10,9 @@ import pytest
 import torch
 from batches import random_batch, small_config
 
-from common.tasks import STUDENT
+from common.tasks import STUDENT, TRAIN_TASKS
 from cts.config import RunConfig
+from cts.curriculum_state import CurriculumState
 from cts.runners.inprocess import Trainer
 from cts.runners.inprocess import main as train_main
 from cts.runners.report import reward_per_task
@@ -40,11 +41,13 @@ def test_collect_builds_a_valid_batch_with_the_student_columns(tmp_path: Path) -
     batch.validate(cfg)
     assert batch.proprio.shape == (13, 8, 45) and batch.actions.shape == (12, 8, 12)
     students = np.flatnonzero(tr.collector.obs.group == STUDENT)
-    assert batch.student_ids.tolist() == students.tolist() == [6]  # the curriculum's layout
-    assert batch.student[:, 6].all() and batch.student.sum() == batch.student[:, 6].sum()
+    layout = [s.slot for s in CurriculumState(cfg).lease("x", 8) if s.group == STUDENT]
+    assert batch.student_ids.tolist() == students.tolist() == layout  # the curriculum's
+    assert len(layout) == 1  # 15 % of 8 envs
+    (k,) = layout
+    assert batch.student[:, k].all() and batch.student.sum() == batch.student[:, k].sum()
     assert batch.depth.abs().sum() > 0  # the student's camera sees the floor
-    assert set(reward_per_task(batch)) == {"flat", "ascend", "descend", "gap", "climb_up",
-                                           "climb_down"}  # fmt: skip
+    assert set(reward_per_task(batch)) == set(TRAIN_TASKS)  # 8 envs cover every task
 
 
 def flat_rewards(seed: int, run_dir: Path, learn: bool, iterations: int = 30) -> np.ndarray:
