@@ -219,7 +219,7 @@ def test_update_reports_losses_usage_and_learning_rate() -> None:
     assert usage.shape == (len(TRAIN_TASKS), alg.cfg.policy.num_experts)
     torch.testing.assert_close(usage.sum(1), torch.ones(len(TRAIN_TASKS)))
     assert 1e-5 <= stats.learning_rate <= 1e-2
-    assert len(stats.value_loss_per_task) == 6
+    assert len(stats.value_loss_per_task) == len(TRAIN_TASKS)
 
 
 @pytest.mark.parametrize(
