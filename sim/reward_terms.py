@@ -24,6 +24,7 @@ import numpy as np
 from pydantic import Field
 
 from common.tasks import TRAIN_TASKS
+from sim.terrains import TERRAIN_SPECS
 
 # Parameter types: the config validates each parameter against its function's annotation.
 Positive = Annotated[float, Field(gt=0)]
@@ -212,7 +213,8 @@ def _term(
 
 
 NA = None  # the paper's "--"
-_COURSES = ("gap", "climb_up", "climb_down")  # the point-tracking tasks
+# the point-tracking tasks (walked as a course to waypoints): gap, climb up, climb down
+_COURSES = tuple(s.name for s in TERRAIN_SPECS if s.train and s.point_tracking)
 
 # Rows in the paper's order, named by their function: the weight most tasks share, then the
 # tasks whose weight differs, then the function's parameters.

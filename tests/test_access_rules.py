@@ -8,16 +8,14 @@ import pytest
 
 from common import channels
 from services.router import access_control as acl
-from services.router.access_control import (
-    LIVELINESS_QUERY,
-    LIVELINESS_SUB,
-    PUT,
-    QUERY,
-    QUERYABLE,
-    REPLY,
-    SUB,
-    TOKEN,
-)
+
+# Zenoh's names for what a rule allows, written out here, not taken from the code under test
+PUT, SUB, QUERY, QUERYABLE, REPLY = (
+    "put", "declare_subscriber", "query", "declare_queryable", "reply",
+)  # fmt: skip
+TOKEN, LIVELINESS_SUB, LIVELINESS_QUERY = (
+    "liveliness_token", "declare_liveliness_subscriber", "liveliness_query",
+)  # fmt: skip
 
 SERVICES = ["alive/learner/*", "alive/curriculum/*"]
 HAND_WRITTEN_OWN = ("rollout/*", "outcomes/*", "alive/actor/*/*")

@@ -18,7 +18,8 @@ DOCS = Path(__file__).resolve().parents[1] / "docs" / "architecture.md"
 def test_the_docs_show_the_channel_table_as_the_code_has_it() -> None:
     text = DOCS.read_text()
     start = text.index("<!-- channels -->\n") + len("<!-- channels -->\n")
-    assert text[start : text.index("<!-- /channels -->")] == channels.markdown_table()
+    shown = text[start : text.index("<!-- /channels -->")]
+    assert shown == channels.markdown_table(), "paste python -m common.channels between the marks"
 
 
 def test_every_message_model_has_one_kind_and_every_kind_one_model() -> None:

@@ -121,17 +121,25 @@ def test_the_dashboard_file_is_the_panel_list() -> None:
 
 
 def test_dashboard_queries_metrics_the_services_export() -> None:
-    from services.cluster.dashboard import PANELS, missing_metrics
+    from services.cluster.dashboard import PANELS, dashboard, missing_metrics
 
     for panel in PANELS:
         for expr, _ in panel.queries:
             assert missing_metrics(expr) == set(), panel.title
+    for variable in dashboard()["templating"]["list"]:  # the run selector's query
+        assert missing_metrics(variable["definition"]) == set(), variable["name"]
     # what the check catches: a name, a name inside a pattern, a pattern that matches nothing
     assert missing_metrics("rate(learner_nope_total[1m])") == {"learner_nope_total"}
     assert missing_metrics('{__name__=~"learner_env_steps_total|actor_nope_total"}') == {
         "actor_nope_total"
     }
     assert missing_metrics('{__name__=~".*_nope_total"}') == {".*_nope_total"}
+    assert missing_metrics('rate(learnr_env_steps_total{run="r"}[1m])') == {
+        "learnr_env_steps_total"
+    }
+    assert missing_metrics('{__name__ =~ "(learner_bad_batches|learner_nope)_total"}') == {
+        "learner_nope_total"
+    }
 
 
 def test_console_page_queries_metrics_the_services_export() -> None:
@@ -139,7 +147,7 @@ def test_console_page_queries_metrics_the_services_export() -> None:
 
     page = (COMPOSE.parent / "prometheus" / "consoles" / "curriculum.html").read_text()
     assert "curriculum_level_mean" in page and "curriculum_episodes_total" in page
-    assert missing_metrics(page) == set()
+    assert missing_metrics(page, promql=False) == set()
     prom = SERVICES["prometheus"]
     consoles = next(v for v in prom["volumes"] if "consoles" in v).split(":")
     assert (COMPOSE.parent / consoles[0] / "curriculum.html").is_file()

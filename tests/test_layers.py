@@ -55,7 +55,7 @@ def test_every_module_a_script_or_the_docs_name_exists() -> None:
     for pattern in SHELL:
         for path in sorted(p for p in ROOT.glob(pattern) if p.is_file()):
             text, where = path.read_text(), path.relative_to(ROOT).as_posix()
-            for module in re.findall(r"python3? -m ([A-Za-z_][\w.]*)", text):
+            for module in re.findall(r"\s-m\s+([A-Za-z_][\w.]*)", text):
                 if module.split(".")[0] in project:
                     seen += 1
                     if importlib.util.find_spec(module) is None:

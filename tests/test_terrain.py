@@ -302,6 +302,9 @@ def test_geometry_is_compact(tm: TerrainMap, model: mujoco.MjModel) -> None:
 
 
 def test_spawn_point_is_on_the_platform(tm: TerrainMap) -> None:
+    velocity = {s.name for s in TERRAIN_SPECS if not s.point_tracking}
+    assert {"flat", "ascend", "descend"} <= velocity  # the paper's velocity-command tasks
+    assert not velocity & {"gap", "climb_up", "climb_down", "rough", "slope_up", "slope_down"}
     for t, name in enumerate(TERRAINS):
         for lv in LEVELS:
             sp = tm.spawn_point(t, lv)

@@ -47,7 +47,7 @@ def test_collect_builds_a_valid_batch_with_the_student_columns(tmp_path: Path) -
     (k,) = layout
     assert batch.student[:, k].all() and batch.student.sum() == batch.student[:, k].sum()
     assert batch.depth.abs().sum() > 0  # the student's camera sees the floor
-    assert set(reward_per_task(batch)) == set(TRAIN_TASKS)  # 8 envs cover every task
+    assert set(reward_per_task(batch)) == set(TRAIN_TASKS[: cfg.env.num_envs])  # env j: task j
 
 
 def flat_rewards(seed: int, run_dir: Path, learn: bool, iterations: int = 30) -> np.ndarray:

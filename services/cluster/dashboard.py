@@ -3,9 +3,10 @@ one panel list.
 
 ``PANELS`` holds each panel's title, PromQL queries (``$run`` is the dashboard's run
 selector) and display; ``python -m services.cluster.dashboard`` writes the JSON, and a test
-keeps the file equal to it. Every metric a query names must be one of a service's metric
-tables (``METRIC_TABLES``), so a renamed or removed metric fails the test rather than leave
-an empty panel. A new panel is one entry here.
+keeps the file equal to it. Every metric a query names must be in one of the services'
+metric tables (``METRIC_TABLES``; ``missing_metrics`` says what it reads), so a renamed or
+removed metric fails the test rather than leave an empty panel. A new panel is one entry
+here.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from common.metrics import MetricSpec, drop_metric
+from common.tasks import NUM_LEVELS
 from services.actor.service import ACTOR_METRICS
 from services.curriculum.service import CURRICULUM_METRICS
 from services.learner.service import LEARNER_METRICS
@@ -28,7 +30,8 @@ METRIC_TABLES: dict[str, tuple[MetricSpec, ...]] = {
 }
 _DATASOURCE = {"type": "prometheus", "uid": "prometheus"}
 _NAME = re.compile(r"\b((?:curriculum|learner|actor)_[a-z_]+)")
-_NAME_PATTERN = re.compile(r'__name__=~"([^"]+)"')
+_NAME_PATTERN = re.compile(r'__name__\s*=~\s*"([^"]+)"')
+_SELECTOR = re.compile(r"([A-Za-z_:][A-Za-z0-9_:]*)\s*\{")
 
 
 @dataclass(frozen=True)
@@ -71,7 +74,7 @@ PANELS: tuple[Panel, ...] = (
         "Curriculum level per terrain (mean over its slots)",
         ((f"curriculum_level_mean{{{RUN}}} and on (run, terrain) "
           f"(sum by (run, terrain) (curriculum_slots{{{RUN}}}) > 0)", "{{terrain}}"),),
-        min=0, max=5, decimals=1,
+        min=0, max=NUM_LEVELS - 1, decimals=1,
     ),
     Panel(
         "Slots at each level, per terrain (now)",
@@ -201,14 +204,27 @@ def exported_series() -> set[str]:
     return {s for table in METRIC_TABLES.values() for spec in table for s in spec.series}
 
 
-def missing_metrics(promql: str) -> set[str]:
-    """What a query or a page names that no service exports: metric names, and
-    ``__name__=~"..."`` patterns that match no exported series."""
+def _alternatives(pattern: str) -> list[str]:
+    """The alternatives of a regex of names: ``(a|b)_total|c`` -> a_total, b_total, c."""
+    group = re.search(r"\(([^()]*)\)", pattern)
+    if group is None:
+        return pattern.split("|")
+    head, tail = pattern[: group.start()], pattern[group.end() :]
+    return [n for alt in group.group(1).split("|") for n in _alternatives(head + alt + tail)]
+
+
+def missing_metrics(text: str, promql: bool = True) -> set[str]:
+    """What a query (or, with ``promql`` False, a page of HTML and templates) names that no
+    service exports: the metric names it selects (in PromQL, every name before its label
+    matchers; in both, every name with a service's prefix) and the alternatives of its
+    ``__name__=~"..."`` patterns, and patterns that match no exported series. Label names
+    are not checked."""
     exported = exported_series()
-    patterns = _NAME_PATTERN.findall(promql)
-    names = set(_NAME.findall(_NAME_PATTERN.sub("", promql)))
+    patterns = _NAME_PATTERN.findall(text)
+    rest = _NAME_PATTERN.sub("", text)
+    names = set(_NAME.findall(rest)) | (set(_SELECTOR.findall(rest)) if promql else set())
     for pattern in patterns:
-        names |= {n for n in pattern.split("|") if _NAME.fullmatch(n)}
+        names |= {n for n in _alternatives(pattern) if _NAME.fullmatch(n)}
     empty = {p for p in patterns if not any(re.fullmatch(p, s) for s in exported)}
     return (names - exported) | empty
 
