@@ -66,7 +66,7 @@ SUCCESSES = f'curriculum_episodes_total{{{RUN}, outcome="success"}}'
 FAILURES = f'curriculum_episodes_total{{{RUN}, outcome="failure"}}'
 ACTOR_SUCCESSES = f'actor_episodes_total{{{RUN}, outcome="success"}}'
 LEG_CONTACT_SUCCESSES = f'actor_leg_contact_episodes_total{{{RUN}, outcome="success"}}'
-_FAILURES = "learner_bad_batches_total|learner_checkpoint_failures_total|" + (
+_FAULT_COUNTERS = "learner_bad_batches_total|learner_checkpoint_failures_total|" + (
     "curriculum_state_write_failures_total"
 )
 PANELS: tuple[Panel, ...] = (
@@ -133,7 +133,7 @@ PANELS: tuple[Panel, ...] = (
     ),
     Panel(
         "Undone batches and failed writes / s (0: none)",
-        ((f'sum by (__name__) (rate({{__name__=~"{_FAILURES}", {RUN}}}[5m])) or vector(0)',
+        ((f'sum by (__name__) (rate({{__name__=~"{_FAULT_COUNTERS}", {RUN}}}[5m])) or vector(0)',
           "{{__name__}}"),),
         "suffix: /s", 0,
     ),
