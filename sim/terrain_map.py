@@ -283,7 +283,7 @@ def build_terrain_map(cfg: TerrainConfig, seed: int = 0) -> TerrainMap:
     specs: dict[tuple[int, int], TileSpec] = {}
     for t, terrain in enumerate(TERRAIN_SPECS):
         for lv in range(cols):
-            spec = tile_spec(cfg, terrain, t, lv, int(seed))
+            spec = tile_spec(cfg, terrain, lv, int(seed))
             spec = framed(spec, cell) if terrain.rim else spec
             specs[t, lv] = spec
             i0, j0 = b + lv * n, b + t * n
@@ -346,7 +346,7 @@ def build_course_map(
     n, b = to_cells(cfg.tile_size, cell), to_cells(BORDER, cell)
     tile = n * cell
     heights = np.zeros((len(tiles) * n + 2 * b, n + 2 * b), dtype=np.float32)
-    specs = [tile_spec(cfg, SPEC[name], TERRAINS.index(name), lv, int(seed)) for name, lv in tiles]
+    specs = [tile_spec(cfg, SPEC[name], lv, int(seed)) for name, lv in tiles]
     c = n // 2  # the centreline's cell column
     for k in range(1, len(specs)):  # each tile starts where the one before ends
         specs[k] = shifted(specs[k], float(specs[k - 1].surface[-1, c] - specs[k].surface[0, c]))

@@ -12,14 +12,15 @@ the tiles out; ``evaluation.protocol`` groups the terrains by label.
 
 A builder is ``(cfg, value, level, rng) -> TileSpec``: the tile of ``cfg.tile_size`` at
 difficulty ``value`` (the level's point of the spec's range); ``rng`` is seeded by (map
-seed, terrain id, level). Heights are in m, tile-local positions in m from the tile's
-lower corner.
+seed, terrain name, level), so that adding a terrain redraws no other terrain's tiles.
+Heights are in m, tile-local positions in m from the tile's lower corner.
 """
 
 from __future__ import annotations
 
 import functools
 import math
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -156,15 +157,18 @@ def _smoothstep(t: np.ndarray) -> np.ndarray:
     return t * t * (3.0 - 2.0 * t)
 
 
-def rough_vertices(
-    cfg: TerrainConfig, height: float, frequency: float, rng: np.random.Generator
-) -> np.ndarray:
-    """Height-field vertex heights [nv, nv] (x, y), m: two octaves of value noise with lattice
-    spacing ``100 / frequency`` m, peak-to-peak exactly ``height``, 0 on the start platform
-    (x in [0, platform], centred in y) and on the tile's edges, blended in over
-    ``ROUGH_BLEND``."""
+def rough_vertex_positions(cfg: TerrainConfig) -> np.ndarray:
+    """Tile-local positions [nv] of the rough height field's vertices along either axis, m."""
     nv = max(to_cells(cfg.tile_size, cfg.rough_cell), 1) + 1
-    v = np.linspace(0.0, cfg.tile_size, nv)
+    return np.linspace(0.0, cfg.tile_size, nv)
+
+
+def rough_noise(cfg: TerrainConfig, frequency: float, rng: np.random.Generator) -> np.ndarray:
+    """Unscaled rough surface [nv, nv] (x, y) at ``rough_vertex_positions``: two octaves of
+    value noise with lattice spacing ``100 / frequency`` m (the second at half of it, weight
+    ``ROUGH_OCTAVE2``), 0 on the start platform (x in [0, platform], centred in y) and on the
+    tile's edges, blended in over ``ROUGH_BLEND``."""
+    v = rough_vertex_positions(cfg)
     spacing = 100.0 / frequency
     noise = value_noise(v, v, spacing, rng) + ROUGH_OCTAVE2 * value_noise(v, v, spacing / 2, rng)
     p = cfg.platform_size
@@ -173,7 +177,15 @@ def rough_vertices(
     dy = np.maximum(np.maximum(y0 - v, v - y1), 0.0)[None, :]
     edge = np.minimum(v, cfg.tile_size - v)  # to the nearer tile edge, per axis
     fade = _smoothstep(edge[:, None] / ROUGH_BLEND) * _smoothstep(edge[None, :] / ROUGH_BLEND)
-    z = noise * _smoothstep(np.hypot(dx, dy) / ROUGH_BLEND) * fade
+    return noise * _smoothstep(np.hypot(dx, dy) / ROUGH_BLEND) * fade
+
+
+def rough_vertices(
+    cfg: TerrainConfig, height: float, frequency: float, rng: np.random.Generator
+) -> np.ndarray:
+    """Height-field vertex heights [nv, nv] (x, y), m: ``rough_noise`` scaled to
+    peak-to-peak exactly ``height``."""
+    z = rough_noise(cfg, frequency, rng)
     ptp = float(z.max() - z.min())
     return z * (height / ptp) if ptp > 0 else np.zeros_like(z)
 
@@ -416,8 +428,12 @@ def level_parameter(cfg: TerrainConfig, spec: TerrainSpec, level: int) -> float:
     return value
 
 
-def tile_spec(cfg: TerrainConfig, spec: TerrainSpec, terrain_id: int, level: int, seed: int
-              ) -> TileSpec:  # fmt: skip
+def tile_rng(seed: int, name: str, level: int) -> np.random.Generator:
+    """The random stream of one tile: map seed, terrain name (not its position) and level."""
+    return np.random.default_rng([seed, zlib.crc32(name.encode()), level])
+
+
+def tile_spec(cfg: TerrainConfig, spec: TerrainSpec, level: int, seed: int) -> TileSpec:
     """Tile-local surface and collision description of one (terrain, level) tile."""
-    rng = np.random.default_rng([seed, terrain_id, level])
+    rng = tile_rng(seed, spec.name, level)
     return spec.build(cfg, level_parameter(cfg, spec, level), level, rng)

@@ -24,6 +24,7 @@ from evaluation.protocol import (
     protocol_grid,
     success_summary,
 )
+from sim.terrains import TERRAIN_SPECS
 
 
 def record(terrain: str, level: int, lin: float, ang: float, term: bool, ok: bool):
@@ -54,8 +55,10 @@ def test_the_protocol_enumerates_exactly_the_terrain_level_command_grid() -> Non
     assert len(grid) == len(PROTOCOL_TERRAINS) * NUM_LEVELS * len(COMMANDS_VX) * 15
     cells = {(s.terrain, s.level, s.vx, s.episode) for s in grid}
     assert len(cells) == len(grid)
-    assert {s.terrain for s in grid} == {"F", "A", "D", "G", "CU", "CD", "SL*", "R*"}
-    assert list(PROTOCOL_TERRAINS) == ["F", "A", "D", "G", "CU", "CD", "SL*", "R*"]  # paper's
+    paper = ["F", "A", "D", "G", "CU", "CD", "SL*", "R*"]  # its tables' columns, in order
+    others = list(dict.fromkeys(s.label for s in TERRAIN_SPECS if s.label not in paper))
+    assert list(PROTOCOL_TERRAINS) == paper + others  # a new terrain: a column after them
+    assert list(dict.fromkeys(s.terrain for s in grid)) == paper + others
     assert {s.level for s in grid} == set(range(6))
     assert {s.vx for s in grid} == {0.5, 0.75, 1.0}
     slope = [s.env_terrain for s in grid if s.terrain == "SL*" and s.level == 0 and s.vx == 0.5]

@@ -16,7 +16,17 @@ from sim.config import TerrainConfig
 from sim.go1 import scene_xml
 from sim.height_grid import HeightGrid
 from sim.terrain_map import BORDER, TerrainMap, build_course_map, build_terrain_map
-from sim.terrains import RIM, TERRAIN_SPECS
+from sim.terrains import (
+    RIM,
+    ROUGH_BLEND,
+    ROUGH_OCTAVE2,
+    TERRAIN_SPECS,
+    level_value,
+    rough_noise,
+    rough_vertex_positions,
+    tile_rng,
+    value_noise,
+)
 
 CFG = TerrainConfig()
 CELL = CFG.horizontal_scale
@@ -231,6 +241,46 @@ def test_slope_incline(tm: TerrainMap, name: str) -> None:
         assert (slope > 0) == (name == "slope_up")
 
 
+def rough_slope_bound(frequency: float) -> float:
+    """Largest slope along either axis of the unscaled rough surface, from its construction:
+    each octave of cosine-interpolated value noise over a lattice in [-1, 1] changes by at
+    most 2 over a lattice spacing s with a weight whose slope peaks at pi / (2 s), so by at
+    most pi / s (the second octave: weight a, spacing s / 2); the noise stays within 1 + a,
+    and the two fades (platform, tile edge) are smoothsteps over ROUGH_BLEND, each of slope
+    at most 1.5 / ROUGH_BLEND."""
+    s = 100.0 / frequency
+    return math.pi / s * (1 + 2 * ROUGH_OCTAVE2) + (1 + ROUGH_OCTAVE2) * 2 * 1.5 / ROUGH_BLEND
+
+
+@pytest.mark.parametrize("spacing", [0.5, 2.5, 5.6])
+def test_value_noise_stays_in_its_lattice_range_and_slope(spacing: float) -> None:
+    xs = np.linspace(0.0, 20 * spacing, 801)
+    for seed in range(5):
+        v = value_noise(xs, xs, spacing, np.random.default_rng(seed))
+        assert v.min() >= -1.0 and v.max() <= 1.0 and np.ptp(v) > 1.0
+        for g in np.gradient(v, xs[1] - xs[0]):  # smooth: no step between samples
+            assert np.abs(g).max() <= math.pi / spacing * (1 + 1e-9)
+
+
+def test_rough_noise_slope_is_bounded_by_its_lattice_and_blend() -> None:
+    v = rough_vertex_positions(CFG)
+    h, p, size = v[1], CFG.platform_size, CFG.tile_size
+    # past both fades by a vertex (central differences reach one vertex out): the noise alone
+    far = ROUGH_BLEND + h
+    dx = np.maximum(v - p, 0.0)[:, None]
+    dy = np.maximum(np.abs(v - 0.5 * size) - 0.5 * p, 0.0)[None, :]
+    edge = np.minimum(v, size - v)
+    unfaded = (np.hypot(dx, dy) >= far) & (edge[:, None] >= far) & (edge[None, :] >= far)
+    for lv in LEVELS:
+        frequency = level_value(CFG.rough_frequency, lv)
+        lattice = math.pi * frequency / 100.0 * (1 + 2 * ROUGH_OCTAVE2)
+        for seed in range(5):
+            z = rough_noise(CFG, frequency, np.random.default_rng(seed))
+            slopes = np.abs(np.gradient(z, h))
+            assert slopes.max() <= rough_slope_bound(frequency), (lv, seed)
+            assert slopes[:, unfaded].max() <= lattice * (1 + 1e-9), (lv, seed)
+
+
 def test_rough_height_and_flat_platform(tm: TerrainMap) -> None:
     n_plat = round(CFG.platform_size / CELL)
     for lv in LEVELS:
@@ -240,8 +290,12 @@ def test_rough_height_and_flat_platform(tm: TerrainMap) -> None:
         assert np.ptp(t) == pytest.approx(height, rel=0.05, abs=0.01)
         platform = t[:n_plat, (n - n_plat) // 2 : (n + n_plat) // 2]
         assert np.abs(platform).max() < 1e-5
-        gx, gy = np.gradient(t.astype(np.float64), CELL)
-        assert np.hypot(gx, gy).max() < 1.0, "smooth noise, no spikes"
+        # no spikes: the map's slope is the noise's, scaled to the level's height
+        frequency = level_value(CFG.rough_frequency, lv)
+        noise = rough_noise(CFG, frequency, tile_rng(0, "rough", lv))
+        scale = height / np.ptp(noise)
+        slopes = np.abs(np.gradient(t.astype(np.float64), CELL))
+        assert slopes.max() <= scale * rough_slope_bound(frequency) + 1e-4, lv
     assert not np.allclose(tile(tm, "rough", 0), tile(tm, "rough", 5) * 0.12 / 0.58)
 
 
@@ -405,13 +459,16 @@ def test_a_registry_entry_builds_its_tile_at_its_levels_parameter() -> None:
         return TileSpec(surface=surface, box_tops=surface)
 
     spec = TerrainSpec("ridge", "RI", ridge, (0.05, 0.4), "1 1 1 1", train=False)
-    tiles = [tile_spec(CFG, spec, 9, lv, seed=4) for lv in LEVELS]
+    tiles = [tile_spec(CFG, spec, lv, seed=4) for lv in LEVELS]
     assert [c[:2] for c in calls] == [(level_parameter(CFG, spec, lv), lv) for lv in LEVELS]
     assert calls[0][0] == 0.05 and calls[-1][0] == pytest.approx(0.4)  # the spec's range
     assert tiles[-1].surface.max() == pytest.approx(0.4)
-    tile_spec(CFG, spec, 9, 0, seed=4)
+    tile_spec(CFG, spec, 0, seed=4)
     assert calls[-1] == calls[0]  # the tile's generator is seeded by (seed, terrain, level)
     assert len({c[2] for c in calls[:NUM_LEVELS]}) == NUM_LEVELS
+    renamed = TerrainSpec("ridge2", "RI", ridge, (0.05, 0.4), "1 1 1 1", train=False)
+    tile_spec(CFG, renamed, 0, seed=4)
+    assert calls[-1][2] != calls[0][2]  # by the terrain's name, not its place in the registry
 
 
 def test_width_parameters_are_realised_in_whole_cells() -> None:
