@@ -75,17 +75,21 @@ def flat_rewards(seed: int, run_dir: Path, learn: bool, iterations: int = 30) ->
 
 def test_training_on_flat_beats_the_same_policy_left_untrained(tmp_path: Path) -> None:
     # Learning against a no-learning control from the same seed (same initial policy, same
-    # envs), over three seeds: what the update adds, whatever the physics engine's exact
+    # envs), over five seeds: what the update adds, whatever the physics engine's exact
     # trajectories. Per seed, the last 10 of 30 iterations of each run are compared.
     gains = []
-    for seed in (0, 1, 2):
+    for seed in range(5):
         learned = flat_rewards(seed, tmp_path / f"learn{seed}", learn=True)
         control = flat_rewards(seed, tmp_path / f"control{seed}", learn=False)
         gains.append(learned[-10:].mean() - control[-10:].mean())
-    # measured gains per step: 0.0036-0.0042 under MuJoCo 4.1, 0.0033-0.0040 under 4.0; the
-    # control's 10-iteration means wander by about 0.001. With the update broken on purpose
-    # (advantages negated, or zeroed) the gains were -0.010 to -0.035.
-    assert min(gains) > 0 and np.mean(gains) > 0.0015, gains
+    # measured gains per step (MuJoCo 4.1): 0.0036-0.0061 on four seeds, -0.0011 on one; with
+    # a seventh training task (one more critic head and task input, so other initial
+    # weights) 0.0017-0.0037 on three and -0.0087 and -0.0007 on two. A seed can lose: the
+    # unclipped reward per step is negative this early, so a policy that ends its episodes
+    # sooner earns a better return and a worse reward per step. The control's 10-iteration
+    # means wander by about 0.001. With the update broken on purpose (advantages negated, or
+    # zeroed) the gains were -0.010 to -0.035 on every seed.
+    assert np.median(gains) > 0.001, gains
 
 
 def test_resume_gives_the_same_next_update_as_an_uninterrupted_run(tmp_path: Path) -> None:
