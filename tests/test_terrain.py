@@ -29,6 +29,7 @@ from sim.terrains import (
 )
 
 CFG = TerrainConfig()
+MAP_SEED = 0
 CELL = CFG.horizontal_scale
 TID = {name: i for i, name in enumerate(TERRAINS)}
 LEVELS = range(NUM_LEVELS)
@@ -47,7 +48,7 @@ PAPER = {
 
 @pytest.fixture(scope="module")
 def tm() -> TerrainMap:
-    return build_terrain_map(CFG, seed=0)
+    return build_terrain_map(CFG, seed=MAP_SEED)
 
 
 @pytest.fixture(scope="module")
@@ -242,12 +243,13 @@ def test_slope_incline(tm: TerrainMap, name: str) -> None:
 
 
 def rough_slope_bound(frequency: float) -> float:
-    """Largest slope along either axis of the unscaled rough surface, from its construction:
-    each octave of cosine-interpolated value noise over a lattice in [-1, 1] changes by at
-    most 2 over a lattice spacing s with a weight whose slope peaks at pi / (2 s), so by at
-    most pi / s (the second octave: weight a, spacing s / 2); the noise stays within 1 + a,
-    and the two fades (platform, tile edge) are smoothsteps over ROUGH_BLEND, each of slope
-    at most 1.5 / ROUGH_BLEND."""
+    """An upper bound on the slope along either axis of the unscaled rough surface, from its
+    construction: each octave of cosine-interpolated value noise over a lattice in [-1, 1]
+    changes by at most 2 over a lattice spacing s with a weight whose slope peaks at pi / (2 s),
+    so by at most pi / s (the second octave: weight a, spacing s / 2); the noise stays within 1
+    + a, and the two fades (platform, tile edge) are smoothsteps over ROUGH_BLEND, each of slope
+    at most 1.5 / ROUGH_BLEND. Loose (where the fades act, the noise rarely peaks); the tight
+    bound is the lattice term alone, where neither fade acts (``unfaded``)."""
     s = 100.0 / frequency
     return math.pi / s * (1 + 2 * ROUGH_OCTAVE2) + (1 + ROUGH_OCTAVE2) * 2 * 1.5 / ROUGH_BLEND
 
@@ -262,23 +264,35 @@ def test_value_noise_stays_in_its_lattice_range_and_slope(spacing: float) -> Non
             assert np.abs(g).max() <= math.pi / spacing * (1 + 1e-9)
 
 
+def unfaded(x: np.ndarray, margin: float) -> np.ndarray:
+    """Bool [len(x), len(x)]: tile-local points (x by x, m) more than ``ROUGH_BLEND +
+    margin`` from the start platform and from the tile's edges, where the rough noise acts
+    unfaded (the margin covers the points a slope there is computed from)."""
+    p, size, far = CFG.platform_size, CFG.tile_size, ROUGH_BLEND + margin
+    dx = np.maximum(x - p, 0.0)[:, None]
+    dy = np.maximum(np.abs(x - 0.5 * size) - 0.5 * p, 0.0)[None, :]
+    edge = np.minimum(x, size - x)
+    return (np.hypot(dx, dy) >= far) & (edge[:, None] >= far) & (edge[None, :] >= far)
+
+
+def lattice_slope_bound(frequency: float) -> float:
+    """The unfaded noise's slope bound along either axis: the lattice term of
+    ``rough_slope_bound``."""
+    return math.pi * frequency / 100.0 * (1 + 2 * ROUGH_OCTAVE2)
+
+
 def test_rough_noise_slope_is_bounded_by_its_lattice_and_blend() -> None:
     v = rough_vertex_positions(CFG)
-    h, p, size = v[1], CFG.platform_size, CFG.tile_size
-    # past both fades by a vertex (central differences reach one vertex out): the noise alone
-    far = ROUGH_BLEND + h
-    dx = np.maximum(v - p, 0.0)[:, None]
-    dy = np.maximum(np.abs(v - 0.5 * size) - 0.5 * p, 0.0)[None, :]
-    edge = np.minimum(v, size - v)
-    unfaded = (np.hypot(dx, dy) >= far) & (edge[:, None] >= far) & (edge[None, :] >= far)
+    h = v[1]
+    inner = unfaded(v, h)  # central differences reach one vertex out
     for lv in LEVELS:
         frequency = level_value(CFG.rough_frequency, lv)
-        lattice = math.pi * frequency / 100.0 * (1 + 2 * ROUGH_OCTAVE2)
+        lattice = lattice_slope_bound(frequency)
         for seed in range(5):
             z = rough_noise(CFG, frequency, np.random.default_rng(seed))
             slopes = np.abs(np.gradient(z, h))
             assert slopes.max() <= rough_slope_bound(frequency), (lv, seed)
-            assert slopes[:, unfaded].max() <= lattice * (1 + 1e-9), (lv, seed)
+            assert slopes[:, inner].max() <= lattice * (1 + 1e-9), (lv, seed)
 
 
 def test_rough_height_and_flat_platform(tm: TerrainMap) -> None:
@@ -290,12 +304,16 @@ def test_rough_height_and_flat_platform(tm: TerrainMap) -> None:
         assert np.ptp(t) == pytest.approx(height, rel=0.05, abs=0.01)
         platform = t[:n_plat, (n - n_plat) // 2 : (n + n_plat) // 2]
         assert np.abs(platform).max() < 1e-5
-        # no spikes: the map's slope is the noise's, scaled to the level's height
+        # no spikes: the map's slope is the noise's, scaled to the level's height (the
+        # surface between vertices is their linear interpolation, its slopes theirs)
         frequency = level_value(CFG.rough_frequency, lv)
-        noise = rough_noise(CFG, frequency, tile_rng(0, "rough", lv))
+        noise = rough_noise(CFG, frequency, tile_rng(MAP_SEED, "rough", lv))
         scale = height / np.ptp(noise)
         slopes = np.abs(np.gradient(t.astype(np.float64), CELL))
         assert slopes.max() <= scale * rough_slope_bound(frequency) + 1e-4, lv
+        centres = (np.arange(n) + 0.5) * CELL  # a cell's slope reaches a vertex beyond its own
+        inner = unfaded(centres, CELL + 2 * CFG.rough_cell)
+        assert slopes[:, inner].max() <= scale * lattice_slope_bound(frequency) + 1e-4, lv
     assert not np.allclose(tile(tm, "rough", 0), tile(tm, "rough", 5) * 0.12 / 0.58)
 
 
@@ -464,11 +482,12 @@ def test_a_registry_entry_builds_its_tile_at_its_levels_parameter() -> None:
     assert calls[0][0] == 0.05 and calls[-1][0] == pytest.approx(0.4)  # the spec's range
     assert tiles[-1].surface.max() == pytest.approx(0.4)
     tile_spec(CFG, spec, 0, seed=4)
-    assert calls[-1] == calls[0]  # the tile's generator is seeded by (seed, terrain, level)
+    assert calls[-1] == calls[0]  # the tile's generator is seeded by (seed, name, level)
+    assert calls[0][2] == tile_rng(4, "ridge", 0).uniform()
     assert len({c[2] for c in calls[:NUM_LEVELS]}) == NUM_LEVELS
     renamed = TerrainSpec("ridge2", "RI", ridge, (0.05, 0.4), "1 1 1 1", train=False)
     tile_spec(CFG, renamed, 0, seed=4)
-    assert calls[-1][2] != calls[0][2]  # by the terrain's name, not its place in the registry
+    assert calls[-1][2] != calls[0][2]  # another name, another stream
 
 
 def test_width_parameters_are_realised_in_whole_cells() -> None:

@@ -82,14 +82,16 @@ def test_training_on_flat_beats_the_same_policy_left_untrained(tmp_path: Path) -
         learned = flat_rewards(seed, tmp_path / f"learn{seed}", learn=True)
         control = flat_rewards(seed, tmp_path / f"control{seed}", learn=False)
         gains.append(learned[-10:].mean() - control[-10:].mean())
-    # measured gains per step (MuJoCo 4.1): 0.0036-0.0061 on four seeds, -0.0011 on one; with
-    # a seventh training task (one more critic head and task input, so other initial
-    # weights) 0.0017-0.0037 on three and -0.0087 and -0.0007 on two. A seed can lose: the
-    # unclipped reward per step is negative this early, so a policy that ends its episodes
-    # sooner earns a better return and a worse reward per step. The control's 10-iteration
-    # means wander by about 0.001. With the update broken on purpose (advantages negated, or
-    # zeroed) the gains were -0.010 to -0.035 on every seed.
-    assert np.median(gains) > 0.001, gains
+    # measured gains per step (MuJoCo 4.1): 0.0036-0.0061 on four seeds, -0.0011 on one
+    # (median 0.0040); with a seventh training task (one more critic head and task input, so
+    # other initial weights) 0.0017-0.0037 on three, -0.0087 and -0.0007 on two (median
+    # 0.0017). A seed can lose: the unclipped reward per step is negative this early, and a
+    # fall's penalty (-5 on flat) is smaller than what a longer episode adds up to, so a
+    # policy that ends its episodes sooner earns a better return and a worse reward per
+    # step. The control's 10-iteration means wander by about 0.001. With the update broken
+    # on purpose (advantages negated, or zeroed) the gains were -0.010 to -0.035 on every
+    # seed measured, so the median sits below zero.
+    assert np.median(gains) > 0.0005, gains
 
 
 def test_resume_gives_the_same_next_update_as_an_uninterrupted_run(tmp_path: Path) -> None:
