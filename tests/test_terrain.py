@@ -246,8 +246,8 @@ def rough_slope_bound(frequency: float) -> float:
     """An upper bound on the slope along either axis of the unscaled rough surface, from its
     construction: each octave of cosine-interpolated value noise over a lattice in [-1, 1]
     changes by at most 2 over a lattice spacing s with a weight whose slope peaks at pi / (2 s),
-    so by at most pi / s (the second octave: weight a, spacing s / 2); the noise stays within 1
-    + a, and the two fades (platform, tile edge) are smoothsteps over ROUGH_BLEND, each of slope
+    so by at most pi / s (the second octave: weight a, spacing s / 2); the noise stays within
+    1 + a, and the two fades (platform, tile edge) are smoothsteps over ROUGH_BLEND, each of slope
     at most 1.5 / ROUGH_BLEND. Loose (where the fades act, the noise rarely peaks); the tight
     bound is the lattice term alone, where neither fade acts (``unfaded``)."""
     s = 100.0 / frequency
