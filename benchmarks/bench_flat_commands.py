@@ -1,11 +1,12 @@
-"""Flat ground under the training's own sampled commands: what a checkpoint fails, and the
-success share a perfect command follower would reach (the bound).
+"""A velocity task's tile under the training's own sampled commands: what a checkpoint
+fails, and the success share a perfect command follower would reach (the bound).
 
     python benchmarks/bench_flat_commands.py --checkpoint runs/x/checkpoints/model_004000.pt
         [--config configs/compact_cpu.yaml] [--envs 64] [--student]
+        [--terrain flat|ascend|descend] [--level 0]
 
-The training's curriculum rule on flat ground: a success needs more than half the tile
-(4 m) from the spawn point at the end of the episode, a failure less than half the
+The training's curriculum rule on the velocity tasks: a success needs more than half the
+tile (4 m) from the spawn point at the end of the episode, a failure less than half the
 commanded distance. Commands (v_x, v_y and a world heading that w_z follows) are drawn
 uniformly from the config's ranges at reset and again every ``resample_interval_s``, with a
 random spawn heading.
@@ -15,18 +16,20 @@ random spawn heading.
   it succeeds when the commands carry it more than 4 m from its spawn. It is printed for
   both command schemes: the env's heading commands (w_z from the heading error) and the
   uniform w_z the env drew before them, so that the two caps stand side by side.
-- The policy: ``--envs`` flat level-0 episodes of the whole episode length, as training
-  runs them (sampled actions, the teacher path unless ``--student``). Per episode it
-  records the outcome, the commands and the mean velocity error per command component, and
-  prints the outcome shares by kind of command (mostly forward, backward, sideways,
-  turning), so that a failure can be told apart: a robot that follows its commands and
-  still counts as failed would mean the rule misjudges it.
+- The policy: ``--envs`` episodes of the whole episode length on the terrain's tile at the
+  level (flat level 0 by default), as training runs them (sampled actions, the teacher
+  path unless ``--student``). Per episode it records the outcome, what ended it, the
+  commands and the mean velocity error per command component, and prints the outcome
+  shares by kind of command (mostly forward, backward, sideways, turning), so that a
+  failure can be told apart: a robot that follows its commands and still counts as failed
+  would mean the rule misjudges it.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -35,13 +38,15 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common.tasks import STUDENT, TEACHER, TRAIN_TASKS  # noqa: E402
+from common.tasks import NUM_LEVELS, STUDENT, TEACHER, TRAIN_TASKS  # noqa: E402
 from cts.config import load_config  # noqa: E402
 from evaluation.episodes import load_policy  # noqa: E402
 from sim.commands import heading_yaw_rate  # noqa: E402
 from sim.env import Go1VecEnv  # noqa: E402
+from sim.terrains import TERRAIN_SPECS  # noqa: E402
 
 SCHEMES = ("heading", "uniform w_z")
+VELOCITY_TASKS = tuple(s.name for s in TERRAIN_SPECS if s.train and not s.point_tracking)
 
 
 def perfect_follower(cfg, episodes: int, rng: np.random.Generator, scheme: str) -> np.ndarray:
@@ -76,12 +81,15 @@ def kind_of(cmd: np.ndarray) -> str:
 
 
 @torch.no_grad()
-def run_policy(cfg, checkpoint: Path, envs: int, student: bool, seed: int) -> list[dict]:
-    """The first episode of each of ``envs`` flat level-0 envs, one row each, with actions
-    sampled around the policy's mean as training samples them."""
+def run_policy(
+    cfg, checkpoint: Path, envs: int, student: bool, seed: int, terrain: str, level: int
+) -> list[dict]:
+    """The first episode of each of ``envs`` envs on ``terrain``'s tile at ``level``, one
+    row each, with actions sampled around the policy's mean as training samples them."""
     policy, _ = load_policy(checkpoint, cfg)
     env = Go1VecEnv(cfg.env, seed=seed, num_envs=envs)
-    env.assign(np.arange(envs), TRAIN_TASKS.index("flat"), 0, STUDENT if student else TEACHER)
+    group = STUDENT if student else TEACHER
+    env.assign(np.arange(envs), TRAIN_TASKS.index(terrain), level, group)
     steps = env.max_episode_steps
     cmds = np.zeros((steps, envs, 3), np.float32)  # the command in force at each step
     err = np.zeros((steps, envs, 3), np.float32)  # the base velocity's error against it
@@ -106,7 +114,7 @@ def run_policy(cfg, checkpoint: Path, envs: int, student: bool, seed: int) -> li
         n = o.length
         rows.append({
             "kind": kind_of(cmds[0, i]), "success": o.success, "failure": o.failure,
-            "terminated": o.terminated, "distance": o.distance,
+            "terminated": o.terminated, "ended_by": o.ended_by, "distance": o.distance,
             "commanded": o.commanded_distance, "err": np.abs(err[:n, i]).mean(0),
         })  # fmt: skip
     return rows
@@ -119,6 +127,8 @@ def main() -> None:
     parser.add_argument("--envs", type=int, default=64)
     parser.add_argument("--student", action="store_true")
     parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--terrain", choices=VELOCITY_TASKS, default="flat")
+    parser.add_argument("--level", type=int, choices=range(NUM_LEVELS), default=0)
     args = parser.parse_args()
     cfg = load_config(args.config)
     shares = {}
@@ -130,13 +140,18 @@ def main() -> None:
     bound = shares["heading"]  # the env's scheme
     if args.checkpoint is None:
         return
-    rows = run_policy(cfg, args.checkpoint, args.envs, args.student, args.seed)
+    rows = run_policy(
+        cfg, args.checkpoint, args.envs, args.student, args.seed, args.terrain, args.level
+    )
     succ = np.mean([r["success"] for r in rows])
     fail = np.mean([r["failure"] for r in rows])
     fell = np.mean([r["terminated"] for r in rows])
-    print(f"policy ({'student' if args.student else 'teacher'} path, {len(rows)} episodes): "
-          f"success {100 * succ:.1f} % ({succ / bound:.2f} of the bound), failure "
-          f"{100 * fail:.1f} %, fell {100 * fell:.1f} %")  # fmt: skip
+    print(f"policy ({'student' if args.student else 'teacher'} path, {args.terrain} level "
+          f"{args.level}, {len(rows)} episodes): success {100 * succ:.1f} % "
+          f"({succ / bound:.2f} of the bound), failure {100 * fail:.1f} %, fell "
+          f"{100 * fell:.1f} %")  # fmt: skip
+    ends = Counter(r["ended_by"] for r in rows)
+    print("ended by: " + ", ".join(f"{cause} {n}" for cause, n in ends.most_common()))
     print(
         "| first command | episodes | success | failure | fell | mean abs error v_x / v_y "
         "/ w_z | distance / commanded |"
